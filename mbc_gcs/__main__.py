@@ -1,0 +1,5 @@
+"""``python -m mbc_gcs``: the command line."""
+
+from .cli import run
+
+run()

@@ -1,0 +1,289 @@
+"""The ``mbc-gcs`` command line.
+
+Exit codes: 0 success; 1 the work failed (for example a plan that broke a safety rule); 2 bad
+input (an invalid mission file or bad arguments), with one line per problem and nothing run;
+130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+__all__ = ("main",)
+
+log = logging.getLogger("mbc_gcs")
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+def _parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    p = argparse.ArgumentParser(
+        prog="mbc-gcs",
+        description="Fly quadrotor teams through Multi-step Broadcast Control coverage missions.",
+        epilog="Mission files are YAML (fileversion: 1); see missions/ and `mbc-gcs schema`.",
+    )
+    p.add_argument("--version", action="version", version=f"mbc-gcs {__version__}")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    plan = sub.add_parser(
+        "plan",
+        help="run a mission offline (perfect tracking) and report its metrics",
+        description="Run the mission's controller offline with perfect-tracking agents, print a "
+        "metrics table, and write summary.json and plots (convergence, trajectories, top view "
+        "with Voronoi cells, path lengths) to the output folder.",
+    )
+    plan.add_argument("mission", help="mission file (YAML)")
+    plan.add_argument("--out", metavar="DIR", help="output folder (default: plans/<mission name>)")
+    plan.add_argument("--seed", type=int, help="random seed (default: controller.seed)")
+    plan.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    plan.add_argument("--no-reference", action="store_true", help="skip the Lloyd reference run")
+    plan.add_argument("--json", action="store_true", help="print summary.json to stdout instead of a table")
+
+    val = sub.add_parser("validate", help="check a mission file", description="Check mission files; print every problem, one line each.")
+    val.add_argument("mission", nargs="+", help="mission file(s)")
+
+    sub.add_parser("schema", help="print the mission JSON schema", description="Print the JSON schema of mission files (for editors).")
+
+    cmp_ = sub.add_parser(
+        "compare",
+        help="reproduce the thesis's Tables 4.2 and 4.3 side by side",
+        description="Run the thesis setup for N = 4, 9, 16 agents in 2D and 3D over several seeds "
+        "and write a markdown table and a plot beside the thesis's numbers.",
+    )
+    cmp_.add_argument("--agents", type=int, nargs="+", default=[4, 9, 16], metavar="N")
+    cmp_.add_argument("--seeds", type=int, default=5, help="seeds per case (medians reported)")
+    cmp_.add_argument("--out", metavar="DIR", default="plans/compare", help="output folder")
+    cmp_.add_argument("--base", metavar="MISSION", help="mission to take settings from (default: built-in thesis setup)")
+    return p
+
+
+def _setup_logging(verbose: bool) -> None:
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="%(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    for noisy in ("matplotlib", "PIL"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+def _load(path: str) -> Any:
+    from .mission import load_mission
+
+    return load_mission(path)
+
+
+def _report_mission_error(err: Any) -> int:
+    for line in err.problems:
+        print(f"error: {err.source}: {line}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+class _Progress:
+    """A rich progress bar on a terminal, plain lines at quarters otherwise."""
+
+    def __init__(self) -> None:
+        from rich.console import Console
+
+        self.console = Console(stderr=True)
+        self.live = self.console.is_terminal
+        self._bars: dict[str, Any] = {}
+        self._last: dict[str, int] = {}
+        self._progress: Any = None
+        if self.live:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._progress = Progress(
+                TextColumn("{task.description:<24}"),
+                BarColumn(),
+                TextColumn("{task.completed}/{task.total}"),
+                TimeElapsedColumn(),
+                console=self.console,
+                transient=True,
+            )
+
+    def __enter__(self) -> _Progress:
+        if self._progress is not None:
+            self._progress.__enter__()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._progress is not None:
+            self._progress.__exit__(*exc)
+
+    def __call__(self, label: str, done: int, total: int) -> None:
+        if self._progress is not None:
+            if label not in self._bars:
+                self._bars[label] = self._progress.add_task(label, total=total)
+            self._progress.update(self._bars[label], completed=done)
+            return
+        quarter = (4 * done) // total
+        if quarter > self._last.get(label, 0):
+            self._last[label] = quarter
+            print(f"{label}: {done}/{total}", file=sys.stderr, flush=True)
+
+
+def _fmt(v: Any, digits: int = 4) -> str:
+    if v is None:
+        return "not reached"
+    if isinstance(v, float):
+        return f"{v:.{digits}g}" if abs(v) < 1e4 else f"{v:.1f}"
+    return str(v)
+
+
+def _metrics_table(summary: dict[str, Any]) -> Any:
+    from rich.table import Table
+
+    t = Table(title=f"{summary['mission']}: {summary['variant'].upper()} {summary['dimension']}D, "
+                    f"{summary['agents']} agents, {summary['iterations']} it., seed {summary['seed']}")
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    rows = [
+        ("J final / J_opt", _fmt(summary["j_ratio"], 5)),
+        ("J final [m^2]", _fmt(summary["j_final"], 6)),
+        ("J_opt [m^2]", _fmt(summary["j_opt"], 6)),
+        ("converged within 5 % at iteration", _fmt(summary["converged_iteration_5pct"])),
+        ("converged within 1 % at iteration", _fmt(summary["converged_iteration_1pct"])),
+        ("Lloyd (same caps) within 5 % at", _fmt(summary["lloyd_converged_iteration_5pct"])),
+        ("mean path per agent [m]", _fmt(summary["mean_path_m"], 5)),
+        ("straight-line bound [m]", _fmt(summary["path_lower_bound_m"], 5)),
+        ("path / bound", _fmt(summary["path_ratio"], 4)),
+        ("wall time [s]", _fmt(summary["wall_s"], 3)),
+        ("per iteration [ms]", _fmt(summary["per_iteration_ms"], 3)),
+        ("min separation [m]", _fmt(summary["min_separation_m"], 4)),
+        ("separation violations", _fmt(summary["separation_violations"])),
+        ("obstacle violations", _fmt(summary["obstacle_violations"])),
+        ("geofence violations", _fmt(summary["geofence_violations"])),
+    ]
+    if summary.get("climb_iterations"):
+        rows.insert(3, ("climb before coverage [iterations]", _fmt(summary["climb_iterations"])))
+    from rich.markup import escape
+
+    for k, v in rows:
+        t.add_row(escape(k), v)
+    return t
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from .mission import MissionError
+
+    try:
+        mission = _load(args.mission)
+    except MissionError as err:
+        return _report_mission_error(err)
+    from .planner import run_plan, summary
+
+    out = Path(args.out) if args.out else Path("plans") / mission.display_name
+    with _Progress() as prog:
+        result = run_plan(mission, seed=args.seed, reference=not args.no_reference, progress=prog)
+    summ = summary(result)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "summary.json").write_text(json.dumps(summ, indent=2) + "\n")
+        written = [out / "summary.json"]
+        if not args.no_plots:
+            from .plots import plot_all
+
+            written += plot_all(result, out)
+    except OSError as e:
+        print(f"error: cannot write to {out}: {e.strerror or e}", file=sys.stderr)
+        return EXIT_FAILED
+    if args.json:
+        print(json.dumps(summ, indent=2))
+    else:
+        from rich.console import Console
+
+        con = Console()
+        con.print(_metrics_table(summ))
+        con.print(f"wrote {', '.join(str(p) for p in written)}")
+    unsafe = summ["separation_violations"] or summ["obstacle_violations"] or summ["geofence_violations"]
+    if unsafe:
+        print("error: the plan breaks a safety rule (see the violations above)", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from .mission import MissionError
+
+    code = EXIT_OK
+    for path in args.mission:
+        try:
+            m = _load(path)
+        except MissionError as err:
+            code = _report_mission_error(err)
+            continue
+        c = m.controller
+        print(
+            f"{path}: ok ({m.display_name}: {m.n_agents} agents, {c.variant} {c.dimension}D, "
+            f"altitude {m.altitude.policy}, {c.iterations} iterations)"
+        )
+    return code
+
+
+def cmd_schema(args: argparse.Namespace) -> int:
+    from .mission import mission_schema
+
+    print(json.dumps(mission_schema(), indent=2))
+    return EXIT_OK
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from .compare import run_compare
+    from .mission import MissionError
+
+    base = None
+    if args.base:
+        try:
+            base = _load(args.base)
+        except MissionError as err:
+            return _report_mission_error(err)
+    if args.seeds < 1 or any(n < 1 for n in args.agents):
+        print("error: --seeds and --agents must be positive", file=sys.stderr)
+        return EXIT_USAGE
+    with _Progress() as prog:
+        md, files = run_compare(args.agents, args.seeds, Path(args.out), base=base, progress=prog)
+    print(md)
+    print(f"wrote {', '.join(str(f) for f in files)}")
+    return EXIT_OK
+
+
+COMMANDS = {
+    "plan": cmd_plan,
+    "validate": cmd_validate,
+    "schema": cmd_schema,
+    "compare": cmd_compare,
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit code."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help(sys.stderr)
+        return EXIT_USAGE
+    _setup_logging(args.verbose)
+    try:
+        return COMMANDS[args.command](args)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        return EXIT_OK
+
+
+def run() -> None:
+    """Console-script entry point."""
+    sys.exit(main())

@@ -1,0 +1,344 @@
+"""The coverage objective J on a tensor grid, evaluated exactly and fast.
+
+J(x) = sum over grid cells q of w(q) * min_i |q - x_i|^2, where w(q) is the density integrated
+over the cell (density x cell volume, with partial-cell overlap of density and obstacle boxes
+counted exactly). The midpoint rule under-counts the integral of |q - x|^2 over a cell owned by one
+agent by exactly the cell's second moment, sum_d h_d^2 / 12 per unit mass; that constant is added,
+so J is exact for every cell away from a Voronoi boundary.
+
+The broadcast controller needs J at K + 1 configurations that differ from a base configuration
+by small displacements (the virtual chain). :meth:`CoverageGrid.chain_values` evaluates them all
+from one full pass at the base: a cell whose nearest agent is more than 2 * D_max closer than its
+second nearest (D_max = the largest displacement of any agent in any configuration) keeps its
+owner in every configuration, so its contribution follows in closed form from per-agent moments;
+only the cells near a Voronoi boundary are recomputed per configuration. The result equals the
+brute-force evaluation up to floating-point rounding (tested), at a fraction of the cost.
+
+Pure numpy, no I/O. Positions are in metres in the mission's ENU frame (x east, y north, z up),
+shape (N, n) with n the grid's dimension (2: the ground plane, 3: the volume).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ("Box", "CoverageGrid", "PassResult")
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box [lo, hi] in metres (ENU), 2 or 3 axes."""
+
+    lo: tuple[float, ...]
+    """Lower corner [m]."""
+    hi: tuple[float, ...]
+    """Upper corner [m]."""
+
+    def contains(self, points: FloatArray, margin: float = 0.0) -> NDArray[np.bool_]:
+        """Which points (shape (M, n), n <= len(lo)) lie inside the box grown by ``margin``."""
+        n = points.shape[-1]
+        lo = np.asarray(self.lo[:n]) - margin
+        hi = np.asarray(self.hi[:n]) + margin
+        return np.all((points >= lo) & (points <= hi), axis=-1)
+
+
+@dataclass
+class PassResult:
+    """What one full pass over the grid at a configuration gives."""
+
+    j: float
+    """J at the configuration [m^2 x mass]."""
+    mass: FloatArray
+    """Mass of each agent's Voronoi cell, shape (N,)."""
+    centroid: FloatArray
+    """Centroid of each agent's cell [m], shape (N, n); an agent with an empty cell keeps its position."""
+    owner: NDArray[np.intp]
+    """Index of the nearest agent for each cell, shape (M,)."""
+    best_d2: NDArray[np.float32]
+    """Squared distance to the nearest agent for each cell [m^2] (float32), shape (M,)."""
+    gap_d: FloatArray
+    """Distance to the second nearest agent minus distance to the nearest [m], shape (M,)."""
+    moment: FloatArray
+    """First moment sum w q of each agent's cell [m x mass], shape (N, n)."""
+    spread: FloatArray
+    """sum w |q - x_i|^2 over each agent's cell (midpoint rule) [m^2 x mass], shape (N,)."""
+
+
+def _axis_overlap(edges: FloatArray, lo: float, hi: float) -> FloatArray:
+    """Fraction of each cell [edges[k], edges[k+1]] that lies inside [lo, hi]."""
+    left = np.maximum(edges[:-1], lo)
+    right = np.minimum(edges[1:], hi)
+    width = edges[1:] - edges[:-1]
+    return np.clip(right - left, 0.0, None) / width
+
+
+class CoverageGrid:
+    """A tensor grid over a box with a density, and the J evaluations on it.
+
+    Args:
+        lo: lower corner of the covered box [m], length n (2 or 3).
+        hi: upper corner [m], length n.
+        cell_m: target cell size [m]; each axis gets round(L / cell_m) cells (at least 1).
+        density_boxes: (box, weight) pairs; inside a box the density is ``weight`` (later boxes
+            override earlier ones, partial cells blended by overlap); elsewhere it is 1.
+        holes: boxes with no density (the inside of obstacles); partial cells by overlap.
+    """
+
+    def __init__(
+        self,
+        lo: Sequence[float],
+        hi: Sequence[float],
+        cell_m: float,
+        density_boxes: Sequence[tuple[Box, float]] = (),
+        holes: Sequence[Box] = (),
+    ) -> None:
+        self.lo = np.asarray(lo, dtype=float)
+        self.hi = np.asarray(hi, dtype=float)
+        self.n = len(self.lo)
+        if self.n not in (2, 3) or len(self.hi) != self.n:
+            raise ValueError("a coverage grid has 2 or 3 axes")
+        counts = [max(1, int(round((h - l) / cell_m))) for l, h in zip(self.lo, self.hi)]
+        self.edges = [np.linspace(l, h, c + 1) for l, h, c in zip(self.lo, self.hi, counts)]
+        self.axes = [0.5 * (e[:-1] + e[1:]) for e in self.edges]
+        """Cell centres per axis [m]."""
+        self.cell = np.array([e[1] - e[0] for e in self.edges])
+        """Cell size per axis [m]."""
+        self.shape = tuple(counts)
+
+        density = np.ones(self.shape)
+        for box, weight in density_boxes:
+            frac = self._box_fraction(box)
+            density = density * (1.0 - frac) + weight * frac
+        for box in holes:
+            density = density * (1.0 - self._box_fraction(box))
+        if np.any(density < 0):
+            raise ValueError("density must not be negative")
+        self.weights = (density * float(np.prod(self.cell))).ravel()
+        """Mass of each cell (density x volume), flattened in C order, shape (M,)."""
+        self.total_mass = float(self.weights.sum())
+        if self.total_mass <= 0:
+            raise ValueError("the density has no mass: nothing to cover")
+        self.cell_second_moment = float(np.sum(self.cell**2) / 12.0)
+        """Mean squared distance from a cell's centre over the cell [m^2]."""
+        mesh = np.meshgrid(*self.axes, indexing="ij")
+        self.points = np.stack([m.ravel() for m in mesh], axis=1)
+        """Cell centres, shape (M, n) [m]."""
+        self._wpoints = self.points * self.weights[:, None]
+        self._wq2 = self.weights * np.sum(self.points**2, axis=1)
+        keep = self.weights > 0
+        self._active = np.flatnonzero(keep)
+        self._all_active = bool(keep.all())
+
+    @property
+    def cells(self) -> int:
+        """Number of cells M."""
+        return int(self.weights.size)
+
+    def _box_fraction(self, box: Box) -> FloatArray:
+        fracs = []
+        for d in range(self.n):
+            if d < len(box.lo):
+                fracs.append(_axis_overlap(self.edges[d], box.lo[d], box.hi[d]))
+            else:
+                fracs.append(np.ones(self.shape[d]))
+        out = fracs[0]
+        for f in fracs[1:]:
+            out = np.multiply.outer(out, f)
+        return np.asarray(out)
+
+    # -- full passes -------------------------------------------------------------------------
+    def _sq_dist_fields(self, x: FloatArray) -> list[FloatArray]:
+        """Per-axis squared distances: list over axes of shape (N, n_d)."""
+        return [
+            ((self.axes[d][None, :] - x[:, d : d + 1]) ** 2).astype(np.float32)
+            for d in range(self.n)
+        ]
+
+    def _d2_agent(self, fields: list[FloatArray], i: int) -> FloatArray:
+        if self.n == 2:
+            out = fields[0][i][:, None] + fields[1][i][None, :]
+        else:
+            out = (fields[0][i][:, None] + fields[1][i][None, :])[:, :, None] + fields[2][i][
+                None, None, :
+            ]
+        return out.ravel()
+
+    def full_pass(self, x: FloatArray) -> PassResult:
+        """Nearest and second-nearest agent of every cell, J, masses and centroids at ``x``.
+
+        Args:
+            x: agent positions [m], shape (N, n).
+        """
+        x = np.asarray(x, dtype=float)
+        nagents = x.shape[0]
+        fields = self._sq_dist_fields(x)
+        # float32 for the sweep over agents (memory bound); only the owner and the gap come out
+        # of it. Cells near a boundary, where float32 rounding could matter, are unsafe in
+        # chain_values and recomputed in float64; the squared distances are recomputed in float64.
+        best32 = self._d2_agent(fields, 0)
+        owner32 = np.zeros(best32.shape, dtype=np.int32)
+        second32 = np.full(best32.shape, np.inf, dtype=np.float32)
+        tmp = np.empty_like(best32)
+        for i in range(1, nagents):
+            d2 = self._d2_agent(fields, i)
+            closer = d2 < best32
+            np.maximum(best32, d2, out=tmp)
+            np.minimum(second32, tmp, out=second32)
+            owner32 += closer * (np.int32(i) - owner32)
+            np.minimum(best32, d2, out=best32)
+        owner = owner32.astype(np.intp)
+        w = self.weights
+        mass = np.bincount(owner, weights=w, minlength=nagents)
+        moment = np.empty((nagents, self.n))
+        for d in range(self.n):
+            moment[:, d] = np.bincount(owner, weights=self._wpoints[:, d], minlength=nagents)
+        # sum w |q - x_i|^2 = sum w |q|^2 - 2 x_i . sum w q + m_i |x_i|^2, in float64
+        spread = (
+            np.bincount(owner, weights=self._wq2, minlength=nagents)
+            - 2.0 * np.sum(x * moment, axis=1)
+            + mass * np.sum(x * x, axis=1)
+        )
+        centroid = x.copy()
+        nonempty = mass > 0
+        centroid[nonempty] = moment[nonempty] / mass[nonempty, None]
+        j = float(spread.sum()) + self.total_mass * self.cell_second_moment
+        if nagents > 1:
+            gap = np.sqrt(second32.astype(np.float64))
+            gap -= np.sqrt(best32.astype(np.float64))
+        else:
+            gap = np.full(best.shape, np.inf)
+        return PassResult(
+            j=j,
+            mass=mass,
+            centroid=centroid,
+            owner=owner,
+            best_d2=best32,
+            gap_d=gap,
+            moment=moment,
+            spread=spread,
+        )
+
+    def refined_value(self, x: FloatArray, base: PassResult | None = None, sub: int | None = None) -> float:
+        """J at ``x`` with the cells that straddle a Voronoi boundary integrated on a finer grid.
+
+        A cell whose second-nearest agent is farther than its nearest by more than the cell's
+        diagonal is owned by one agent throughout, and its midpoint term (with the second-moment
+        correction) is exact; only the other cells are split into ``sub`` parts per axis (default
+        4 in 2D, 3 in 3D). This is the J that metrics report; the controller uses the midpoint J,
+        whose differences are what the broadcast needs.
+
+        Args:
+            x: positions [m], shape (N, n).
+            base: the full pass at ``x`` if already computed.
+            sub: subdivisions per axis of a boundary cell.
+        """
+        x = np.asarray(x, dtype=float)
+        if base is None:
+            base = self.full_pass(x)
+        s = sub or (4 if self.n == 2 else 3)
+        diag = float(np.sqrt(np.sum(self.cell**2)))
+        idx = np.flatnonzero((base.gap_d < diag + 1e-6) & (self.weights > 0))
+        if idx.size == 0:
+            return base.j
+        q = self.points[idx]
+        w = self.weights[idx]
+        own = base.owner[idx]
+        mid = np.sum((q - x[own]) ** 2, axis=1) + self.cell_second_moment
+        offs = (np.arange(s) + 0.5) / s - 0.5
+        grids = np.meshgrid(*[offs * self.cell[d] for d in range(self.n)], indexing="ij")
+        sub_off = np.stack([g.ravel() for g in grids], axis=1)  # (s^n, n)
+        sub_moment = float(np.sum((self.cell / s) ** 2) / 12.0)
+        fine = np.zeros(idx.size)
+        chunk = max(1, int(2_000_000 // max(1, sub_off.shape[0] * x.shape[0])))
+        for start in range(0, idx.size, chunk):
+            qq = q[start : start + chunk, None, :] + sub_off[None, :, :]  # (c, S, n)
+            d2 = np.full(qq.shape[:2], np.inf)
+            for i in range(x.shape[0]):
+                np.minimum(d2, np.sum((qq - x[i]) ** 2, axis=2), out=d2)
+            fine[start : start + chunk] = d2.mean(axis=1) + sub_moment
+        return float(base.j + np.dot(w, fine - mid))
+
+    def value(self, x: FloatArray) -> float:
+        """J at ``x`` (shape (N, n)) [m^2 x mass]."""
+        return self.full_pass(x).j
+
+    def brute_values(self, configs: FloatArray) -> FloatArray:
+        """J at each of several configurations, shape (C, N, n), by brute force (reference)."""
+        configs = np.asarray(configs, dtype=float)
+        return np.array([self.value(c) for c in configs])
+
+    # -- the virtual chain ---------------------------------------------------------------------
+    def chain_values(
+        self, x: FloatArray, disp: FloatArray, base: PassResult | None = None
+    ) -> tuple[FloatArray, PassResult]:
+        """J at the configurations ``x + disp[k]`` for every k, exactly.
+
+        Args:
+            x: base positions [m], shape (N, n).
+            disp: displacements [m], shape (C, N, n).
+            base: the full pass at ``x`` if already computed.
+
+        Returns:
+            J for each configuration, shape (C,), and the full pass at ``x``.
+        """
+        x = np.asarray(x, dtype=float)
+        disp = np.asarray(disp, dtype=float)
+        if base is None:
+            base = self.full_pass(x)
+        nagents = x.shape[0]
+        d_max = float(np.sqrt(np.max(np.sum(disp**2, axis=2)))) if disp.size else 0.0
+        w = self.weights
+        # Rigorous: every distance moves by at most d_max, so the owner cannot change while the
+        # second nearest is more than 2 d_max farther. The margin covers the float32 sweep's rounding (relative 1e-7 of d^2 <= 1e-3 m here).
+        unsafe = base.gap_d <= 2.0 * d_max + 1e-3 + 1e-6 * np.sqrt(base.best_d2)
+        unsafe_idx = np.flatnonzero(unsafe)
+        if not self._all_active and unsafe_idx.size:
+            unsafe_idx = unsafe_idx[w[unsafe_idx] > 0]
+        # Moments of the cells that keep their owner: the whole grid minus the unsafe cells.
+        mass = base.mass.copy()
+        spread = base.spread.copy()
+        moment = base.moment.copy()
+        if unsafe_idx.size:
+            own = base.owner[unsafe_idx]
+            wu = w[unsafe_idx]
+            mu = np.bincount(own, weights=wu, minlength=nagents)
+            su = np.empty((nagents, self.n))
+            for d in range(self.n):
+                su[:, d] = np.bincount(own, weights=self._wpoints[unsafe_idx, d], minlength=nagents)
+            mass -= mu
+            moment -= su
+            spread -= (
+                np.bincount(own, weights=self._wq2[unsafe_idx], minlength=nagents)
+                - 2.0 * np.sum(x * su, axis=1)
+                + mu * np.sum(x * x, axis=1)
+            )
+        b_vec = moment - mass[:, None] * x
+        # sum_i [A_i - 2 D_i . B_i + W_i |D_i|^2] for each configuration
+        j_safe = (
+            spread.sum()
+            - 2.0 * np.einsum("cnd,nd->c", disp, b_vec)
+            + np.einsum("cn,n->c", np.sum(disp**2, axis=2), mass)
+        )
+        j_unsafe = np.zeros(disp.shape[0])
+        if unsafe_idx.size:
+            q = self.points[unsafe_idx]
+            wu = w[unsafe_idx]
+            pos = x[None, :, :] + disp  # (C, N, n)
+            q2 = np.sum(q * q, axis=1)
+            chunk = max(1, int(4_000_000 // max(1, nagents * q.shape[0])))
+            for start in range(0, disp.shape[0], chunk):
+                p = pos[start : start + chunk]
+                # |q - p|^2 = |q|^2 - 2 p.q + |p|^2 (one matrix product)
+                d2 = p @ q.T
+                d2 *= -2.0
+                d2 += np.sum(p * p, axis=2)[:, :, None]
+                d2 += q2[None, None, :]
+                j_unsafe[start : start + chunk] = d2.min(axis=1) @ wu
+        j = j_safe + j_unsafe + self.total_mass * self.cell_second_moment
+        return j, base

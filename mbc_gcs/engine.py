@@ -1,0 +1,439 @@
+"""The coverage engine: BC, PBC, MBC and Lloyd, one vectorised ``step()`` per iteration.
+
+Pure numpy/scipy, no I/O and no clock: :meth:`Engine.step` takes the agents' positions (mission
+ENU metres, shape (N, 3)) and returns the next commanded positions, J and what the broadcast
+carried. A seeded generator draws every random sign, so a run is reproducible from its seed and
+its measured positions.
+
+Per iteration t (thesis eqs. 3.9-3.13, Darmaraju et al. 2022):
+
+- virtual chain xhat^(0) = x, xhat^(k+1) = xhat^(k) + c(t) Delta^(k), Delta in {-1, +1}^n;
+- broadcast sigma^(k) = J(xhat^(k+1)) - J(xhat^(k)), k = 0..K-1;
+- control u_i = -a(t) / sum(lambda) * sum_k lambda^(k) sigma^(k) / c(t) * Delta_i^(k);
+- gains a(t) = a0 / (t + 1 + A)^alpha, c(t) = c0 / (t + 1)^gamma.
+
+Beyond the law, as the thesis code did (appendix B): velocity smoothing, clamping to the domain and
+an altitude policy, then the safety filter (:mod:`mbc_gcs.safety`). J here is mass-normalised
+(the mean squared coverage distance, m^2), so gains carry over across grids and densities.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import hadamard
+
+from .coverage import Box, CoverageGrid, PassResult
+from .mission import Mission
+from .safety import SafetyFilter, SafetyReport
+
+__all__ = (
+    "Engine",
+    "StepResult",
+    "altitude_targets",
+    "build_grid",
+    "build_safety",
+    "gain_a",
+    "gain_c",
+    "lambda_weights",
+)
+
+FloatArray = NDArray[np.float64]
+
+
+def lambda_weights(k: int, schedule: str, rho: float = 0.5) -> FloatArray:
+    """Weights lambda^(0..K-1) of the virtual steps.
+
+    ``flat``: all 1; ``geometric``: rho^k; ``linear``: (K - k) / K.
+    """
+    ks = np.arange(k, dtype=float)
+    if schedule == "flat":
+        return np.ones(k)
+    if schedule == "geometric":
+        return rho**ks
+    if schedule == "linear":
+        return (k - ks) / k
+    raise ValueError(f"unknown lambda schedule {schedule!r}")
+
+
+def gain_a(t: int | FloatArray, a0: float, big_a: float, alpha: float) -> Any:
+    """a(t) = a0 / (t + 1 + A)^alpha."""
+    return a0 / (np.asarray(t, dtype=float) + 1.0 + big_a) ** alpha
+
+
+def gain_c(t: int | FloatArray, c0: float, gamma: float) -> Any:
+    """c(t) = c0 / (t + 1)^gamma."""
+    return c0 / (np.asarray(t, dtype=float) + 1.0) ** gamma
+
+
+def build_grid(mission: Mission, cell_m: float | None = None) -> CoverageGrid:
+    """The grid J is evaluated on: the domain's ground plane (policy ``target``) or its volume.
+
+    Obstacles remove density where they are solid: in the volume, their inside; on the ground
+    plane, the footprint of those that reach the target altitude (an agent cannot hover there).
+    """
+    cell = cell_m if cell_m is not None else mission.controller.grid_m
+    dom = mission.domain
+    planar = mission.altitude.policy == "target"
+    n = 2 if planar else 3
+    dens = [(Box(tuple(b.min[:n]), tuple(b.max[:n])), b.weight / mission.density.default)
+            for b in mission.density.boxes]
+    if planar:
+        top = mission.altitude.target_m
+        holes = [Box(tuple(o.min[:2]), tuple(o.max[:2])) for o in mission.obstacles if o.max[2] >= top]
+    else:
+        holes = [Box(tuple(o.min), tuple(o.max)) for o in mission.obstacles]
+    return CoverageGrid(dom.min[:n], dom.max[:n], cell, density_boxes=dens, holes=holes)
+
+
+def build_safety(mission: Mission, step_cap_m: float | None = None) -> SafetyFilter:
+    """The safety filter of a mission (geofence, obstacles, separation, step cap, AOI ceilings)."""
+    fence = mission.geofence_box()
+    s = mission.safety
+    extra = []
+    if mission.altitude.policy == "target":
+        top = max(fence.max[2], mission.domain.max[2]) + 1e3
+        for cap in mission.altitude.aoi_caps:
+            # starts just above the cap, so agents hovering at the cap are outside it
+            extra.append(
+                (np.array([cap.min[0], cap.min[1], cap.cap_m + 0.05]), np.array([cap.max[0], cap.max[1], top]))
+            )
+    return SafetyFilter(
+        np.array(fence.min),
+        np.array(fence.max),
+        s.geofence_margin_m,
+        [(np.array(o.min), np.array(o.max)) for o in mission.obstacles],
+        s.obstacle_margin_m,
+        s.min_separation_m,
+        step_cap_m if step_cap_m is not None else mission.controller.step_cap_m,
+        extra_boxes=extra,
+    )
+
+
+def altitude_targets(mission: Mission, ids: list[int], positions: FloatArray) -> FloatArray:
+    """Target altitude of each agent [m], shape (N,): the target lowered by the id caps and by
+    the caps of areas of interest whose footprint, grown by the lookahead, holds the agent.
+    NaN under policy free."""
+    alt = mission.altitude
+    n = len(ids)
+    if alt.policy != "target":
+        return np.full(n, np.nan)
+    zt = np.full(n, alt.target_m)
+    for cap in alt.id_caps:
+        mine = np.array([i in cap.ids for i in ids])
+        zt = np.where(mine, np.minimum(zt, cap.cap_m), zt)
+    la = alt.lookahead_m
+    # Hysteresis: an agent already down at the cap keeps it a little farther out, so one that
+    # hovers near the border does not climb and descend in turn.
+    hyst = 2.0 * mission.controller.step_cap_m
+    for cap in alt.aoi_caps:
+        low = positions[:, 2] <= cap.cap_m + 0.5
+        reach = np.where(low, la + hyst, la)
+        inside = (
+            (positions[:, 0] >= cap.min[0] - reach)
+            & (positions[:, 0] <= cap.max[0] + reach)
+            & (positions[:, 1] >= cap.min[1] - reach)
+            & (positions[:, 1] <= cap.max[1] + reach)
+        )
+        zt = np.where(inside, np.minimum(zt, cap.cap_m), zt)
+    return zt
+
+
+@dataclass
+class StepResult:
+    """One iteration's output."""
+
+    t: int
+    """Iteration index (0 for the first step)."""
+    targets: FloatArray
+    """Commanded positions [m, ENU], shape (N, 3); inactive agents keep their position."""
+    j: float
+    """Coverage J at the input positions, mass-normalised [m^2] (planar or volumetric)."""
+    j_alt: float
+    """Altitude term sum_i (m_i / M)(z_i - z_target_i)^2 at the input positions [m^2]."""
+    sigma: FloatArray
+    """The broadcast vector (normalised J differences), shape (K,); empty for Lloyd."""
+    a: float
+    """Step gain a(t) used (including the annealing scale)."""
+    c: float
+    """Probe size c(t) used [m]."""
+    gain_scale: float
+    """Current annealing scale of a(t)."""
+    mass: FloatArray
+    """Normalised mass of each active agent's cell, shape (N_active,)."""
+    z_target: FloatArray
+    """Target altitude of every agent [m], shape (N,) (NaN under policy free)."""
+    safety: SafetyReport
+    active: NDArray[np.intp]
+    """Indices of the agents the step ran over."""
+    events: list[str] = field(default_factory=list)
+
+    @property
+    def j_total(self) -> float:
+        """J plus the altitude term [m^2]: what convergence is measured on."""
+        return self.j + self.j_alt
+
+
+class Engine:
+    """Runs one coverage controller over a mission.
+
+    Args:
+        mission: the validated mission.
+        seed: overrides ``controller.seed``.
+        variant: overrides ``controller.variant``.
+        smoothing: overrides ``controller.smoothing``.
+        anneal: False disables gain annealing.
+        grid: a prebuilt grid (shared between runs of the same mission).
+    """
+
+    def __init__(
+        self,
+        mission: Mission,
+        *,
+        seed: int | None = None,
+        variant: str | None = None,
+        smoothing: float | None = None,
+        anneal: bool = True,
+        grid: CoverageGrid | None = None,
+    ) -> None:
+        self.mission = mission
+        c = mission.controller
+        self.variant = variant or c.variant
+        self.seed = c.seed if seed is None else seed
+        self.agents = mission.agent_list()
+        self.n = len(self.agents)
+        self.ids = [a.id for a in self.agents]
+        self.planar = mission.altitude.policy == "target"
+        self.nc = 2 if self.planar else 3
+        """Coordinates the coverage controller moves (x, y; or x, y, z)."""
+        self.grid = grid if grid is not None else build_grid(mission)
+        self.safety = build_safety(mission)
+        self.k = 1 if self.variant in ("pbc", "bc") else c.K
+        self._hadamard: FloatArray | None = None
+        if self.variant == "mbc" and c.perturbation == "hadamard":
+            order = 1
+            while order < max(self.k, self.n * self.nc):
+                order *= 2
+            if order <= c.max_hadamard_k:
+                self.k = order
+                self._hadamard = hadamard(order).astype(float)
+        self.lam = lambda_weights(self.k, c.lambda_.schedule, c.lambda_.rho)
+        self.smoothing = c.smoothing if smoothing is None else smoothing
+        if self.variant in ("lloyd", "bc"):
+            self.smoothing = 0.0 if smoothing is None else smoothing
+        self.anneal = c.anneal if anneal else None
+        self.dom_lo = np.array(mission.domain.min)
+        self.dom_hi = np.array(mission.domain.max)
+        self.rng = np.random.default_rng(self.seed)
+        self.t = 0
+        self.velocity = np.zeros((self.n, self.nc))
+        self._goal = np.full((self.n, self.nc), np.nan)
+        self.gain_scale = 1.0
+        self._j_hist: list[float] = []
+        self._last_anneal = 0
+        self._bc: tuple[NDArray[np.float64], float] | None = None
+
+    # -- pieces ------------------------------------------------------------------------------
+    def a0(self, n_active: int) -> float:
+        """The numerator a0 of a(t); 'auto' makes the first step step_gain x a Lloyd step."""
+        g = self.mission.controller.gains
+        if g.a0 != "auto":
+            return float(g.a0)
+        # dJn/dx_i = 2 (m_i / M)(x_i - c_i) ~ (2 / N)(x_i - c_i): a = N / 2 is a Lloyd step.
+        return g.step_gain * 0.5 * n_active * (1.0 + g.A) ** g.alpha
+
+    def gains(self, t: int, n_active: int) -> tuple[float, float]:
+        """(a(t) with the annealing scale, c(t))."""
+        g = self.mission.controller.gains
+        a = float(gain_a(t, self.a0(n_active), g.A, g.alpha)) * self.gain_scale
+        return a, float(gain_c(t, g.c0, g.gamma))
+
+    def z_targets(self, positions: FloatArray) -> FloatArray:
+        """Target altitude of each agent [m], shape (N,); NaN under policy free."""
+        return altitude_targets(self.mission, self.ids, positions)
+
+    def draw(self) -> FloatArray:
+        """The signs of this iteration, shape (K, N, n) (drawn for every agent)."""
+        if self._hadamard is not None:
+            h = self._hadamard
+            cols = self.rng.permutation(h.shape[1])[: self.n * self.nc]
+            flips = self.rng.integers(0, 2, size=self.n * self.nc).astype(float) * 2.0 - 1.0
+            return (h[:, cols] * flips).reshape(self.k, self.n, self.nc)
+        return self.rng.integers(0, 2, size=(self.k, self.n, self.nc)).astype(float) * 2.0 - 1.0
+
+    def broadcast(
+        self, xc: FloatArray, delta: FloatArray, c: float
+    ) -> tuple[FloatArray, FloatArray, PassResult]:
+        """The MBC broadcast: J along the virtual chain and sigma.
+
+        Args:
+            xc: controlled coordinates of the active agents [m], shape (N, n).
+            delta: signs, shape (K, N, n).
+            c: probe size [m].
+
+        Returns:
+            Normalised J at xhat^(0..K), shape (K+1,); sigma, shape (K,); the full pass at x.
+        """
+        steps = c * delta
+        disp = np.concatenate([np.zeros((1,) + xc.shape), np.cumsum(steps, axis=0)])
+        jv, base = self.grid.chain_values(xc, disp)
+        jv = jv / self.grid.total_mass
+        return jv, np.diff(jv), base
+
+    def mbc_control(self, sigma: FloatArray, delta: FloatArray, a: float, c: float) -> FloatArray:
+        """u_i = -a / sum(lambda) sum_k lambda_k sigma_k / c Delta_i^(k)[-1], shape (N, n)."""
+        lam = self.lam[: len(sigma)]
+        # Delta^[-1] (element-wise reciprocal) equals Delta for +-1 entries.
+        return -a / lam.sum() * np.einsum("k,k,kid->id", lam, sigma / c, 1.0 / delta)
+
+    def pbc_control(self, xc: FloatArray, delta: FloatArray, a: float, c: float) -> tuple[FloatArray, float, float, PassResult]:
+        """PBC (Ito et al. 2020): one virtual probe, u = -a (J(x + c D) - J(x)) / c D^[-1]."""
+        d = delta[0]
+        jv, base = self.grid.chain_values(xc, np.stack([np.zeros_like(xc), c * d]))
+        j0, j1 = jv / self.grid.total_mass
+        return -a * (j1 - j0) / c / d, j0, j1 - j0, base
+
+    # -- the step ----------------------------------------------------------------------------
+    def step(self, positions: FloatArray, active: NDArray[np.bool_] | None = None) -> StepResult:
+        """One iteration from the agents' positions.
+
+        Args:
+            positions: current positions [m, ENU], shape (N, 3).
+            active: which agents take part (default all); the others hold and are ignored.
+
+        Returns:
+            The commanded positions and what the iteration computed.
+        """
+        x = np.asarray(positions, dtype=float)
+        if x.shape != (self.n, 3):
+            raise ValueError(f"positions must have shape ({self.n}, 3), got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError("positions must be finite")
+        act = np.ones(self.n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
+        idx = np.flatnonzero(act)
+        t = self.t
+        events: list[str] = []
+        xa = x[idx]
+        xc = xa[:, : self.nc]
+        na = len(idx)
+        a, c = self.gains(t, na)
+        sigma = np.zeros(0)
+        u = np.zeros((na, self.nc))
+        if na == 0:
+            raise ValueError("no active agent")
+        if self.variant in ("mbc", "pbc"):
+            delta_all = self.draw()
+            delta = delta_all[:, idx]
+            if self.variant == "mbc":
+                jv, sigma, base = self.broadcast(xc, delta, c)
+                u = self.mbc_control(sigma, delta, a, c)
+                j = float(jv[0])
+            else:
+                u, j, s0, base = self.pbc_control(xc, delta, a, c)
+                sigma = np.array([s0])
+        elif self.variant == "lloyd":
+            base = self.grid.full_pass(xc)
+            j = base.j / self.grid.total_mass
+            step_gain = self.mission.controller.gains.step_gain
+            u = step_gain * (base.centroid - xc)
+        elif self.variant == "bc":
+            base = self.grid.full_pass(xc)
+            j = base.j / self.grid.total_mass
+            if t % 2 == 0:
+                d = self.draw()[0][idx]
+                self._bc = (d, j)
+                u = c * d
+                sigma = np.array([j])
+            else:
+                assert self._bc is not None
+                d, j_before = self._bc
+                u = -c * d - a * (j - j_before) / c / d
+                sigma = np.array([j - j_before])
+        else:  # pragma: no cover - validated by the mission model
+            raise ValueError(f"unknown variant {self.variant!r}")
+
+        mass = base.mass / self.grid.total_mass
+        zt = self.z_targets(x)
+        j_alt = float(np.sum(mass * (xa[:, 2] - zt[idx]) ** 2)) if self.planar else 0.0
+
+        # smoothing, deadband
+        s = self.smoothing
+        if s > 0 and self.mission.controller.smoothing_mode == "target" and self.variant in ("mbc", "pbc"):
+            # The goal this step implies: u = -a g_hat is a Lloyd step of size a / (N/2) towards
+            # x - (N/2) g_hat. Average that goal (it moves slowly) instead of the step itself.
+            lloyd = 0.5 * na
+            implied = xc + u * (lloyd / a)
+            prev = self._goal[idx]
+            fresh = ~np.all(np.isfinite(prev), axis=1)
+            prev[fresh] = implied[fresh]
+            goal = s * prev + (1.0 - s) * implied
+            self._goal[idx] = goal
+            v = (a / lloyd) * (goal - xc)
+        elif s > 0:
+            v = s * self.velocity[idx] + (1.0 - s) * u
+        else:
+            v = u
+        dead = self.mission.controller.deadband_m
+        if dead > 0:
+            small = np.sqrt(np.sum(v * v, axis=1)) < dead
+            v[small] = 0.0
+        step3 = self._combine(xa, v, zt[idx])
+        proposal = x.copy()
+        proposal[idx] = np.clip(xa + step3, self.dom_lo, self.dom_hi)
+        targets, rep = self.safety.apply(x, proposal)
+        applied = targets[idx] - xa
+        self.velocity[idx] = applied[:, : self.nc]
+        if rep.held:
+            events.append(f"safety held {len(rep.held)} agent(s)")
+        # gain annealing on a stalled J
+        jt = j + j_alt
+        self._j_hist.append(jt)
+        an = self.anneal
+        if an is not None and self.variant != "lloyd" and t >= an.window and t - self._last_anneal >= an.window:
+            past = self._j_hist[t - an.window]
+            if jt > (1.0 - an.threshold) * past:
+                self.gain_scale *= an.factor
+                self._last_anneal = t
+        self.t += 1
+        return StepResult(
+            t=t,
+            targets=targets,
+            j=j,
+            j_alt=j_alt,
+            sigma=sigma,
+            a=a,
+            c=c,
+            gain_scale=self.gain_scale,
+            mass=mass,
+            z_target=zt,
+            safety=rep,
+            active=idx,
+            events=events,
+        )
+
+    def _combine(self, xa: FloatArray, v: FloatArray, zt: FloatArray) -> FloatArray:
+        """The 3D step from the coverage step and the altitude policy, under the step cap."""
+        cap = self.mission.controller.step_cap_m
+        out = np.zeros((len(xa), 3))
+        if not self.planar:
+            n = np.sqrt(np.sum(v * v, axis=1))
+            scale = np.where(n > cap, cap / np.maximum(n, 1e-12), 1.0)
+            out[:] = v * scale[:, None]
+            return out
+        dz = self.mission.altitude.gain * (zt - xa[:, 2])
+        if self.mission.altitude.priority == "first":
+            uz = np.clip(dz, -cap, cap)
+            budget = np.sqrt(np.maximum(cap * cap - uz * uz, 0.0))
+            n = np.sqrt(np.sum(v * v, axis=1))
+            scale = np.where(n > budget, budget / np.maximum(n, 1e-12), 1.0)
+            out[:, :2] = v * scale[:, None]
+            out[:, 2] = uz
+        else:
+            w = np.concatenate([v, dz[:, None]], axis=1)
+            n = np.sqrt(np.sum(w * w, axis=1))
+            scale = np.where(n > cap, cap / np.maximum(n, 1e-12), 1.0)
+            out[:] = w * scale[:, None]
+        return out

@@ -1,0 +1,249 @@
+"""Offline runs of a mission (``mbc-gcs plan``): the engine on perfect-tracking agents.
+
+:func:`run_plan` flies the mission's controller for its iterations with every agent reaching its
+commanded position exactly, runs the Lloyd reference under the same caps, finds J_opt, and
+returns the history and the metrics (:class:`PlanResult`); :func:`summary` makes the
+``summary.json`` mapping. No I/O here besides the J_opt cache.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import __version__
+from .engine import Engine, altitude_targets, build_grid
+from .metrics import (
+    JOpt,
+    converged_iteration,
+    j_opt,
+    path_lengths,
+    path_lower_bound,
+    separation_stats,
+    violations,
+)
+from .mission import Mission
+
+__all__ = ("PlanResult", "RunTrace", "run_plan", "run_trace", "summary")
+
+FloatArray = NDArray[np.float64]
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass
+class RunTrace:
+    """One controller run on perfect-tracking agents."""
+
+    variant: str
+    history: FloatArray
+    """Positions [m, ENU] at the start, after the climb (dimension 2) and after every
+    iteration, shape (T_climb + T + 1, N, 3)."""
+    climb_steps: int
+    """Iterations spent in the vertical climb before the coverage controller (dimension 2)."""
+    j: FloatArray
+    """J + altitude term at iterations 0..T of the controller [m^2], shape (T + 1,)."""
+    j_coverage: FloatArray
+    """Coverage J alone at iterations 0..T [m^2], shape (T + 1,)."""
+    sigma: list[FloatArray]
+    a: FloatArray
+    c: FloatArray
+    held: int
+    """(iteration, agent) events where the safety filter held an agent."""
+    wall_s: float
+    """Wall time of the controller loop [s]."""
+    k_effective: int
+    final_mass: FloatArray = field(default_factory=lambda: np.zeros(0))
+
+
+def _climb(mission: Mission, x: FloatArray) -> list[FloatArray]:
+    """The vertical climb to the target altitude at the step cap (dimension 2's take-off)."""
+    cap = mission.controller.step_cap_m
+    out = []
+    zt = altitude_targets(mission, [a.id for a in mission.agent_list()], x)
+    while np.any(np.abs(zt - x[:, 2]) > 1e-9):
+        x = x.copy()
+        x[:, 2] += np.clip(zt - x[:, 2], -cap, cap)
+        out.append(x)
+    return out
+
+
+def run_trace(
+    mission: Mission,
+    *,
+    variant: str | None = None,
+    seed: int | None = None,
+    grid: Any = None,
+    progress: Progress | None = None,
+    label: str = "run",
+    smoothing: float | None = None,
+) -> RunTrace:
+    """Run one controller over the mission's iterations with perfect tracking."""
+    eng = Engine(mission, seed=seed, variant=variant, grid=grid, smoothing=smoothing)
+    x = np.array([a.start for a in mission.agent_list()], dtype=float)
+    hist = [x]
+    climb: list[FloatArray] = []
+    if mission.controller.dimension == 2:
+        climb = _climb(mission, x)
+        hist.extend(climb)
+        if climb:
+            x = climb[-1]
+    iters = mission.controller.iterations
+    js: list[float] = []
+    jc: list[float] = []
+    sig: list[FloatArray] = []
+    a_s: list[float] = []
+    c_s: list[float] = []
+    held = 0
+    mass = np.zeros(0)
+    every = max(1, iters // 100)
+    t0 = time.perf_counter()
+    for it in range(iters):
+        r = eng.step(x)
+        js.append(r.j_total)
+        jc.append(r.j)
+        sig.append(r.sigma)
+        a_s.append(r.a)
+        c_s.append(r.c)
+        held += len(r.safety.held)
+        x = r.targets
+        hist.append(x)
+        if progress and (it + 1) % every == 0:
+            progress(label, it + 1, iters)
+    wall = time.perf_counter() - t0
+    # J after the last step
+    xc = x[:, : eng.nc]
+    final = eng.grid.full_pass(xc)
+    mass = final.mass / eng.grid.total_mass
+    zt = eng.z_targets(x)
+    j_alt = float(np.sum(mass * (x[:, 2] - zt) ** 2)) if eng.planar else 0.0
+    jf = final.j / eng.grid.total_mass
+    js.append(jf + j_alt)
+    jc.append(jf)
+    return RunTrace(
+        variant=eng.variant,
+        history=np.array(hist),
+        climb_steps=len(climb),
+        j=np.array(js),
+        j_coverage=np.array(jc),
+        sigma=sig,
+        a=np.array(a_s),
+        c=np.array(c_s),
+        held=held,
+        wall_s=wall,
+        k_effective=eng.k,
+        final_mass=mass,
+    )
+
+
+@dataclass
+class PlanResult:
+    """A planned mission: the run, the Lloyd reference, J_opt and the metrics."""
+
+    mission: Mission
+    seed: int
+    run: RunTrace
+    reference: RunTrace | None
+    jopt: JOpt
+    metrics: dict[str, Any]
+
+
+def run_plan(
+    mission: Mission,
+    *,
+    seed: int | None = None,
+    reference: bool = True,
+    progress: Progress | None = None,
+    use_cache: bool = True,
+) -> PlanResult:
+    """Plan a mission: the controller run, the capped Lloyd reference, J_opt and metrics."""
+    seed = mission.controller.seed if seed is None else seed
+    grid = build_grid(mission)
+    run = run_trace(mission, seed=seed, grid=grid, progress=progress, label=mission.controller.variant)
+    ref = None
+    if reference and mission.controller.variant != "lloyd":
+        ref = run_trace(mission, variant="lloyd", seed=seed, grid=grid, progress=progress, label="lloyd reference")
+    elif mission.controller.variant == "lloyd":
+        ref = run
+    nc = grid.n
+    finals = [run.history[-1][:, :nc]] + ([ref.history[-1][:, :nc]] if ref is not None else [])
+
+    def jprog(done: int, total: int) -> None:
+        if progress:
+            progress("J_opt (restarted Lloyd)", done, total)
+
+    jo = j_opt(grid, mission.n_agents, extra_starts=finals, use_cache=use_cache, progress=jprog)
+    metrics = _metrics(mission, run, ref, jo.value)
+    return PlanResult(mission=mission, seed=seed, run=run, reference=ref, jopt=jo, metrics=metrics)
+
+
+def _metrics(mission: Mission, run: RunTrace, ref: RunTrace | None, jopt_value: float) -> dict[str, Any]:
+    hist = run.history
+    starts = hist[0]
+    paths = path_lengths(hist)
+    bound = path_lower_bound(starts, hist[-1])
+    fence = mission.geofence_box()
+    min_sep, sep_events = separation_stats(hist, mission.safety.min_separation_m)
+    obst, fence_out = violations(
+        hist,
+        [(np.array(o.min), np.array(o.max)) for o in mission.obstacles],
+        np.array(fence.min),
+        np.array(fence.max),
+    )
+    iters = mission.controller.iterations
+    m = run.final_mass
+    out: dict[str, Any] = {
+        "j_final": float(run.j[-1]),
+        "j_opt": float(jopt_value),
+        "j_ratio": float(run.j[-1] / jopt_value),
+        "converged_iteration_5pct": converged_iteration(run.j, jopt_value, 0.05),
+        "converged_iteration_1pct": converged_iteration(run.j, jopt_value, 0.01),
+        "lloyd_converged_iteration_5pct": converged_iteration(ref.j, jopt_value, 0.05) if ref else None,
+        "lloyd_converged_iteration_1pct": converged_iteration(ref.j, jopt_value, 0.01) if ref else None,
+        "mean_path_m": float(paths.mean()),
+        "path_lower_bound_m": bound,
+        "path_ratio": float(paths.mean() / bound) if bound > 0 else None,
+        "lloyd_path_ratio": None,
+        "wall_s": run.wall_s,
+        "per_iteration_ms": 1e3 * run.wall_s / iters,
+        "min_separation_m": min_sep,
+        "separation_violations": sep_events,
+        "obstacle_violations": obst,
+        "geofence_violations": fence_out,
+        "safety_holds": run.held,
+        "mass_balance": float(np.std(m) / np.mean(m)) if m.size and np.mean(m) > 0 else None,
+        "climb_iterations": run.climb_steps,
+        "k_effective": run.k_effective,
+    }
+    if ref is not None:
+        rp = path_lengths(ref.history)
+        rb = path_lower_bound(ref.history[0], ref.history[-1])
+        out["lloyd_path_ratio"] = float(rp.mean() / rb) if rb > 0 else None
+        out["lloyd_j_ratio"] = float(ref.j[-1] / jopt_value)
+    return out
+
+
+def summary(result: PlanResult) -> dict[str, Any]:
+    """The ``summary.json`` mapping of a plan."""
+    m = result.mission
+    c = m.controller
+    head: dict[str, Any] = {
+        "mission": m.display_name,
+        "mission_file": m.source,
+        "mission_sha256": m.sha256,
+        "variant": c.variant,
+        "dimension": c.dimension,
+        "altitude_policy": m.altitude.policy,
+        "agents": m.n_agents,
+        "iterations": c.iterations,
+        "seed": result.seed,
+        "j_units": "m^2 (mass-normalised: mean squared coverage distance, plus altitude error)",
+        "j_opt_restarts": result.jopt.restarts,
+        "grid_m": c.grid_m,
+        "version": __version__,
+    }
+    head.update(result.metrics)
+    return head

@@ -1,0 +1,300 @@
+"""The safety filter: hard limits on every commanded position, with a guarantee.
+
+Given the current positions x (N, 3) and the proposed next positions p (N, 3), all in mission ENU
+metres, :meth:`SafetyFilter.apply` returns commanded positions that
+
+- move no agent farther than the step cap,
+- stay inside the geofence shrunk by its margin (the floor is the geofence floor),
+- never enter an obstacle box grown by the obstacle margin, nor cross one on the straight segment
+  from x to the command (a blocked step slides along the face it meets),
+- keep every pair at least the minimum separation apart, at the commanded positions and all along
+  the straight segments flown to them (pairs closer than that already may not get closer).
+
+The guarantee comes from a final check with a fallback: an agent whose command still breaks a
+rule is held at its current position, and the check repeats until nothing breaks. Holding every
+agent is always valid when the current positions are, so the loop ends with valid commands.
+Proposals are improved before that fallback (sliding along obstacles, pushing close pairs apart),
+so agents are rarely held.
+
+Pure numpy/scipy; no I/O, no clock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+__all__ = ("SafetyFilter", "SafetyReport", "segment_box_hits", "swept_min_distance")
+
+FloatArray = NDArray[np.float64]
+
+_BACKOFF_M = 1e-3
+"""How far before an obstacle face a blocked step stops [m]."""
+
+
+@dataclass
+class SafetyReport:
+    """What the filter changed in one call."""
+
+    capped: int = 0
+    """Agents whose step was shortened to the cap."""
+    fenced: int = 0
+    """Agents whose command was moved inside the geofence."""
+    slid: int = 0
+    """Agents whose step was deflected along an obstacle face."""
+    pushed: int = 0
+    """Agents moved apart to keep the separation."""
+    held: list[int] = field(default_factory=list)
+    """Indices of agents held at their current position by the final check."""
+
+
+def segment_box_hits(
+    x: FloatArray, p: FloatArray, lo: FloatArray, hi: FloatArray
+) -> tuple[NDArray[np.bool_], FloatArray, NDArray[np.intp], NDArray[np.bool_]]:
+    """Where the straight segments x -> p first enter the closed box [lo, hi] (slab method).
+
+    Args:
+        x: segment starts, shape (M, 3).
+        p: segment ends, shape (M, 3).
+        lo, hi: box corners, shape (3,).
+
+    Returns:
+        ``hit`` (M,): the segment touches the box and starts outside it; ``t_in`` (M,): the
+        fraction of the segment at the entry; ``axis`` (M,): the axis of the entry face;
+        ``inside`` (M,): the start itself is inside the box.
+    """
+    d = p - x
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (lo - x) / d
+        t2 = (hi - x) / d
+    tmin_ax = np.minimum(t1, t2)
+    tmax_ax = np.maximum(t1, t2)
+    flat = d == 0
+    inside_slab = (x >= lo) & (x <= hi)
+    tmin_ax = np.where(flat, np.where(inside_slab, -np.inf, np.inf), tmin_ax)
+    tmax_ax = np.where(flat, np.where(inside_slab, np.inf, -np.inf), tmax_ax)
+    t_in = tmin_ax.max(axis=1)
+    t_out = tmax_ax.min(axis=1)
+    axis = tmin_ax.argmax(axis=1)
+    inside = np.all(inside_slab, axis=1)
+    hit = (~inside) & (t_in <= t_out) & (t_in <= 1.0) & (t_out >= 0.0)
+    return hit, t_in, axis, inside
+
+
+def swept_min_distance(x: FloatArray, p: FloatArray, pairs: NDArray[np.intp]) -> FloatArray:
+    """Closest approach of agent pairs that fly straight from x to p in the same time.
+
+    Args:
+        x, p: starts and ends, shape (N, 3).
+        pairs: index pairs, shape (P, 2).
+
+    Returns:
+        The minimum distance over the step for each pair, shape (P,).
+    """
+    if pairs.size == 0:
+        return np.zeros(0)
+    i, j = pairs[:, 0], pairs[:, 1]
+    r0 = x[i] - x[j]
+    dr = (p[i] - x[i]) - (p[j] - x[j])
+    dd = np.sum(dr * dr, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(dd > 0, -np.sum(r0 * dr, axis=1) / dd, 0.0)
+    t = np.clip(t, 0.0, 1.0)
+    r = r0 + t[:, None] * dr
+    return np.sqrt(np.sum(r * r, axis=1))
+
+
+class SafetyFilter:
+    """Hard limits on commanded positions.
+
+    Args:
+        fence_lo, fence_hi: the geofence box [m], shape (3,).
+        fence_margin_m: commanded positions stay this far inside the fence (not above the floor).
+        obstacles: obstacle boxes as (lo, hi) pairs [m].
+        obstacle_margin_m: clearance from obstacles [m].
+        min_separation_m: minimum distance between agents [m].
+        step_cap_m: the longest step per call [m].
+        extra_boxes: more no-go boxes (lo, hi) that are not obstacles, e.g. the airspace above an
+            area of interest's altitude cap; no margin is added to them.
+    """
+
+    def __init__(
+        self,
+        fence_lo: FloatArray,
+        fence_hi: FloatArray,
+        fence_margin_m: float,
+        obstacles: list[tuple[FloatArray, FloatArray]],
+        obstacle_margin_m: float,
+        min_separation_m: float,
+        step_cap_m: float,
+        extra_boxes: list[tuple[FloatArray, FloatArray]] = (),  # type: ignore[assignment]
+    ) -> None:
+        lo = np.asarray(fence_lo, dtype=float)
+        hi = np.asarray(fence_hi, dtype=float)
+        self.fence_lo = lo
+        self.fence_hi = hi
+        self.keep_lo = np.array([lo[0] + fence_margin_m, lo[1] + fence_margin_m, lo[2]])
+        """Lower corner of the box commanded positions are kept in [m]."""
+        self.keep_hi = hi - fence_margin_m
+        """Upper corner of the box commanded positions are kept in [m]."""
+        self.obstacles = [(np.asarray(a, float), np.asarray(b, float)) for a, b in obstacles]
+        self.margin = float(obstacle_margin_m)
+        self.no_go = [(a - self.margin, b + self.margin) for a, b in self.obstacles] + [
+            (np.asarray(a, float), np.asarray(b, float)) for a, b in extra_boxes
+        ]
+        """Boxes commanded segments never enter [m]."""
+        self.d_s = float(min_separation_m)
+        self.cap = float(step_cap_m)
+
+    # -- the pieces ------------------------------------------------------------------------
+    def _cap(self, x: FloatArray, p: FloatArray) -> tuple[FloatArray, int]:
+        d = p - x
+        n = np.sqrt(np.sum(d * d, axis=1))
+        over = n > self.cap
+        if np.any(over):
+            d[over] *= (self.cap / n[over])[:, None]
+        return x + d, int(np.count_nonzero(over))
+
+    def _fence(self, p: FloatArray) -> tuple[FloatArray, int]:
+        q = np.clip(p, self.keep_lo, self.keep_hi)
+        moved = int(np.count_nonzero(np.any(q != p, axis=1)))
+        return q, moved
+
+    def _slide(self, x: FloatArray, p: FloatArray) -> tuple[FloatArray, int]:
+        """Deflect steps that would enter a no-go box along the face they meet."""
+        slid = np.zeros(len(x), dtype=bool)
+        for _ in range(4):
+            changed = False
+            for lo, hi in self.no_go:
+                hit, t_in, axis, inside = segment_box_hits(x, p, lo, hi)
+                if np.any(inside):
+                    # Already inside (a measured position): allow only the shortest way out.
+                    idx = np.flatnonzero(inside)
+                    p[idx] = _exit_point(x[idx], lo, hi)
+                if not np.any(hit):
+                    continue
+                idx = np.flatnonzero(hit)
+                d = p[idx] - x[idx]
+                length = np.sqrt(np.sum(d * d, axis=1))
+                back = np.where(length > 0, _BACKOFF_M / np.maximum(length, 1e-12), 0.0)
+                t_stop = np.clip(t_in[idx] - back, 0.0, 1.0)
+                rest = d * (1.0 - t_stop)[:, None]
+                rest[np.arange(idx.size), axis[idx]] = 0.0
+                p[idx] = x[idx] + d * t_stop[:, None] + rest
+                slid[idx] = True
+                changed = True
+            if not changed:
+                break
+        return p, int(np.count_nonzero(slid))
+
+    def _push(self, p: FloatArray, movable: NDArray[np.bool_]) -> tuple[FloatArray, int]:
+        """Move pairs closer than the separation apart along the line joining them."""
+        pushed = np.zeros(len(p), dtype=bool)
+        if self.d_s <= 0 or len(p) < 2:
+            return p, 0
+        for _ in range(6):
+            pairs = _pairs_within(p, self.d_s)
+            if pairs.size == 0:
+                break
+            i, j = pairs[:, 0], pairs[:, 1]
+            r = p[i] - p[j]
+            dist = np.sqrt(np.sum(r * r, axis=1))
+            e = np.where(dist[:, None] > 1e-9, r / np.maximum(dist, 1e-9)[:, None], [1.0, 0, 0])
+            overlap = self.d_s - dist + 2e-3
+            wi = movable[i].astype(float)
+            wj = movable[j].astype(float)
+            tot = wi + wj
+            ok = tot > 0
+            share_i = np.where(ok, wi / np.where(ok, tot, 1), 0)
+            share_j = np.where(ok, wj / np.where(ok, tot, 1), 0)
+            delta = np.zeros_like(p)
+            np.add.at(delta, i, e * (overlap * share_i)[:, None])
+            np.add.at(delta, j, -e * (overlap * share_j)[:, None])
+            p = p + delta
+            pushed[i[share_i > 0]] = True
+            pushed[j[share_j > 0]] = True
+        return p, int(np.count_nonzero(pushed))
+
+    # -- the check ---------------------------------------------------------------------------
+    def violations(self, x: FloatArray, p: FloatArray) -> NDArray[np.bool_]:
+        """Agents whose command x -> p breaks a rule (the fallback's test), shape (N,)."""
+        bad = np.zeros(len(x), dtype=bool)
+        step = np.sqrt(np.sum((p - x) ** 2, axis=1))
+        bad |= step > self.cap * (1 + 1e-9) + 1e-9
+        bad |= np.any((p < self.keep_lo - 1e-9) | (p > self.keep_hi + 1e-9), axis=1)
+        for lo, hi in self.no_go:
+            hit, _, _, inside = segment_box_hits(x, p, lo, hi)
+            # From inside, only a step that leaves is allowed.
+            end_in = np.all((p > lo) & (p < hi), axis=1)
+            bad |= hit | (inside & end_in & np.any(p != x, axis=1))
+        if self.d_s > 0 and len(x) > 1:
+            reach = self.d_s + 2.0 * float(step.max(initial=0.0)) + 1e-6
+            pairs = _pairs_within(x, reach)
+            if pairs.size:
+                i, j = pairs[:, 0], pairs[:, 1]
+                now = np.sqrt(np.sum((x[i] - x[j]) ** 2, axis=1))
+                swept = swept_min_distance(x, p, pairs)
+                floor = np.minimum(self.d_s, now) - 1e-9
+                broken = swept < floor
+                bad[i[broken]] = True
+                bad[j[broken]] = True
+        return bad
+
+    def apply(self, x: FloatArray, p: FloatArray) -> tuple[FloatArray, SafetyReport]:
+        """Commanded positions from current ``x`` and proposed ``p`` (both (N, 3)) [m]."""
+        x = np.asarray(x, dtype=float)
+        p = np.array(p, dtype=float)
+        if p.shape != x.shape:
+            raise ValueError("current and proposed positions must have the same shape")
+        rep = SafetyReport()
+        # A NaN or infinite proposal is never flown: the agent holds.
+        nonfinite = ~np.all(np.isfinite(p), axis=1)
+        p[nonfinite] = x[nonfinite]
+        p, rep.capped = self._cap(x, p)
+        p, rep.fenced = self._fence(p)
+        p, rep.slid = self._slide(x, p)
+        movable = np.ones(len(x), dtype=bool)
+        p, rep.pushed = self._push(p, movable)
+        p, _ = self._cap(x, p)
+        p, _ = self._fence(p)
+        p, _ = self._slide(x, p)
+        held = np.zeros(len(x), dtype=bool)
+        held |= nonfinite
+        for _ in range(len(x) + 1):
+            bad = self.violations(x, p) & ~held
+            if not np.any(bad):
+                break
+            held |= bad
+            p[bad] = x[bad]
+        rep.held = [int(i) for i in np.flatnonzero(held)]
+        return p, rep
+
+
+def _exit_point(x: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """The nearest point just outside the box for points inside it, shape (M, 3)."""
+    out = x.copy()
+    below = x - lo
+    above = hi - x
+    dist = np.concatenate([below, above], axis=1)  # (M, 6)
+    k = dist.argmin(axis=1)
+    rows = np.arange(len(x))
+    ax = k % 3
+    to_lo = k < 3
+    out[rows, ax] = np.where(to_lo, lo[ax] - _BACKOFF_M, hi[ax] + _BACKOFF_M)
+    return out
+
+
+def _pairs_within(p: FloatArray, r: float) -> NDArray[np.intp]:
+    """Index pairs (i < j) closer than r, shape (P, 2)."""
+    n = len(p)
+    if n < 2:
+        return np.zeros((0, 2), dtype=np.intp)
+    if n <= 48:
+        iu, ju = np.triu_indices(n, 1)
+        d2 = np.sum((p[iu] - p[ju]) ** 2, axis=1)
+        keep = d2 < r * r
+        return np.stack([iu[keep], ju[keep]], axis=1)
+    return cKDTree(p).query_pairs(r, output_type="ndarray").astype(np.intp)

@@ -1,0 +1,88 @@
+"""The coverage grid: exact chain evaluation, closed forms, density and holes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mbc_gcs.coverage import Box, CoverageGrid
+
+
+def brute_j(grid: CoverageGrid, x: np.ndarray) -> float:
+    """An independent float64 reference: sum_q w_q min_i |q - x_i|^2 plus the cell moment."""
+    d2 = ((grid.points[:, None, :] - x[None, :, :]) ** 2).sum(axis=2)
+    return float(d2.min(axis=1) @ grid.weights + grid.total_mass * grid.cell_second_moment)
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_chain_values_equal_brute_force(n: int) -> None:
+    rng = np.random.default_rng(3)
+    grid = CoverageGrid(
+        [0.0] * n,
+        [100.0] * n,
+        5.0 if n == 3 else 2.0,
+        density_boxes=[(Box((0.0,) * n, (40.0,) * n), 3.0)],
+        holes=[Box((60.0,) * n, (80.0,) * n)],
+    )
+    x = rng.uniform(0, 100, (7, n))
+    steps = rng.choice([-1.0, 1.0], (12, 7, n)) * 0.3
+    disp = np.concatenate([np.zeros((1, 7, n)), np.cumsum(steps, axis=0)])
+    fast, base = grid.chain_values(x, disp)
+    ref = np.array([brute_j(grid, x + d) for d in disp])
+    np.testing.assert_allclose(fast, ref, rtol=1e-12)
+    # the differences (what is broadcast) too, relative to their own size
+    np.testing.assert_allclose(np.diff(fast), np.diff(ref), rtol=0, atol=1e-9 * np.abs(ref).max())
+    assert base.j == pytest.approx(ref[0], rel=1e-12)
+
+
+def test_chain_values_large_displacements_still_exact() -> None:
+    rng = np.random.default_rng(4)
+    grid = CoverageGrid([0, 0], [50, 50], 1.0)
+    x = rng.uniform(0, 50, (5, 2))
+    disp = rng.normal(0, 5.0, (6, 5, 2))
+    disp[0] = 0
+    fast, _ = grid.chain_values(x, disp)
+    np.testing.assert_allclose(fast, [brute_j(grid, x + d) for d in disp], rtol=1e-12)
+
+
+@pytest.mark.parametrize("side", [2, 4])
+def test_lattice_matches_closed_form(side: int) -> None:
+    """A side x side lattice on a square of side L: J = L^4 / (6 N)."""
+    L = 200.0
+    n = side * side
+    grid = CoverageGrid([0, 0], [L, L], 2.0)  # cell edges on the Voronoi boundaries
+    c = (np.arange(side) + 0.5) * L / side
+    x = np.array([(a, b) for a in c for b in c])
+    assert grid.value(x) == pytest.approx(L**4 / (6 * n), rel=1e-12)
+
+
+def test_lattice_of_nine_close_to_closed_form_and_refined_closer() -> None:
+    L = 200.0
+    grid = CoverageGrid([0, 0], [L, L], 2.0)
+    c = (np.arange(3) + 0.5) * L / 3
+    x = np.array([(a, b) for a in c for b in c])
+    exact = L**4 / 54
+    mid = grid.value(x)
+    fine = grid.refined_value(x)
+    assert abs(mid / exact - 1) < 1e-3
+    assert abs(fine / exact - 1) < abs(mid / exact - 1) / 4
+
+
+def test_cube_lattice_closed_form_3d() -> None:
+    """2 x 2 x 2 lattice in a cube: J = 3 * L^2 / (12 * 4) per unit volume (each axis (L/2)^2 / 12)."""
+    L = 100.0
+    grid = CoverageGrid([0, 0, 0], [L, L, L], 5.0)
+    c = np.array([25.0, 75.0])
+    x = np.array([(a, b, d) for a in c for b in c for d in c])
+    assert grid.value(x) / grid.total_mass == pytest.approx(3 * (L / 2) ** 2 / 12, rel=1e-12)
+
+
+def test_density_box_and_hole_masses() -> None:
+    grid = CoverageGrid([0, 0], [10, 10], 1.0, density_boxes=[(Box((0, 0), (5, 10)), 3.0)], holes=[Box((8.5, 0), (10, 10))])
+    # left half weight 3 (50 m^2 x 3), right half weight 1 minus the 1.5 m wide hole
+    assert grid.total_mass == pytest.approx(150 + 35)
+
+
+def test_empty_density_is_an_error() -> None:
+    with pytest.raises(ValueError, match="no mass"):
+        CoverageGrid([0, 0], [10, 10], 1.0, holes=[Box((0, 0), (10, 10))])
