@@ -4,7 +4,7 @@
 # (`mbc-gcs validate FILE`), and `mbc-gcs schema` prints the full schema with descriptions.
 fileversion: 1
 name: 4agents
-description: Thesis setup, 4 agents, 3D MBC to a target altitude of 200 m.
+description: "Thesis setup, 4 agents, 3D MBC to a target altitude of 200 m."
 
 # Where ENU (0, 0, 0) is on Earth; used when flying (each vehicle's NED frame is derived from it).
 origin: {lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0}

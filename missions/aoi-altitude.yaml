@@ -1,0 +1,54 @@
+# Altitude by area of interest (thesis Fig. 4.30): over x, y in 0-135 m the agents fly at most at
+# 100 m (a closer look), elsewhere at 200 m. The airspace above the cap over the area is kept free,
+# and the cap applies altitude.lookahead_m outside the border, so agents descend before crossing.
+# Copy this file and edit it; `mbc-gcs validate FILE` checks it.
+fileversion: 1
+name: aoi-altitude
+description: "Thesis Fig. 4.30: agents over the area of interest x, y in 0-135 m fly at 100 m."
+
+# Where ENU (0, 0, 0) is on Earth; used when flying (each vehicle's NED frame is derived from it).
+origin: {lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0}
+
+# The covered box [m], ENU from the origin: x east, y north, z up.
+domain: {min: [0, 0, 0], max: [200, 200, 200]}
+
+# Uniform density (add weighted boxes under density.boxes for areas of interest).
+density: {default: 1.0}
+
+agents:
+  count: 9
+  layout: {kind: grid, x: [75, 125], y: [0, 25], z: 0}
+  autopilot: px4                       # px4 | ardupilot
+  url_template: "udp://127.0.0.1:{port}"   # {port} = base_port + index
+  base_port: 14540
+
+controller:
+  variant: mbc          # bc | pbc | mbc | lloyd
+  dimension: 3          # 3: climb and cover at once; 2: climb first, then planar MBC
+  K: 20                 # virtual steps per iteration
+  lambda: {schedule: flat}            # flat | geometric (rho) | linear
+  gains: {a0: auto, step_gain: 1.0, c0: 0.05, A: 200, alpha: 0.602, gamma: 0.101}
+  iterations: 500
+  seed: 1
+  smoothing: 0.7        # v = 0.7 v_prev + 0.3 u
+  step_cap_m: 5.0       # largest step per iteration [m]
+  grid_m: 2.0           # J is evaluated on a 2 m grid
+  anneal: {window: 10, threshold: 0.005, factor: 0.8}
+
+altitude:
+  policy: target        # target: planar coverage from a target altitude; free: volumetric
+  target_m: 200
+  priority: first       # first: climb takes the step cap first; shared: one capped 3D step
+  aoi_caps:
+    - {name: area-of-interest, min: [0, 0], max: [135, 135], cap_m: 100}
+  lookahead_m: 10
+
+safety:
+  min_separation_m: 5
+  # The keep-in box; the starts at y = 0 sit on the domain's edge, so the fence is 10 m wider.
+  geofence: {min: [-10, -10, 0], max: [210, 210, 205]}
+  geofence_margin_m: 5
+  obstacle_margin_m: 2
+
+timing: {iteration_period_s: 1.0, setpoint_rate_hz: 10}
+end_action: land        # land | hold | rtl

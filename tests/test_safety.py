@@ -1,0 +1,103 @@
+"""The safety filter: its guarantee under random proposals, obstacles, NaN, the fence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mbc_gcs.safety import SafetyFilter, segment_box_hits, swept_min_distance
+
+
+def make_filter(**kw) -> SafetyFilter:
+    args = dict(
+        fence_lo=np.array([0.0, 0.0, 0.0]),
+        fence_hi=np.array([100.0, 100.0, 60.0]),
+        fence_margin_m=2.0,
+        obstacles=[(np.array([40.0, 40.0, 0.0]), np.array([60.0, 60.0, 40.0]))],
+        obstacle_margin_m=1.0,
+        min_separation_m=4.0,
+        step_cap_m=5.0,
+    )
+    args.update(kw)
+    return SafetyFilter(**args)
+
+
+def valid_start(rng: np.random.Generator, f: SafetyFilter, n: int) -> np.ndarray:
+    pts: list[np.ndarray] = []
+    while len(pts) < n:
+        p = rng.uniform(f.keep_lo, f.keep_hi)
+        if any(np.all((p >= lo) & (p <= hi)) for lo, hi in f.no_go):
+            continue
+        if all(np.linalg.norm(p - q) >= f.d_s for q in pts):
+            pts.append(p)
+    return np.array(pts)
+
+
+def check(f: SafetyFilter, x: np.ndarray, p: np.ndarray) -> None:
+    assert np.all(np.linalg.norm(p - x, axis=1) <= f.cap + 1e-9)
+    assert np.all(p >= f.keep_lo - 1e-9) and np.all(p <= f.keep_hi + 1e-9)
+    for lo, hi in f.no_go:
+        hit, _, _, inside = segment_box_hits(x, p, lo, hi)
+        assert not hit.any()
+    n = len(x)
+    iu, ju = np.triu_indices(n, 1)
+    sw = swept_min_distance(x, p, np.stack([iu, ju], 1))
+    assert sw.min() >= f.d_s - 1e-9
+
+
+def test_random_proposals_never_break_a_rule() -> None:
+    rng = np.random.default_rng(0)
+    f = make_filter()
+    for trial in range(60):
+        x = valid_start(rng, f, 12)
+        for _ in range(10):
+            # aggressive proposals: long steps, towards each other, into the obstacle
+            p = x + rng.normal(0, 8.0, x.shape)
+            if trial % 3 == 0:
+                p = x + (np.array([50.0, 50.0, 20.0]) - x) * rng.uniform(0.2, 1.0)
+            out, rep = f.apply(x, p)
+            check(f, x, out)
+            x = out
+
+
+def test_blocked_step_slides_along_the_obstacle() -> None:
+    f = make_filter(min_separation_m=0.0)
+    x = np.array([[35.0, 50.0, 10.0]])
+    p = np.array([[39.5, 52.0, 10.0]])  # into the grown box (face at x = 39), moving in y too
+    out, rep = f.apply(x, p)
+    assert rep.slid == 1
+    assert out[0, 0] < 39.0
+    assert out[0, 1] == pytest.approx(52.0)  # the y motion survives
+
+
+def test_nan_and_huge_proposals_hold_or_are_capped() -> None:
+    f = make_filter()
+    x = np.array([[10.0, 10.0, 10.0], [30.0, 10.0, 10.0]])
+    p = np.array([[np.nan, 10.0, 10.0], [1e9, 1e9, -1e9]])
+    out, rep = f.apply(x, p)
+    np.testing.assert_array_equal(out[0], x[0])
+    assert 0 in rep.held
+    assert np.linalg.norm(out[1] - x[1]) <= 5.0 + 1e-9
+    check(f, x, out)
+
+
+def test_crossing_agents_are_kept_apart_along_the_way() -> None:
+    f = make_filter(obstacles=[], step_cap_m=10.0)
+    x = np.array([[20.0, 20.0, 20.0], [28.0, 20.0, 20.0]])
+    p = np.array([[28.0, 20.0, 20.0], [20.0, 20.0, 20.0]])  # swap: endpoints fine, paths cross
+    out, _ = f.apply(x, p)
+    check(f, x, out)
+
+
+def test_an_agent_inside_an_obstacle_is_only_let_out() -> None:
+    f = make_filter(min_separation_m=0.0)
+    x = np.array([[45.0, 50.0, 20.0]])  # inside (a measured position after a gust)
+    out, _ = f.apply(x, x + np.array([[2.0, 0.0, 0.0]]))
+    assert out[0, 0] < 39.0 + 1e-6 or np.array_equal(out, x)
+
+
+def test_swept_min_distance_closed_form() -> None:
+    x = np.array([[0.0, 0, 0], [10.0, 1.0, 0]])
+    p = np.array([[10.0, 0, 0], [0.0, 1.0, 0]])
+    d = swept_min_distance(x, p, np.array([[0, 1]]))
+    assert d[0] == pytest.approx(1.0)
