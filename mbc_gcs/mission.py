@@ -211,7 +211,7 @@ class ControllerSpec(_Model):
     iterations: int = Field(500, ge=1, le=1_000_000)
     seed: int = Field(1, ge=0)
     smoothing: Annotated[float, Field(ge=0, lt=1)] = Field(
-        0.7, description="Smoothing factor s of an exponential moving average (see smoothing_mode)."
+        0.0, description="Smoothing factor s of an exponential moving average (see smoothing_mode)."
     )
     smoothing_mode: Literal["target", "velocity"] = Field(
         "target",
@@ -222,7 +222,7 @@ class ControllerSpec(_Model):
     grid_m: Positive = Field(2.0, description="Cell size of the grid J is evaluated on [m].")
     anneal: AnnealSpec | None = Field(default_factory=AnnealSpec)
     deadband_m: NonNegative = Field(
-        0.0, description="Steps shorter than this are not flown [m] (a stopping rule)."
+        0.05, description="Steps shorter than this are not flown [m] (a stopping rule)."
     )
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
@@ -254,12 +254,12 @@ class AltitudeSpec(_Model):
     policy: Literal["target", "free"] = "target"
     target_m: Positive = Field(200.0, description="Target altitude [m] (policy: target).")
     priority: Literal["first", "shared"] = Field(
-        "first",
+        "shared",
         description="first: the climb takes the step cap first, xy gets the rest; shared: one "
         "capped 3D step towards (centroid, target altitude).",
     )
     gain: Annotated[float, Field(gt=0, le=1)] = Field(
-        1.0, description="Altitude regulator gain b: the climb step is b (z_target - z), capped."
+        0.3, description="Altitude regulator gain b: the climb step is b (z_target - z), capped."
     )
     aoi_caps: list[AoiCap] = Field(default_factory=list)
     id_caps: list[IdCap] = Field(default_factory=list)

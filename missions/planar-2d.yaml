@@ -25,12 +25,15 @@ agents:
 controller:
   variant: mbc          # bc | pbc | mbc | lloyd
   dimension: 2          # 2: climb first, then planar MBC; 3: climb and cover at once
-  K: 20                 # virtual steps per iteration
+  K: 20                 # virtual steps per iteration (hadamard raises it to 2^m >= 2 N)
   lambda: {schedule: flat}            # flat | geometric (rho) | linear
   gains: {a0: auto, step_gain: 1.0, c0: 0.05, A: 200, alpha: 0.602, gamma: 0.101}
   iterations: 500
   seed: 1
-  smoothing: 0.7        # v = 0.7 v_prev + 0.3 u
+  perturbation: hadamard   # hadamard: orthogonal sign codes; rademacher: independent random signs
+  smoothing: 0.0        # exponential smoothing of the step (useful with rademacher signs)
+  smoothing_mode: target
+  deadband_m: 0.05      # steps shorter than 5 cm are not flown
   step_cap_m: 5.0       # largest step per iteration [m]
   grid_m: 2.0           # J is evaluated on a 2 m grid
   anneal: {window: 10, threshold: 0.005, factor: 0.8}
@@ -38,7 +41,8 @@ controller:
 altitude:
   policy: target        # target: planar coverage from a target altitude; free: volumetric
   target_m: 200
-  priority: first       # first: climb takes the step cap first; shared: one capped 3D step
+  priority: shared      # shared: one capped 3D step to (goal, altitude); first: climb first
+  gain: 0.3             # altitude regulator gain b: climb step = 0.3 (target - z), capped
 
 safety:
   min_separation_m: 5

@@ -20,14 +20,14 @@ def test_mbc_with_k1_equals_pbc() -> None:
     mbc = Engine(m, seed=7, variant="mbc")
     pbc = Engine(m, seed=7, variant="pbc")
     assert mbc.k == 1
-    xa = starts(mbc)
-    xb = xa.copy()
-    for _ in range(25):
-        ra, rb = mbc.step(xa), pbc.step(xb)
-        np.testing.assert_allclose(ra.targets, rb.targets, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(ra.sigma, rb.sigma, rtol=1e-12)
-        xa, xb = ra.targets, rb.targets
-    assert np.abs(xa - starts(mbc)).max() > 10  # they moved
+    x = starts(mbc)
+    for _ in range(40):
+        # both from the same positions (rounding differences must not compound)
+        ra, rb = mbc.step(x), pbc.step(x)
+        np.testing.assert_allclose(ra.targets, rb.targets, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(ra.sigma, rb.sigma, rtol=1e-9)
+        x = ra.targets
+    assert np.abs(x - starts(mbc)).max() > 10  # they moved
 
 
 @pytest.mark.parametrize("perturbation", ["rademacher", "hadamard"])
