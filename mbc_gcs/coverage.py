@@ -21,7 +21,7 @@ shape (N, n) with n the grid's dimension (2: the ground plane, 3: the volume).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,6 +29,9 @@ from numpy.typing import NDArray
 __all__ = ("Box", "CoverageGrid", "PassResult")
 
 FloatArray = NDArray[np.float64]
+
+TREE_ABOVE = 48
+"""Above this many agents the passes use a k-d tree instead of a sweep over agents."""
 
 
 @dataclass(frozen=True)
@@ -68,6 +71,8 @@ class PassResult:
     """First moment sum w q of each agent's cell [m x mass], shape (N, n)."""
     spread: FloatArray
     """sum w |q - x_i|^2 over each agent's cell (midpoint rule) [m^2 x mass], shape (N,)."""
+    tree: Any = None
+    """The k-d tree of the positions, when the pass used one (many agents)."""
 
 
 def _axis_overlap(edges: FloatArray, lo: float, hi: float) -> FloatArray:
@@ -177,6 +182,8 @@ class CoverageGrid:
         """
         x = np.asarray(x, dtype=float)
         nagents = x.shape[0]
+        if nagents > TREE_ABOVE:
+            return self._tree_pass(x)
         fields = self._sq_dist_fields(x)
         # float32 for the sweep over agents (memory bound); only the owner and the gap come out
         # of it. Cells near a boundary, where float32 rounding could matter, are unsafe in
@@ -193,6 +200,25 @@ class CoverageGrid:
             owner32 += closer * (np.int32(i) - owner32)
             np.minimum(best32, d2, out=best32)
         owner = owner32.astype(np.intp)
+        if nagents > 1:
+            gap = np.sqrt(second32.astype(np.float64))
+            gap -= np.sqrt(best32.astype(np.float64))
+        else:
+            gap = np.full(best32.shape, np.inf)
+        return self._finish_pass(x, owner, best32, gap)
+
+    def _tree_pass(self, x: FloatArray) -> PassResult:
+        """The full pass for many agents: a k-d tree gives the two nearest agents of each cell."""
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(x)
+        d, idx = tree.query(self.points, k=2)
+        return self._finish_pass(x, idx[:, 0].astype(np.intp), (d[:, 0] ** 2).astype(np.float32), d[:, 1] - d[:, 0], tree)
+
+    def _finish_pass(
+        self, x: FloatArray, owner: NDArray[np.intp], best32: NDArray[np.float32], gap: FloatArray, tree: Any = None
+    ) -> PassResult:
+        nagents = x.shape[0]
         w = self.weights
         mass = np.bincount(owner, weights=w, minlength=nagents)
         moment = np.empty((nagents, self.n))
@@ -208,11 +234,6 @@ class CoverageGrid:
         nonempty = mass > 0
         centroid[nonempty] = moment[nonempty] / mass[nonempty, None]
         j = float(spread.sum()) + self.total_mass * self.cell_second_moment
-        if nagents > 1:
-            gap = np.sqrt(second32.astype(np.float64))
-            gap -= np.sqrt(best32.astype(np.float64))
-        else:
-            gap = np.full(best.shape, np.inf)
         return PassResult(
             j=j,
             mass=mass,
@@ -222,7 +243,43 @@ class CoverageGrid:
             gap_d=gap,
             moment=moment,
             spread=spread,
+            tree=tree,
         )
+
+    def _unsafe_tree(
+        self, x: FloatArray, pos: FloatArray, q: FloatArray, wu: FloatArray, base: PassResult, d_max: float
+    ) -> FloatArray:
+        """Unsafe cells' part of J for many agents: only the agents that can be nearest count.
+
+        A cell's candidates are its k nearest agents at the base; they are complete when the
+        (k+1)-th is farther than the nearest by more than 2 d_max (distances move by at most
+        d_max). Cells where that fails are done against every agent.
+        """
+        from scipy.spatial import cKDTree
+
+        tree = base.tree if base.tree is not None else cKDTree(x)
+        nagents = x.shape[0]
+        kc = min(nagents, 8)
+        d, cand = tree.query(q, k=min(nagents, kc + 1))
+        if d.ndim == 1:
+            d, cand = d[:, None], cand[:, None]
+        complete = np.ones(len(q), dtype=bool) if d.shape[1] <= kc else d[:, kc] - d[:, 0] > 2.0 * d_max + 1e-3
+        cand = cand[:, :kc]
+        out = np.zeros(pos.shape[0])
+        ok = np.flatnonzero(complete)
+        if ok.size:
+            qc, wc, cc = q[ok], wu[ok], cand[ok]
+            for c in range(pos.shape[0]):
+                pc = pos[c][cc]  # (M, kc, n)
+                d2 = np.sum((pc - qc[:, None, :]) ** 2, axis=2)
+                out[c] += d2.min(axis=1) @ wc
+        rest = np.flatnonzero(~complete)
+        if rest.size:
+            qr, wr = q[rest], wu[rest]
+            for c in range(pos.shape[0]):
+                dd, _ = cKDTree(pos[c]).query(qr, k=1)
+                out[c] += (dd**2) @ wr
+        return out
 
     def refined_value(self, x: FloatArray, base: PassResult | None = None, sub: int | None = None) -> float:
         """J at ``x`` with the cells that straddle a Voronoi boundary integrated on a finer grid.
@@ -330,6 +387,10 @@ class CoverageGrid:
             q = self.points[unsafe_idx]
             wu = w[unsafe_idx]
             pos = x[None, :, :] + disp  # (C, N, n)
+            if nagents > TREE_ABOVE:
+                j_unsafe = self._unsafe_tree(x, pos, q, wu, base, d_max)
+                j = j_safe + j_unsafe + self.total_mass * self.cell_second_moment
+                return j, base
             q2 = np.sum(q * q, axis=1)
             chunk = max(1, int(4_000_000 // max(1, nagents * q.shape[0])))
             for start in range(0, disp.shape[0], chunk):

@@ -72,22 +72,31 @@ def path_lower_bound(starts: FloatArray, goals: FloatArray) -> float:
 def separation_stats(history: FloatArray, d_s: float) -> tuple[float, int]:
     """(minimum distance between any two agents over the run, including along every straight
     step [m]; the number of (step, pair) events below ``d_s`` that were not already below it)."""
+    from scipy.spatial import cKDTree
+
     n = history.shape[1]
     if n < 2:
         return math.inf, 0
-    iu, ju = np.triu_indices(n, 1)
-    pairs = np.stack([iu, ju], axis=1)
     best = math.inf
     events = 0
-    for t in range(history.shape[0] - 1):
-        x, p = history[t], history[t + 1]
-        now = np.sqrt(np.sum((x[iu] - x[ju]) ** 2, axis=1))
-        sw = swept_min_distance(x, p, pairs) if np.any(p != x) else now
+    for t in range(history.shape[0]):
+        x = history[t]
+        nn = cKDTree(x).query(x, k=2)[0][:, 1]
+        best = min(best, float(nn.min()))
+        if t == history.shape[0] - 1:
+            break
+        p = history[t + 1]
+        step = float(np.sqrt(np.sum((p - x) ** 2, axis=1)).max())
+        if step == 0:
+            continue
+        reach = max(d_s, best) + 2.0 * step + 1e-6
+        pairs = cKDTree(x).query_pairs(reach, output_type="ndarray")
+        if pairs.size == 0:
+            continue
+        now = np.sqrt(np.sum((x[pairs[:, 0]] - x[pairs[:, 1]]) ** 2, axis=1))
+        sw = swept_min_distance(x, p, pairs)
         best = min(best, float(sw.min()))
         events += int(np.count_nonzero((sw < d_s - 1e-6) & (now >= d_s - 1e-6)))
-    if history.shape[0] == 1:
-        x = history[0]
-        best = float(np.sqrt(np.sum((x[iu] - x[ju]) ** 2, axis=1)).min())
     return best, events
 
 
