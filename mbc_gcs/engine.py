@@ -259,6 +259,9 @@ class Engine:
         """The signs of this iteration, shape (K, N, n) (drawn for every agent)."""
         if self._hadamard is not None:
             h = self._hadamard
+            # Random row order: the chain stays a short random walk (low-sequency columns in
+            # natural order would drift c K / 2 away); random columns and signs per iteration.
+            h = h[self.rng.permutation(h.shape[0])]
             cols = self.rng.permutation(h.shape[1])[: self.n * self.nc]
             flips = self.rng.integers(0, 2, size=self.n * self.nc).astype(float) * 2.0 - 1.0
             return (h[:, cols] * flips).reshape(self.k, self.n, self.nc)

@@ -222,7 +222,7 @@ class ControllerSpec(_Model):
     grid_m: Positive = Field(2.0, description="Cell size of the grid J is evaluated on [m].")
     anneal: AnnealSpec | None = Field(default_factory=AnnealSpec)
     deadband_m: NonNegative = Field(
-        0.05, description="Steps shorter than this are not flown [m] (a stopping rule)."
+        0.1, description="Steps shorter than this are not flown [m] (a stopping rule)."
     )
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True)

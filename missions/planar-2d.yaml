@@ -33,7 +33,7 @@ controller:
   perturbation: hadamard   # hadamard: orthogonal sign codes; rademacher: independent random signs
   smoothing: 0.0        # exponential smoothing of the step (useful with rademacher signs)
   smoothing_mode: target
-  deadband_m: 0.05      # steps shorter than 5 cm are not flown
+  deadband_m: 0.1       # steps shorter than 10 cm are not flown
   step_cap_m: 5.0       # largest step per iteration [m]
   grid_m: 2.0           # J is evaluated on a 2 m grid
   anneal: {window: 10, threshold: 0.005, factor: 0.8}
