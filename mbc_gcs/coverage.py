@@ -33,6 +33,12 @@ FloatArray = NDArray[np.float64]
 TREE_ABOVE = 48
 """Above this many agents the passes use a k-d tree instead of a sweep over agents."""
 
+CANDIDATES = 8
+"""How many nearest agents a cell near a boundary is evaluated against (many agents)."""
+
+CANDIDATES_ABOVE = 24
+"""Above this many agents, cells near a boundary are evaluated against their nearest few only."""
+
 
 @dataclass(frozen=True)
 class Box:
@@ -259,7 +265,7 @@ class CoverageGrid:
 
         tree = base.tree if base.tree is not None else cKDTree(x)
         nagents = x.shape[0]
-        kc = min(nagents, 8)
+        kc = min(nagents, CANDIDATES)
         d, cand = tree.query(q, k=min(nagents, kc + 1))
         if d.ndim == 1:
             d, cand = d[:, None], cand[:, None]
@@ -269,10 +275,11 @@ class CoverageGrid:
         ok = np.flatnonzero(complete)
         if ok.size:
             qc, wc, cc = q[ok], wu[ok], cand[ok]
-            for c in range(pos.shape[0]):
-                pc = pos[c][cc]  # (M, kc, n)
-                d2 = np.sum((pc - qc[:, None, :]) ** 2, axis=2)
-                out[c] += d2.min(axis=1) @ wc
+            chunk = max(1, int(4_000_000 // max(1, ok.size * kc * self.n)))
+            for start in range(0, pos.shape[0], chunk):
+                pc = pos[start : start + chunk][:, cc]  # (C, M, kc, n)
+                d2 = np.sum((pc - qc[None, :, None, :]) ** 2, axis=3)
+                out[start : start + chunk] += d2.min(axis=2) @ wc
         rest = np.flatnonzero(~complete)
         if rest.size:
             qr, wr = q[rest], wu[rest]
@@ -387,7 +394,7 @@ class CoverageGrid:
             q = self.points[unsafe_idx]
             wu = w[unsafe_idx]
             pos = x[None, :, :] + disp  # (C, N, n)
-            if nagents > TREE_ABOVE:
+            if nagents > CANDIDATES_ABOVE:
                 j_unsafe = self._unsafe_tree(x, pos, q, wu, base, d_max)
                 j = j_safe + j_unsafe + self.total_mass * self.cell_second_moment
                 return j, base

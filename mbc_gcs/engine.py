@@ -213,12 +213,15 @@ class Engine:
         self.safety = build_safety(mission)
         self.k = 1 if self.variant in ("pbc", "bc") else c.K
         self._hadamard: FloatArray | None = None
-        if self.variant == "mbc" and c.perturbation == "hadamard":
+        self._foldover = c.perturbation == "foldover"
+        if self.variant == "mbc" and c.perturbation in ("hadamard", "foldover"):
             order = 1
-            while order < max(self.k, self.n * self.nc):
+            # one column per agent coordinate, column 0 excluded
+            want = self.n * self.nc + 1 if self._foldover else max(self.k, self.n * self.nc + 1)
+            while order < want:
                 order *= 2
             if order <= c.max_hadamard_k:
-                self.k = order
+                self.k = 2 * order if self._foldover else order
                 self._hadamard = hadamard(order).astype(float)
         self.lam = lambda_weights(self.k, c.lambda_.schedule, c.lambda_.rho)
         self.smoothing = c.smoothing if smoothing is None else smoothing
@@ -262,9 +265,14 @@ class Engine:
             # Random row order: the chain stays a short random walk (low-sequency columns in
             # natural order would drift c K / 2 away); random columns and signs per iteration.
             h = h[self.rng.permutation(h.shape[0])]
-            cols = self.rng.permutation(h.shape[1])[: self.n * self.nc]
+            # Column 0 of a Sylvester matrix is all ones: its chain carries the curvature term
+            # (c / 2) Delta' H Delta straight into the estimate, so it is never used.
+            cols = 1 + self.rng.permutation(h.shape[1] - 1)[: self.n * self.nc]
             flips = self.rng.integers(0, 2, size=self.n * self.nc).astype(float) * 2.0 - 1.0
-            return (h[:, cols] * flips).reshape(self.k, self.n, self.nc)
+            codes = h[:, cols] * flips
+            if self._foldover:
+                codes = np.stack([codes, -codes], axis=1).reshape(2 * codes.shape[0], -1)
+            return codes.reshape(self.k, self.n, self.nc)
         return self.rng.integers(0, 2, size=(self.k, self.n, self.nc)).astype(float) * 2.0 - 1.0
 
     def broadcast(

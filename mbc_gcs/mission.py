@@ -116,7 +116,7 @@ class ObstacleSpec(BoxSpec):
 class AgentSpec(_Model):
     """One agent, listed explicitly."""
 
-    id: int = Field(ge=1, le=250, description="Agent id; also the default MAVLink system id.")
+    id: int = Field(ge=1, le=65535, description="Agent id; also the default MAVLink system id (flying needs ids 1-250).")
     start: Vec3 = Field(description="Start position [m] (ENU from the mission origin).")
     url: str | None = Field(None, description="Connection URL used when flying (udp://, tcp://...).")
     autopilot: Literal["px4", "ardupilot"] = "px4"
@@ -200,14 +200,16 @@ class ControllerSpec(_Model):
     K: int = Field(20, ge=1, le=1000, description="Virtual steps per iteration (MBC).")
     lambda_: LambdaSpec = Field(default_factory=LambdaSpec, alias="lambda")
     gains: GainsSpec = Field(default_factory=GainsSpec)
-    perturbation: Literal["rademacher", "hadamard"] = Field(
-        "hadamard",
-        description="Signs of the virtual steps. rademacher: independent random signs; hadamard: "
-        "each agent coordinate gets a distinct, randomly signed column of a Hadamard matrix, so "
-        "the cross-talk between agents cancels over the chain (K is raised to the matrix "
-        "order, the power of two >= 2 N; above max_hadamard_k it falls back to rademacher).",
+    perturbation: Literal["foldover", "hadamard", "rademacher"] = Field(
+        "foldover",
+        description="Signs of the virtual steps. rademacher: independent random signs (K as "
+        "given); hadamard: each agent coordinate gets a distinct, randomly signed column of a "
+        "Hadamard matrix (rows in random order), so the cross-talk between agents cancels over the "
+        "chain; K becomes the matrix order, the power of two above n N; foldover: the same codes, "
+        "each virtual step followed by its reverse, so the chain returns to x(t) every second step "
+        "(K = twice the order). Above max_hadamard_k both fall back to rademacher.",
     )
-    max_hadamard_k: int = Field(256, ge=2, le=8192)
+    max_hadamard_k: int = Field(1024, ge=2, le=8192, description="Largest Hadamard order used.")
     iterations: int = Field(500, ge=1, le=1_000_000)
     seed: int = Field(1, ge=0)
     smoothing: Annotated[float, Field(ge=0, lt=1)] = Field(

@@ -25,12 +25,12 @@ agents:
 controller:
   variant: mbc          # bc | pbc | mbc | lloyd
   dimension: 3          # 3: climb and cover at once; 2: climb first, then planar MBC
-  K: 20                 # virtual steps per iteration (hadamard raises it to 2^m >= 2 N)
+  K: 20                 # virtual steps per iteration (foldover sets it: 2 x the code length)
   lambda: {schedule: flat}            # flat | geometric (rho) | linear
   gains: {a0: auto, step_gain: 1.0, c0: 0.05, A: 200, alpha: 0.602, gamma: 0.101}
   iterations: 500
   seed: 1
-  perturbation: hadamard   # hadamard: orthogonal sign codes; rademacher: independent random signs
+  perturbation: foldover   # orthogonal sign codes, each virtual step then its reverse (rademacher: random signs)
   smoothing: 0.0        # exponential smoothing of the step (useful with rademacher signs)
   smoothing_mode: target
   deadband_m: 0.1       # steps shorter than 10 cm are not flown

@@ -30,7 +30,7 @@ def test_mbc_with_k1_equals_pbc() -> None:
     assert np.abs(x - starts(mbc)).max() > 10  # they moved
 
 
-@pytest.mark.parametrize("perturbation", ["rademacher", "hadamard"])
+@pytest.mark.parametrize("perturbation", ["rademacher", "hadamard", "foldover"])
 def test_sigma_is_the_chain_of_j_differences(perturbation: str) -> None:
     m = make_mission(thesis_raw(9, K=6, perturbation=perturbation))
     eng = Engine(m, seed=3)
@@ -55,13 +55,21 @@ def test_sigma_is_the_chain_of_j_differences(perturbation: str) -> None:
     np.testing.assert_allclose(eng.mbc_control(r.sigma, delta, a, c), u, rtol=1e-9)
 
 
-def test_hadamard_signs_are_orthogonal_across_agents() -> None:
-    m = make_mission(thesis_raw(9, perturbation="hadamard"))
+@pytest.mark.parametrize("perturbation,k", [("hadamard", 32), ("foldover", 64)])
+def test_hadamard_signs_are_orthogonal_across_agents(perturbation: str, k: int) -> None:
+    m = make_mission(thesis_raw(9, perturbation=perturbation))
     eng = Engine(m, seed=1)
-    d = eng.draw().reshape(eng.k, -1)
-    assert eng.k == 32
-    np.testing.assert_array_equal(d.T @ d, eng.k * np.eye(d.shape[1]))
-    assert set(np.unique(d)) == {-1.0, 1.0}
+    assert eng.k == k
+    for _ in range(3):
+        d = eng.draw().reshape(eng.k, -1)
+        np.testing.assert_array_equal(d.T @ d, eng.k * np.eye(d.shape[1]))
+        assert set(np.unique(d)) == {-1.0, 1.0}
+        # no agent coordinate gets the all-ones column (it would carry the curvature term)
+        assert np.all(np.abs(d.sum(axis=0)) < eng.k)
+        if perturbation == "foldover":
+            # every second step undoes the one before: the chain returns to x(t)
+            np.testing.assert_array_equal(d[1::2], -d[0::2])
+            assert np.all(np.abs(d.sum(axis=0)) == 0)
 
 
 def test_gain_schedules() -> None:
