@@ -93,7 +93,7 @@ def scaling_n(ns: list[int], iterations: int) -> list[dict]:
             "wall_s": tr.wall_s,
             "per_iteration_ms": 1e3 * tr.wall_s / iterations,
             "k_effective": tr.k_effective,
-            "perturbation": "hadamard" if tr.k_effective >= 2 * n else "rademacher",
+            "signs": tr.signs,
             "j_drop": float(tr.j[-1] / tr.j[0]),
             "total_s": time.perf_counter() - t0,
         })

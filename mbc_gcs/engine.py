@@ -214,6 +214,8 @@ class Engine:
         self.k = 1 if self.variant in ("pbc", "bc") else c.K
         self._hadamard: FloatArray | None = None
         self._foldover = c.perturbation == "foldover"
+        self.signs = "rademacher" if self.variant in ("mbc", "pbc", "bc") else "none"
+        """The signs actually used: foldover, hadamard or rademacher (the fallback)."""
         if self.variant == "mbc" and c.perturbation in ("hadamard", "foldover"):
             order = 1
             # one column per agent coordinate, column 0 excluded
@@ -223,6 +225,7 @@ class Engine:
             if order <= c.max_hadamard_k:
                 self.k = 2 * order if self._foldover else order
                 self._hadamard = hadamard(order).astype(float)
+                self.signs = c.perturbation
         self.lam = lambda_weights(self.k, c.lambda_.schedule, c.lambda_.rho)
         self.smoothing = c.smoothing if smoothing is None else smoothing
         if self.variant in ("lloyd", "bc"):

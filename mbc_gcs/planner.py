@@ -56,6 +56,8 @@ class RunTrace:
     wall_s: float
     """Wall time of the controller loop [s]."""
     k_effective: int
+    signs: str = "rademacher"
+    """The signs actually used (foldover, hadamard, rademacher; none for Lloyd)."""
     final_mass: FloatArray = field(default_factory=lambda: np.zeros(0))
 
 
@@ -135,6 +137,7 @@ def run_trace(
         held=held,
         wall_s=wall,
         k_effective=eng.k,
+        signs=eng.signs,
         final_mass=mass,
     )
 
@@ -217,6 +220,7 @@ def _metrics(mission: Mission, run: RunTrace, ref: RunTrace | None, jopt_value: 
         "mass_balance": float(np.std(m) / np.mean(m)) if m.size and np.mean(m) > 0 else None,
         "climb_iterations": run.climb_steps,
         "k_effective": run.k_effective,
+        "signs": run.signs,
     }
     if ref is not None:
         rp = path_lengths(ref.history)

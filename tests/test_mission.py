@@ -172,3 +172,21 @@ def test_round_trip_through_yaml(tmp_path: Path) -> None:
     p.write_text(yaml.safe_dump(dumped))
     m2 = load_mission(p)
     assert m2.model_dump() == m.model_dump()
+
+
+@pytest.mark.parametrize("path", shipped(), ids=lambda p: p.name)
+def test_shipped_missions_plan_safely(path: Path) -> None:
+    """Every shipped mission, shortened, with two seeds: no rule is ever broken."""
+    from mbc_gcs.planner import run_plan
+
+    raw = yaml.safe_load(path.read_text())
+    raw["controller"]["iterations"] = 70
+    if raw.get("altitude", {}).get("policy") == "free":
+        raw["controller"]["grid_m"] = 10.0
+    m = parse_mission(raw, source=str(path))
+    for seed in (0, 1):
+        r = run_plan(m, seed=seed, reference=False).metrics
+        assert r["separation_violations"] == 0
+        assert r["obstacle_violations"] == 0
+        assert r["geofence_violations"] == 0
+        assert r["min_separation_m"] >= m.safety.min_separation_m - 1e-9
