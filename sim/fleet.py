@@ -1,0 +1,97 @@
+"""A fleet of simulated vehicles on one simulation clock (pure: time is passed in).
+
+:class:`Fleet` owns the vectorised physics (:mod:`sim.quad`) and one :class:`~sim.autopilot.Autopilot`
+per vehicle. :meth:`Fleet.advance` moves simulation time forward in physics steps (250 Hz) and
+control ticks (50 Hz), and returns what each vehicle sends. The asyncio server
+(:mod:`sim.server`) only carries bytes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .autopilot import Autopilot, VehicleConfig
+from .codec import MessageSpec
+from .quad import FleetState, QuadParams, Setpoints, Wind, perfect_step, step
+
+__all__ = ("Fleet", "FleetConfig", "enu_home")
+
+PHYSICS_HZ = 250
+CONTROL_HZ = 50
+
+
+def enu_home(origin_lat: float, origin_lon: float, origin_alt: float, east_m: float, north_m: float, up_m: float) -> tuple[float, float, float]:
+    """The latitude, longitude [deg] and altitude [m AMSL] of an ENU offset from an origin."""
+    r = 6378137.0
+    lat = origin_lat + math.degrees(north_m / r)
+    lon = origin_lon + math.degrees(east_m / (r * math.cos(math.radians(origin_lat))))
+    return lat, lon, origin_alt + up_m
+
+
+@dataclass
+class FleetConfig:
+    """The fleet's vehicles and shared conditions."""
+
+    vehicles: list[VehicleConfig]
+    quad: QuadParams = field(default_factory=QuadParams)
+    wind: Wind = field(default_factory=Wind)
+    perfect: bool = False
+    """Perfect tracking (a fast test double) instead of the dynamics."""
+    seed: int = 0
+
+
+class Fleet:
+    """N vehicles stepped together.
+
+    Args:
+        cfg: the fleet.
+        now: the simulation time at boot [s].
+    """
+
+    def __init__(self, cfg: FleetConfig, now: float = 0.0) -> None:
+        n = len(cfg.vehicles)
+        self.cfg = cfg
+        self.state = FleetState.on_the_ground(n)
+        self.sp = Setpoints.hold(n)
+        self.motors = np.zeros(n, dtype=bool)
+        self.autopilots = [Autopilot(v, self.state, self.sp, self.motors, i, now) for i, v in enumerate(cfg.vehicles)]
+        self.t = now
+        self._physics_dt = 1.0 / PHYSICS_HZ
+        self._steps_per_tick = PHYSICS_HZ // CONTROL_HZ
+        self._next_tick = now
+        self.rng = np.random.default_rng(cfg.seed)
+
+    def __len__(self) -> int:
+        return len(self.autopilots)
+
+    def advance(self, now: float) -> list[tuple[int, MessageSpec]]:
+        """Run physics and control up to simulation time ``now``.
+
+        Returns (vehicle index, message) pairs to send, in time order.
+        """
+        out: list[tuple[int, MessageSpec]] = []
+        dt = self._physics_dt
+        while self._next_tick <= now + 1e-12:
+            tick = self._next_tick
+            for i, ap in enumerate(self.autopilots):
+                for spec in ap.update(tick):
+                    out.append((i, spec))
+                for spec in ap.telemetry(tick):
+                    out.append((i, spec))
+            for _ in range(self._steps_per_tick):
+                if self.cfg.perfect:
+                    perfect_step(self.state, self.sp, self.motors)
+                else:
+                    wind = self.cfg.wind.velocity(self.rng, dt)
+                    step(self.state, self.sp, self.cfg.quad, dt, self.motors, wind)
+            self.t = tick + self._steps_per_tick * dt
+            self._next_tick = tick + self._steps_per_tick * dt
+        return out
+
+    def handle(self, index: int, msg: Any, now: float) -> list[MessageSpec]:
+        """Deliver a received message to vehicle ``index``."""
+        return self.autopilots[index].handle(msg, now)
