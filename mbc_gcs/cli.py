@@ -65,6 +65,12 @@ def _parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--seeds", type=int, default=5, help="seeds per case (medians reported)")
     cmp_.add_argument("--out", metavar="DIR", default="plans/compare", help="output folder")
     cmp_.add_argument("--base", metavar="MISSION", help="mission to take settings from (default: built-in thesis setup)")
+    sim = sub.add_parser(
+        "sim",
+        help="run simulated vehicles standalone (any ground station can fly them)",
+        description="Run the built-in quadrotor simulator; prints the port of each vehicle.",
+    )
+    sim.add_argument("--count", type=int, help="number of vehicles; more options: `mbc-gcs sim --help`")
     return p
 
 
@@ -269,6 +275,12 @@ COMMANDS = {
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "sim":
+        # the simulator has its own arguments (shared with `python -m sim`)
+        from sim.cli import main as sim_main
+
+        return sim_main(argv[1:], prog="mbc-gcs sim")
     parser = _parser()
     args = parser.parse_args(argv)
     if not args.command:

@@ -1,4 +1,11 @@
-"""The built-in quadrotor MAVLink simulator (a vehicle: it speaks only MAVLink and does not
-import mbc_gcs). Built in issue 3; empty for now."""
+"""The built-in quadrotor MAVLink simulator.
 
-__all__: tuple[str, ...] = ()
+It is a vehicle: it speaks only MAVLink over UDP or TCP on 127.0.0.1 and does not import
+mbc_gcs. Parts: :mod:`sim.quad` (vectorised dynamics), :mod:`sim.autopilot` (PX4 and ArduPilot
+personalities, sans-IO), :mod:`sim.fleet` (one clock for N vehicles), :mod:`sim.server`
+(asyncio sockets, faults), :mod:`sim.codec` (pymavlink as a codec), :mod:`sim.cli`.
+"""
+
+__all__ = ("__version__",)
+
+__version__ = "0.1.0"

@@ -407,6 +407,13 @@ class Autopilot:
         return self._command(msg, int(msg.command), p, now, frame=int(msg.frame))
 
     def _command(self, msg: Any, cmd: int, p: list[float], now: float, frame: int | None) -> list[MessageSpec]:
+        try:
+            return self._command_inner(msg, cmd, p, now)
+        except (ValueError, OverflowError, TypeError):
+            # a parameter no conversion survives (inf where an integer is due): refuse, with an ack
+            return [self._ack(msg, cmd, RESULT_DENIED)]
+
+    def _command_inner(self, msg: Any, cmd: int, p: list[float], now: float) -> list[MessageSpec]:
         out: list[MessageSpec] = []
         if cmd == CMD_ARM_DISARM:
             out.append(self._ack(msg, cmd, self._arm_disarm(p, now)))

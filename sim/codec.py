@@ -59,9 +59,25 @@ class Codec:
         msg = getattr(self.mav, f"{name}_encode")(**fields)
         return bytes(msg.pack(self.mav))
 
-    def decode(self, data: bytes) -> list[Any]:
-        """Parse received bytes into messages; garbage, bad CRCs and bad signatures are dropped."""
+    def reset_parser(self) -> None:
+        """Forget a partial frame (a UDP datagram is parsed on its own: a truncated one must not
+        swallow the start of the next)."""
+        m = self.mav
+        m.buf = bytearray()
+        m.buf_index = 0
+        m.expected_length = mavlink.HEADER_LEN_V1 + 2
+        m.have_prefix_error = False
+
+    def decode(self, data: bytes, datagram: bool = False) -> list[Any]:
+        """Parse received bytes into messages; garbage, bad CRCs and bad signatures are dropped.
+
+        Args:
+            data: the bytes received.
+            datagram: the bytes are one UDP datagram (no frame continues across datagrams).
+        """
         out = []
+        if datagram:
+            self.reset_parser()
         try:
             msgs = self.mav.parse_buffer(data) or ()
         except Exception:  # noqa: BLE001 - pymavlink raises on some malformed input

@@ -113,12 +113,16 @@ class FleetServer:
         self.fleet = Fleet(cfg, now=0.0)
         self.host = host
         n = len(cfg.vehicles)
-        self.codecs = [Codec(v.sysid, 1, signing_key) for v in cfg.vehicles]
+        # signing timestamps: 10 us units since 2015-01-01, from the wall clock (they must
+        # not go back across restarts, and peers reject new streams far behind their own clock)
+        stamp = int((time.time() - 1420070400) * 1e5)
+        self.codecs = [Codec(v.sysid, 1, signing_key, initial_timestamp=stamp) for v in cfg.vehicles]
         self.faults = faults or {}
         if layout == "px4":
-            local = 14580 if base_port is None else base_port + 40
+            remote = base_port or 14540
+            local = 14580 if base_port is None else (base_port + 40 if base_port else 0)
             self.local_ports = [local + i if local else 0 for i in range(n)]
-            self.remote_ports = remote_ports or [14540 + i for i in range(n)]
+            self.remote_ports = remote_ports or [remote + i for i in range(n)]
         elif layout == "ardupilot":
             base = 5760 if base_port is None else base_port
             self.local_ports = [base + 10 * i if base else 0 for i in range(n)]
@@ -202,7 +206,7 @@ class FleetServer:
             self._peers[i].setdefault(peer[1], now)
             self._peers[i][peer[1]] = max(self._peers[i][peer[1]], now)
         self.received[i] += 1
-        for msg in self.codecs[i].decode(data):
+        for msg in self.codecs[i].decode(data, datagram=peer[0] == "udp"):
             if msg.get_srcSystem() == self.cfg.vehicles[i].sysid:
                 continue  # our own echo
             for spec in self.fleet.handle(i, msg, now):
