@@ -201,6 +201,7 @@ class Autopilot:
         self.next_due: dict[int, float] = {}
         self._default_streams()
         self.statustext_queue: list[MessageSpec] = []
+        self._last_sp: tuple[Any, ...] | None = None
         self.home_sent = False
         self.origin_sent = False
 
@@ -814,6 +815,10 @@ class Autopilot:
         return (self.main, self.sub) == (PX4_AUTO, PX4_SUB_RTL) if self.px4 else self.main == AP_RTL
 
     def _write_sp(self, pos: Any = None, vel: Any = None, yaw: Any = None, descend: bool = False) -> None:
+        key = (pos, vel, yaw, descend)
+        if key == self._last_sp:
+            return  # unchanged: skip the array writes (the hot path at 50 Hz x N vehicles)
+        self._last_sp = key
         i = self.i
         self.sp.pos_ned[i] = pos if pos is not None else (math.nan, math.nan, math.nan)
         self.sp.vel_ned[i] = vel if vel is not None else (math.nan, math.nan, math.nan)
@@ -927,33 +932,36 @@ class Autopilot:
         return 14.0 + 2.8 * self.battery_remaining()
 
     def _noisy(self, p: np.ndarray) -> np.ndarray:
-        if self.cfg.position_noise_m > 0:
+        if self.cfg.position_noise_m > 0.0:
             return p + self.rng.normal(0.0, self.cfg.position_noise_m, 3)
         return p
 
     def _local_position(self, now: float) -> MessageSpec | None:
         if not self.estimate_ok:
             return None
-        p = self._noisy(self.pos_ned)
-        v = self.vel_ned
-        return ("local_position_ned", {"time_boot_ms": self._time_boot_ms(now), "x": float(p[0]), "y": float(p[1]), "z": float(p[2]),
-                                       "vx": float(v[0]), "vy": float(v[1]), "vz": float(v[2])})
+        x, y, z = self._noisy(self.pos_ned).tolist()
+        vx, vy, vz = self.vel_ned.tolist()
+        return ("local_position_ned", {"time_boot_ms": self._time_boot_ms(now), "x": x, "y": y, "z": z, "vx": vx, "vy": vy, "vz": vz})
 
     def _global_position(self, now: float) -> MessageSpec | None:
         if not self.estimate_ok:
             return None
-        p = self._noisy(self.pos_ned)
-        v = self.vel_ned
-        lat, lon = self.ned_to_global(float(p[0]), float(p[1]))
-        hdg = int(round(math.degrees(float(self.fleet.yaw_rad[self.i])) % 360 * 100)) % 36000
-        return ("global_position_int", {"time_boot_ms": self._time_boot_ms(now), "lat": int(round(lat * 1e7)), "lon": int(round(lon * 1e7)),
-                                        "alt": int(round((self.cfg.home_alt_m - p[2]) * 1000)), "relative_alt": int(round(-p[2] * 1000)),
-                                        "vx": int(round(v[0] * 100)), "vy": int(round(v[1] * 100)), "vz": int(round(v[2] * 100)), "hdg": hdg})
+        n, e, d = self._noisy(self.pos_ned).tolist()
+        vn, ve, vd = self.vel_ned.tolist()
+        lat, lon = self.ned_to_global(n, e)
+        hdg = int(math.degrees(float(self.fleet.yaw_rad[self.i])) % 360 * 100 + 0.5) % 36000
+        return ("global_position_int", {"time_boot_ms": self._time_boot_ms(now), "lat": int(lat * 1e7 + 0.5), "lon": int(lon * 1e7 + 0.5),
+                                        "alt": int((self.cfg.home_alt_m - d) * 1000 + 0.5), "relative_alt": int(-d * 1000 + 0.5),
+                                        "vx": int(vn * 100), "vy": int(ve * 100), "vz": int(vd * 100), "hdg": hdg})
 
     def _attitude(self, now: float) -> MessageSpec:
-        roll, pitch = self.fleet.roll_pitch_rad()
-        return ("attitude", {"time_boot_ms": self._time_boot_ms(now), "roll": float(roll[self.i]), "pitch": float(pitch[self.i]),
-                             "yaw": float(self.fleet.yaw_rad[self.i]), "rollspeed": 0.0, "pitchspeed": 0.0, "yawspeed": 0.0})
+        an, ae, _ = self.fleet.acc_ned[self.i].tolist()
+        yaw = float(self.fleet.yaw_rad[self.i])
+        c, s = math.cos(yaw), math.sin(yaw)
+        roll = math.atan2(-s * an + c * ae, 9.80665)
+        pitch = -math.atan2(c * an + s * ae, 9.80665)
+        return ("attitude", {"time_boot_ms": self._time_boot_ms(now), "roll": roll, "pitch": pitch,
+                             "yaw": yaw, "rollspeed": 0.0, "pitchspeed": 0.0, "yawspeed": 0.0})
 
     def _gps_raw(self, now: float) -> MessageSpec:
         p = self.pos_ned
@@ -1003,14 +1011,8 @@ class Autopilot:
                                       "altitude": int(round(c.home_alt_m * 1000)), "time_usec": int(now * 1e6)})
 
     def _one_message(self, mid: int, now: float) -> MessageSpec | None:
-        makers: dict[int, Callable[[], MessageSpec | None]] = {
-            0: self._heartbeat, 1: self._sys_status, 24: lambda: self._gps_raw(now), 30: lambda: self._attitude(now),
-            32: lambda: self._local_position(now), 33: lambda: self._global_position(now), 49: lambda: self._gps_origin(now),
-            85: lambda: self._position_target(now), 147: lambda: self._battery(now), 148: self._autopilot_version,
-            242: lambda: self._home_position(now), 245: self._extended_sys_state,
-        }
-        fn = makers.get(mid)
-        return fn() if fn else None
+        fn = _MAKERS.get(mid)
+        return fn(self, now) if fn else None
 
     def telemetry(self, now: float) -> list[MessageSpec]:
         """The stream messages due at ``now`` (a failed vehicle sends nothing)."""
@@ -1036,7 +1038,23 @@ class Autopilot:
         return out
 
 
-_STREAMABLE = {0, 1, 24, 30, 32, 33, 49, 85, 147, 148, 242, 245}
+_MAKERS: dict[int, Callable[[Autopilot, float], MessageSpec | None]] = {
+    0: lambda a, now: a._heartbeat(),
+    1: lambda a, now: a._sys_status(),
+    24: Autopilot._gps_raw,
+    30: Autopilot._attitude,
+    32: Autopilot._local_position,
+    33: Autopilot._global_position,
+    49: Autopilot._gps_origin,
+    85: Autopilot._position_target,
+    147: Autopilot._battery,
+    148: lambda a, now: a._autopilot_version(),
+    242: Autopilot._home_position,
+    245: lambda a, now: a._extended_sys_state(),
+}
+"""Message id -> the method that makes it."""
+
+_STREAMABLE = set(_MAKERS)
 
 # keep the name referenced for linters: the dialect module is part of the codec's contract
 _ = mavlink

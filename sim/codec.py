@@ -7,13 +7,40 @@ messages are encoded, so sequence numbers and signing timestamps stay monotonic.
 
 from __future__ import annotations
 
+import struct
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+try:  # the C CRC pymavlink itself uses when present
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+except ImportError:  # pragma: no cover
+    _mcrf4xx = None
+
 __all__ = ("Codec", "MessageSpec", "mavlink")
 
 MessageSpec = tuple[str, dict[str, Any]]
+
+
+_HEADER = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+_FastInfo = tuple[int, int, struct.Struct, list[tuple[str, int, Any]], "list[str] | None"]
+_FAST: dict[str, _FastInfo] = {}
+
+
+def _fast_info(name: str) -> _FastInfo:
+    cls = getattr(mavlink, f"MAVLink_{name}_message")
+    order = []
+    fmt = cls.unpacker.format
+    for fname, alen in zip(cls.ordered_fieldnames, cls.array_lengths):
+        default: Any = 0
+        if alen:
+            default = b"" if cls.fieldtypes[cls.fieldnames.index(fname)] == "char" else [0] * alen
+        order.append((fname, alen, default))
+    scalar = None if any(alen for _, alen, _ in order) else [n for n, _, _ in order]
+    info = (cls.id, cls.crc_extra, struct.Struct(fmt), order, scalar)
+    _FAST[name] = info
+    return info
 
 
 class Codec:
@@ -54,10 +81,53 @@ class Codec:
                 s.timestamp = initial_timestamp
 
     def encode(self, spec: MessageSpec) -> bytes:
-        """Pack one message (assigns the sequence number; signs when signing is on)."""
+        """Pack one message (assigns the sequence number; signs when signing is on).
+
+        Unsigned MAVLink 2 frames are packed directly with :mod:`struct` (the same bytes as
+        pymavlink's ``pack``, tested); signed ones through pymavlink.
+        """
         name, fields = spec
-        msg = getattr(self.mav, f"{name}_encode")(**fields)
-        return bytes(msg.pack(self.mav))
+        if self.mav.signing.sign_outgoing or _mcrf4xx is None:
+            return self._encode_pymavlink(name, fields)
+        info = _FAST.get(name) or _fast_info(name)
+        msgid, crc_extra, packer, order, scalar_names = info
+        if scalar_names is not None:
+            try:
+                vals: list[Any] = [fields[n] for n in scalar_names]
+            except KeyError:  # an extension field left out: defaults below
+                vals = [fields.get(n, d) for n, _, d in order]
+        else:
+            vals = []
+            for fname, alen, default in order:
+                v = fields.get(fname, default)
+                if alen and not isinstance(v, (bytes, str)):
+                    v = list(v)
+                    vals.extend(v + [0] * (alen - len(v)))
+                else:
+                    vals.append(v.encode() if isinstance(v, str) else v)
+        try:
+            payload = packer.pack(*vals).rstrip(b"\x00") or b"\x00"
+        except struct.error:
+            return self._encode_pymavlink(name, fields)
+        mav = self.mav
+        seq = mav.seq
+        mav.seq = (seq + 1) % 256
+        mav.total_packets_sent += 1
+        header = _HEADER.pack(0xFD, len(payload), 0, 0, seq, mav.srcSystem, mav.srcComponent, msgid & 0xFFFF, msgid >> 16)
+        body = header[1:] + payload
+        crc = _mcrf4xx(body + bytes((crc_extra,)), 0xFFFF)
+        frame = header + payload + _CRC.pack(crc)
+        mav.total_bytes_sent += len(frame)
+        return frame
+
+    def _encode_pymavlink(self, name: str, fields: dict[str, Any]) -> bytes:
+        mav = self.mav
+        frame = bytes(getattr(mav, f"{name}_encode")(**fields).pack(mav))
+        # pack() does not advance the sequence (MAVLink.send does); this is the one place that does
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(frame)
+        return frame
 
     def reset_parser(self) -> None:
         """Forget a partial frame (a UDP datagram is parsed on its own: a truncated one must not

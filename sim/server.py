@@ -29,6 +29,9 @@ __all__ = ("Faults", "FleetServer", "SimClock")
 
 log = logging.getLogger("sim")
 
+_MTU = 1400
+"""Largest UDP payload the simulator sends [bytes]."""
+
 
 class SimClock:
     """Simulation time = speed-up x wall time since start [s]."""
@@ -212,7 +215,7 @@ class FleetServer:
             for spec in self.fleet.handle(i, msg, now):
                 self._send(i, spec, now)
 
-    def _send(self, i: int, spec: MessageSpec, now: float) -> None:
+    def _send(self, i: int, spec: MessageSpec, now: float, batch: dict[int, list[bytes]] | None = None) -> None:
         if not self._link_up(i, now):
             return
         f = self.faults.get(i)
@@ -220,10 +223,35 @@ class FleetServer:
             return
         data = self.codecs[i].encode(spec)
         self.sent[i] += 1
-        if f and f.latency_s > 0:
+        if batch is not None:
+            batch.setdefault(i, []).append(data)
+        elif f and f.latency_s > 0:
             asyncio.get_running_loop().call_later(f.latency_s, self._transmit, i, data)
         else:
             self._transmit(i, data)
+
+    def _flush(self, batch: dict[int, list[bytes]]) -> None:
+        """Send each vehicle's frames of one pass, several per datagram (up to 1400 bytes), as
+        PX4 packs its UDP output."""
+        loop = asyncio.get_running_loop()
+        for i, frames in batch.items():
+            chunk: list[bytes] = []
+            size = 0
+            out: list[bytes] = []
+            for fr in frames:
+                if size + len(fr) > _MTU and chunk:
+                    out.append(b"".join(chunk))
+                    chunk, size = [], 0
+                chunk.append(fr)
+                size += len(fr)
+            if chunk:
+                out.append(b"".join(chunk))
+            f = self.faults.get(i)
+            for data in out:
+                if f and f.latency_s > 0:
+                    loop.call_later(f.latency_s, self._transmit, i, data)
+                else:
+                    self._transmit(i, data)
 
     def _transmit(self, i: int, data: bytes) -> None:
         proto = self._udp[i]
@@ -271,8 +299,13 @@ class FleetServer:
                 await asyncio.sleep(self.clock.wall(next_sim - now))
                 continue
             self._apply_faults(now)
-            for i, spec in self.fleet.advance(now):
-                self._send(i, spec, now)
+            # at most a few control ticks per pass, so sockets are served and nothing piles up
+            # when the clock runs ahead of what the machine can compute
+            upto = min(now, self.fleet.t + 0.1)
+            batch: dict[int, list[bytes]] = {}
+            for i, spec in self.fleet.advance(upto):
+                self._send(i, spec, upto, batch)
+            self._flush(batch)
             next_sim = self.fleet._next_tick
             # yield so sockets are served even when running flat out
             await asyncio.sleep(0)

@@ -1,0 +1,106 @@
+"""Benchmark: how much faster than real time the simulator runs 100 vehicles on one core.
+
+Each vehicle: 250 Hz physics (vectorised over the fleet), 50 Hz control, its telemetry encoded
+and sent over real UDP on 127.0.0.1 to a ground-station socket (drained by a thread). Two
+telemetry sets: (a) "position": LOCAL_POSITION_NED at 50 Hz plus HEARTBEAT and SYS_STATUS at 1 Hz
+each; (b) "px4": PX4 SITL's rates (LOCAL_POSITION_NED, GLOBAL_POSITION_INT, ATTITUDE,
+POSITION_TARGET_LOCAL_NED at 50 Hz, and the slow ones). The clock is run far ahead so the loop
+never sleeps; the factor is simulated seconds per wall second. The ground-station socket lives in
+another process, so the simulator has its core to itself.
+
+    python bench/simulator.py [--vehicles 100] [--seconds 10]
+
+Writes bench/results/sim.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import socket
+import sys
+import multiprocessing as mp
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import write  # noqa: E402
+
+from sim.autopilot import VehicleConfig  # noqa: E402
+from sim.fleet import FleetConfig  # noqa: E402
+from sim.server import FleetServer  # noqa: E402
+
+
+def drain(port_q: "mp.Queue[int]", count_q: "mp.Queue[object]", seconds: float) -> None:
+    """The ground-station side, in its own process (so it does not share the simulator's core)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+    sock.bind(("127.0.0.1", 0))
+    port_q.put(sock.getsockname()[1])
+    targets = count_q.get()  # the vehicles' ports
+    for port in targets:
+        sock.sendto(b"\xfd\x09\x00\x00\x00\xfa\xbe\x00\x00\x00", ("127.0.0.1", port))  # register as the peer
+    sock.settimeout(0.5)
+    n = 0
+    end = time.monotonic() + seconds + 5
+    while time.monotonic() < end:
+        try:
+            sock.recv(65536)
+            n += 1
+        except socket.timeout:
+            break
+    count_q.put(n)
+
+
+async def run(n: int, seconds: float, telemetry: str) -> dict:
+    vehicles = [VehicleConfig(sysid=i + 1, autopilot="px4", ekf_delay_s=0.0) for i in range(n)]
+    srv = FleetServer(FleetConfig(vehicles), layout="udp-server", speedup=10_000.0)
+    if telemetry == "position":
+        for ap in srv.fleet.autopilots:
+            ap.intervals = {0: 1.0, 1: 1.0, 32: 1 / 50}
+    port_q: mp.Queue[int] = mp.Queue()
+    count_q: mp.Queue[object] = mp.Queue()
+    proc = mp.Process(target=drain, args=(port_q, count_q, seconds), daemon=True)
+    proc.start()
+    port_q.get(timeout=10)
+    await srv.start()
+    count_q.put(list(srv.ports))
+    await asyncio.sleep(0.5)
+    t_sim0, sent0 = srv.fleet.t, sum(srv.sent)
+    cpu0, t0 = time.process_time(), time.perf_counter()
+    await asyncio.sleep(seconds)
+    wall = time.perf_counter() - t0
+    cpu = time.process_time() - cpu0
+    sim = srv.fleet.t - t_sim0
+    sent = sum(srv.sent) - sent0
+    await srv.stop()
+    received = count_q.get(timeout=15)
+    proc.join(5)
+    return {
+        "vehicles": n,
+        "telemetry": telemetry,
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "sim_s": sim,
+        "factor": sim / wall,
+        "messages_sent": sent,
+        "messages_per_vehicle_per_sim_s": sent / n / sim if sim else 0.0,
+        "datagrams_received_by_gcs": received,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--vehicles", type=int, default=100)
+    ap.add_argument("--seconds", type=float, default=10.0)
+    args = ap.parse_args()
+    rows = []
+    for telemetry in ("position", "px4"):
+        r = asyncio.run(run(args.vehicles, args.seconds, telemetry))
+        print(r, flush=True)
+        rows.append(r)
+    print(write("sim", {"runs": rows}))
+
+
+if __name__ == "__main__":
+    main()
