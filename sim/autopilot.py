@@ -939,9 +939,15 @@ class Autopilot:
     def _local_position(self, now: float) -> MessageSpec | None:
         if not self.estimate_ok:
             return None
-        x, y, z = self._noisy(self.pos_ned).tolist()
-        vx, vy, vz = self.vel_ned.tolist()
-        return ("local_position_ned", {"time_boot_ms": self._time_boot_ms(now), "x": x, "y": y, "z": z, "vx": vx, "vy": vy, "vz": vz})
+        snap = self.fleet.snapshot
+        if snap is not None and self.cfg.position_noise_m <= 0.0:
+            x, y, z = snap[0][self.i]
+            vx, vy, vz = snap[1][self.i]
+        else:
+            x, y, z = self._noisy(self.pos_ned).tolist()
+            vx, vy, vz = self.vel_ned.tolist()
+        return ("local_position_ned", {"time_boot_ms": int((now - self.boot) * 1000) & 0xFFFFFFFF, "x": x, "y": y, "z": z,
+                                       "vx": vx, "vy": vy, "vz": vz})
 
     def _global_position(self, now: float) -> MessageSpec | None:
         if not self.estimate_ok:
@@ -1024,15 +1030,17 @@ class Autopilot:
             self.origin_sent = True
             out.append(self._gps_origin(now))
             self._text(SEV_INFO, "EKF3 IMU0 is using GPS")
+        next_due = self.next_due
         for mid, interval in self.intervals.items():
-            due = self.next_due.get(mid, now)
+            due = next_due.get(mid, now)
             if now + 1e-9 >= due:
-                spec = self._one_message(mid, now)
+                fn = _MAKERS.get(mid)
+                spec = fn(self, now) if fn else None
                 if spec is not None:
                     out.append(spec)
                 # no burst after a pause: schedule from now if we fell behind
                 nxt = due + interval
-                self.next_due[mid] = nxt if nxt > now else now + interval
+                next_due[mid] = nxt if nxt > now else now + interval
         out.extend(self.statustext_queue)
         self.statustext_queue = []
         return out

@@ -77,6 +77,7 @@ class Fleet:
         dt = self._physics_dt
         while self._next_tick <= now + 1e-12:
             tick = self._next_tick
+            self.state.snapshot = (self.state.pos_ned.tolist(), self.state.vel_ned.tolist())
             for i, ap in enumerate(self.autopilots):
                 for spec in ap.update(tick):
                     out.append((i, spec))
@@ -88,6 +89,7 @@ class Fleet:
                 else:
                     wind = self.cfg.wind.velocity(self.rng, dt)
                     step(self.state, self.sp, self.cfg.quad, dt, self.motors, wind)
+            self.state.snapshot = None
             self.t = tick + self._steps_per_tick * dt
             self._next_tick = tick + self._steps_per_tick * dt
         return out

@@ -122,6 +122,9 @@ class FleetState:
     """Resting on the ground, shape (N,)."""
     energy_used_wh: FloatArray
     """Battery energy used [Wh], shape (N,)."""
+    snapshot: tuple[list[list[float]], list[list[float]]] | None = None
+    """Positions and velocities as Python lists, taken by the fleet once per control tick for the
+    telemetry (None: read the arrays)."""
 
     @classmethod
     def on_the_ground(cls, n: int) -> FleetState:
@@ -138,10 +141,13 @@ class FleetState:
 
 
 def _limit_xy(v: FloatArray, limit: float) -> FloatArray:
-    n = np.hypot(v[:, 0], v[:, 1])
-    scale = np.where(n > limit, limit / np.maximum(n, 1e-12), 1.0)
-    v[:, 0] *= scale
-    v[:, 1] *= scale
+    """Scale the horizontal part of each row down to at most ``limit`` (in place)."""
+    n2 = v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1]
+    over = n2 > limit * limit
+    if over.any():
+        scale = limit / np.sqrt(n2[over])
+        v[over, 0] *= scale
+        v[over, 1] *= scale
     return v
 
 
@@ -167,27 +173,38 @@ def step(
     wind = np.zeros(3) if wind_ned is None else wind_ned
     # position -> velocity set-point
     has_pos = ~np.isnan(sp.pos_ned[:, 0])
-    target = np.where(has_pos[:, None], sp.pos_ned, p)
     has_vel = ~np.isnan(sp.vel_ned[:, 0])
-    ff = np.where(has_vel[:, None], sp.vel_ned, 0.0)
-    v_sp = params.pos_p * (target - p)
-    v_sp = np.where((has_vel & ~has_pos)[:, None], ff, v_sp + np.where(has_pos[:, None], ff, 0.0))
-    v_sp[sp.descend, 2] = params.land_speed_m_s
+    all_pos, any_vel = bool(has_pos.all()), bool(has_vel.any())
+    if all_pos and not any_vel:  # the common case: position set-points only
+        v_sp = sp.pos_ned - p
+        v_sp *= params.pos_p
+    else:
+        target = np.where(has_pos[:, None], sp.pos_ned, p)
+        ff = np.where(has_vel[:, None], sp.vel_ned, 0.0)
+        v_sp = params.pos_p * (target - p)
+        v_sp = np.where((has_vel & ~has_pos)[:, None], ff, v_sp + np.where(has_pos[:, None], ff, 0.0))
+    if sp.descend.any():
+        v_sp[sp.descend, 2] = params.land_speed_m_s
     v_sp = _limit_xy(v_sp, params.max_speed_xy_m_s)
     np.clip(v_sp[:, 2], -params.max_speed_up_m_s, params.max_speed_down_m_s, out=v_sp[:, 2])
     # velocity -> acceleration set-point (tilt and magnitude limits)
-    drag = params.drag_per_s * (v - wind)
-    a_sp = params.vel_p * (v_sp - v) + drag
+    drag = v - wind
+    drag *= params.drag_per_s
+    a_sp = v_sp - v
+    a_sp *= params.vel_p
+    a_sp += drag
     a_xy_max = min(params.max_acc_xy_m_s2, GRAVITY * math.tan(math.radians(params.max_tilt_deg)))
     a_sp = _limit_xy(a_sp, a_xy_max)
     np.clip(a_sp[:, 2], -params.max_acc_z_m_s2, params.max_acc_z_m_s2, out=a_sp[:, 2])
     # attitude lag
     k = min(1.0, dt / params.attitude_tau_s) if params.attitude_tau_s > 0 else 1.0
-    acc_cmd = state.acc_ned + k * (a_sp - state.acc_ned)
+    acc_cmd = a_sp - state.acc_ned
+    acc_cmd *= k
+    acc_cmd += state.acc_ned
     acc = acc_cmd - drag
     # motors off: free fall (or rest)
     off = ~motors_on
-    if np.any(off):
+    if off.any():
         acc_cmd[off] = 0.0
         acc[off] = np.array([0.0, 0.0, GRAVITY]) - drag[off]
     # yaw

@@ -216,11 +216,12 @@ class FleetServer:
                 self._send(i, spec, now)
 
     def _send(self, i: int, spec: MessageSpec, now: float, batch: dict[int, list[bytes]] | None = None) -> None:
-        if not self._link_up(i, now):
-            return
-        f = self.faults.get(i)
-        if f and f.packet_loss and self._rng.random() < f.packet_loss:
-            return
+        f = self.faults.get(i) if self.faults else None
+        if f is not None:
+            if not self._link_up(i, now):
+                return
+            if f.packet_loss and self._rng.random() < f.packet_loss:
+                return
         data = self.codecs[i].encode(spec)
         self.sent[i] += 1
         if batch is not None:
