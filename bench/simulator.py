@@ -1,6 +1,6 @@
 """Benchmark: how much faster than real time the simulator runs 100 vehicles on one core.
 
-Each vehicle: 250 Hz physics (vectorised over the fleet), 50 Hz control, its telemetry encoded
+Each vehicle is armed and flying (take-off, then hold): 250 Hz physics (vectorised over the fleet), 50 Hz control, its telemetry encoded
 and sent over real UDP on 127.0.0.1 to a ground-station socket (drained by a thread). Two
 telemetry sets: (a) "position": LOCAL_POSITION_NED at 50 Hz plus HEARTBEAT and SYS_STATUS at 1 Hz
 each; (b) "px4": PX4 SITL's rates (LOCAL_POSITION_NED, GLOBAL_POSITION_INT, ATTITUDE,
@@ -55,9 +55,13 @@ def drain(port_q: "mp.Queue[int]", count_q: "mp.Queue[object]", seconds: float) 
 async def run(n: int, seconds: float, telemetry: str) -> dict:
     vehicles = [VehicleConfig(sysid=i + 1, autopilot="px4", ekf_delay_s=0.0) for i in range(n)]
     srv = FleetServer(FleetConfig(vehicles), layout="udp-server", speedup=10_000.0)
-    if telemetry == "position":
-        for ap in srv.fleet.autopilots:
+    for ap in srv.fleet.autopilots:
+        if telemetry == "position":
             ap.intervals = {0: 1.0, 1: 1.0, 32: 1 / 50}
+        # flying, not parked: armed and taken off (to MIS_TAKEOFF_ALT), then holding
+        ap._now = 0.0
+        assert ap._arm_disarm([1.0] + [0.0] * 6, 0.0) == 0
+        assert ap._takeoff([float("nan")] * 7, 0.0) == 0
     port_q: mp.Queue[int] = mp.Queue()
     count_q: mp.Queue[object] = mp.Queue()
     proc = mp.Process(target=drain, args=(port_q, count_q, seconds), daemon=True)

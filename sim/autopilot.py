@@ -748,9 +748,13 @@ class Autopilot:
         Returns messages to send now (command acks that completed, status texts).
         """
         self._now = now
-        out: list[MessageSpec] = []
         if self.failed:
-            return out
+            return []
+        if not self.armed and self.pending_offboard is None and not self.statustext_queue:
+            # idle on the ground: nothing to decide (the hot path for parked fleets)
+            self._write_sp()
+            return _NOTHING
+        out: list[MessageSpec] = []
         if self.px4 and self.pending_offboard is not None:
             sysid, compid, since = self.pending_offboard
             if now - self.target_time >= 0.5:
@@ -1045,6 +1049,9 @@ class Autopilot:
         self.statustext_queue = []
         return out
 
+
+_NOTHING: list[MessageSpec] = []
+"""Shared empty reply (never mutated)."""
 
 _MAKERS: dict[int, Callable[[Autopilot, float], MessageSpec | None]] = {
     0: lambda a, now: a._heartbeat(),

@@ -78,11 +78,12 @@ class Fleet:
         while self._next_tick <= now + 1e-12:
             tick = self._next_tick
             self.state.snapshot = (self.state.pos_ned.tolist(), self.state.vel_ned.tolist())
+            append = out.append
             for i, ap in enumerate(self.autopilots):
                 for spec in ap.update(tick):
-                    out.append((i, spec))
+                    append((i, spec))
                 for spec in ap.telemetry(tick):
-                    out.append((i, spec))
+                    append((i, spec))
             for _ in range(self._steps_per_tick):
                 if self.cfg.perfect:
                     perfect_step(self.state, self.sp, self.motors)
