@@ -55,7 +55,7 @@ def main() -> None:
             )
         big = mission.controller.iterations + 1
 
-        def med(key: str) -> float:
+        def med(key: str, runs: list = runs, big: int = big) -> float:
             return float(statistics.median([big if r[key] is None else r[key] for r in runs]))
 
         case = {

@@ -292,7 +292,6 @@ class FleetServer:
                     ap.inject(fault, now)
 
     async def _run(self) -> None:
-        period_sim = 1.0 / 50
         next_sim = 0.0
         while True:
             now = self.clock.now()
@@ -310,7 +309,6 @@ class FleetServer:
             next_sim = self.fleet._next_tick
             # yield so sockets are served even when running flat out
             await asyncio.sleep(0)
-        # pragma: no cover
 
     def ports_text(self) -> str:
         """Where each vehicle listens, one line each."""
