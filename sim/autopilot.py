@@ -1026,8 +1026,13 @@ class Autopilot:
         fn = _MAKERS.get(mid)
         return fn(self, now) if fn else None
 
-    def telemetry(self, now: float) -> list[MessageSpec]:
-        """The stream messages due at ``now`` (a failed vehicle sends nothing)."""
+    def telemetry(self, now: float, skip_local_position: bool = False) -> list[MessageSpec]:
+        """The stream messages due at ``now`` (a failed vehicle sends nothing).
+
+        Args:
+            now: simulation time [s].
+            skip_local_position: the fleet packs LOCAL_POSITION_NED for this tick itself.
+        """
         self._now = now
         if self.failed:
             return []
@@ -1040,6 +1045,8 @@ class Autopilot:
         for mid, interval in self.intervals.items():
             due = next_due.get(mid, now)
             if now + 1e-9 >= due:
+                if mid == 32 and skip_local_position:
+                    continue
                 fn = _MAKERS.get(mid)
                 spec = fn(self, now) if fn else None
                 if spec is not None:

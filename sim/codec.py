@@ -43,6 +43,13 @@ def _fast_info(name: str) -> _FastInfo:
     return info
 
 
+def _unpack_payload(name: str, payload: bytes) -> dict[str, Any]:
+    """The fields of a prepacked payload (to re-encode it through pymavlink, e.g. signed)."""
+    cls = getattr(mavlink, f"MAVLink_{name}_message")
+    values = cls.unpacker.unpack(payload)
+    return dict(zip(cls.ordered_fieldnames, values))
+
+
 class Codec:
     """Encoder and parser for one MAVLink endpoint.
 
@@ -88,9 +95,14 @@ class Codec:
         """
         name, fields = spec
         if self.mav.signing.sign_outgoing or _mcrf4xx is None:
+            if "__payload__" in fields:
+                fields = _unpack_payload(name, fields["__payload__"])
             return self._encode_pymavlink(name, fields)
         info = _FAST.get(name) or _fast_info(name)
         msgid, crc_extra, packer, order, scalar_names = info
+        prepacked = fields.get("__payload__")
+        if prepacked is not None:  # a payload already packed in wire order (the fleet's bulk path)
+            return self._frame(msgid, crc_extra, prepacked.rstrip(b"\x00") or b"\x00")
         if scalar_names is not None:
             try:
                 vals: list[Any] = [fields[n] for n in scalar_names]
@@ -109,6 +121,10 @@ class Codec:
             payload = packer.pack(*vals).rstrip(b"\x00") or b"\x00"
         except struct.error:
             return self._encode_pymavlink(name, fields)
+        return self._frame(msgid, crc_extra, payload)
+
+    def _frame(self, msgid: int, crc_extra: int, payload: bytes) -> bytes:
+        """Header, payload and CRC of one unsigned MAVLink 2 frame; advances the sequence."""
         mav = self.mav
         seq = mav.seq
         mav.seq = (seq + 1) % 256

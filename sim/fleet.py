@@ -23,6 +23,9 @@ __all__ = ("Fleet", "FleetConfig", "enu_home")
 PHYSICS_HZ = 250
 CONTROL_HZ = 50
 
+_LPN = np.dtype([("t", "<u4"), ("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("vx", "<f4"), ("vy", "<f4"), ("vz", "<f4")])
+"""LOCAL_POSITION_NED's payload in wire order (32: time_boot_ms, x, y, z, vx, vy, vz)."""
+
 
 def enu_home(origin_lat: float, origin_lon: float, origin_alt: float, east_m: float, north_m: float, up_m: float) -> tuple[float, float, float]:
     """The latitude, longitude [deg] and altitude [m AMSL] of an ENU offset from an origin."""
@@ -79,10 +82,11 @@ class Fleet:
             tick = self._next_tick
             self.state.snapshot = (self.state.pos_ned.tolist(), self.state.vel_ned.tolist())
             append = out.append
+            bulk = self._bulk_local_position(tick, out)
             for i, ap in enumerate(self.autopilots):
                 for spec in ap.update(tick):
                     append((i, spec))
-                for spec in ap.telemetry(tick):
+                for spec in ap.telemetry(tick, skip_local_position=i in bulk):
                     append((i, spec))
             for _ in range(self._steps_per_tick):
                 if self.cfg.perfect:
@@ -94,6 +98,35 @@ class Fleet:
             self.t = tick + self._steps_per_tick * dt
             self._next_tick = tick + self._steps_per_tick * dt
         return out
+
+    def _bulk_local_position(self, tick: float, out: list[tuple[int, MessageSpec]]) -> set[int]:
+        """LOCAL_POSITION_NED for every vehicle that streams it at the control rate, packed from
+        the fleet arrays at once (the same payload the per-vehicle path builds, tested).
+
+        Returns the vehicles served, which skip the stream in their own telemetry this tick.
+        """
+        period = self._steps_per_tick * self._physics_dt
+        idx = [
+            i
+            for i, ap in enumerate(self.autopilots)
+            if (iv := ap.intervals.get(32)) is not None and abs(iv - period) < 1e-9 and not ap.failed
+            and ap.gps_ok and tick >= ap.ekf_ready_at and ap.cfg.position_noise_m <= 0.0
+        ]
+        if not idx:
+            return set()
+        rows = np.asarray(idx)
+        rec = np.empty(len(idx), dtype=_LPN)
+        boot = np.fromiter((self.autopilots[i].boot for i in idx), dtype=float, count=len(idx))
+        rec["t"] = (np.maximum(tick - boot, 0.0) * 1000).astype(np.uint64) & 0xFFFFFFFF
+        pos = self.state.pos_ned[rows]
+        vel = self.state.vel_ned[rows]
+        rec["x"], rec["y"], rec["z"] = pos[:, 0], pos[:, 1], pos[:, 2]
+        rec["vx"], rec["vy"], rec["vz"] = vel[:, 0], vel[:, 1], vel[:, 2]
+        raw = rec.tobytes()
+        size = _LPN.itemsize
+        for k, i in enumerate(idx):
+            out.append((i, ("local_position_ned", {"__payload__": raw[k * size : (k + 1) * size]})))
+        return set(idx)
 
     def handle(self, index: int, msg: Any, now: float) -> list[MessageSpec]:
         """Deliver a received message to vehicle ``index``."""
