@@ -1,0 +1,143 @@
+"""Position set-point messages as data (pure builders; encoded in one place, the link's codec).
+
+A message spec is ``(name, fields)`` with the lower-case pymavlink message name. The builders
+refuse non-finite or absurd values: a ground station must never send them (mavlink.md section 7:
+ArduPilot SITL aborted on NaN set-points).
+"""
+
+from __future__ import annotations
+
+import math
+from enum import IntEnum, IntFlag
+from typing import Any
+
+__all__ = (
+    "MavFrame",
+    "MessageSpec",
+    "PositionTargetTypemask",
+    "POSITION_ONLY",
+    "POSITION_YAW",
+    "position_target_global_int",
+    "position_target_local_ned",
+)
+
+MessageSpec = tuple[str, dict[str, Any]]
+
+MAX_LOCAL_M = 10_000.0
+"""Largest local set-point accepted [m from the local origin]."""
+
+
+class PositionTargetTypemask(IntFlag):
+    """POSITION_TARGET_TYPEMASK (common.xml): set bits are fields to ignore."""
+
+    X_IGNORE = 1
+    Y_IGNORE = 2
+    Z_IGNORE = 4
+    VX_IGNORE = 8
+    VY_IGNORE = 16
+    VZ_IGNORE = 32
+    AX_IGNORE = 64
+    AY_IGNORE = 128
+    AZ_IGNORE = 256
+    FORCE_SET = 512
+    YAW_IGNORE = 1024
+    YAW_RATE_IGNORE = 2048
+
+
+class MavFrame(IntEnum):
+    """MAV_FRAME values used for set-points."""
+
+    GLOBAL = 0
+    LOCAL_NED = 1
+    GLOBAL_RELATIVE_ALT = 3
+    GLOBAL_INT = 5
+    GLOBAL_RELATIVE_ALT_INT = 6
+
+
+_T = PositionTargetTypemask
+POSITION_ONLY = _T.VX_IGNORE | _T.VY_IGNORE | _T.VZ_IGNORE | _T.AX_IGNORE | _T.AY_IGNORE | _T.AZ_IGNORE | _T.YAW_IGNORE | _T.YAW_RATE_IGNORE
+"""Position, no yaw: 0x0DF8 = 3576 (the ArduPilot wiki's 'Position' preset)."""
+POSITION_YAW = _T.VX_IGNORE | _T.VY_IGNORE | _T.VZ_IGNORE | _T.AX_IGNORE | _T.AY_IGNORE | _T.AZ_IGNORE | _T.YAW_RATE_IGNORE
+"""Position and yaw: 0x09F8 = 2552 (what MAVSDK sends for PositionNedYaw)."""
+
+
+def _check(values: dict[str, float], limit: float | None = None) -> None:
+    for name, v in values.items():
+        if not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"set-point {name} is not a finite number: {v!r}")
+        if limit is not None and abs(v) > limit:
+            raise ValueError(f"set-point {name} = {v} m is beyond {limit:g} m")
+
+
+def position_target_local_ned(
+    target_system: int,
+    north_m: float,
+    east_m: float,
+    down_m: float,
+    yaw_deg: float | None = None,
+    *,
+    target_component: int = 1,
+    time_boot_ms: int = 0,
+) -> MessageSpec:
+    """SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED (PX4 offboard and ArduPilot guided).
+
+    Args:
+        target_system: the vehicle's system id.
+        north_m, east_m, down_m: the position [m, NED from the vehicle's local origin].
+        yaw_deg: heading [deg, 0 north, clockwise]; None leaves yaw alone.
+
+    Raises:
+        ValueError: a value is not finite or beyond :data:`MAX_LOCAL_M`.
+    """
+    _check({"north_m": north_m, "east_m": east_m, "down_m": down_m}, MAX_LOCAL_M)
+    if yaw_deg is not None:
+        _check({"yaw_deg": yaw_deg})
+    mask = POSITION_ONLY if yaw_deg is None else POSITION_YAW
+    return (
+        "set_position_target_local_ned",
+        {
+            "time_boot_ms": time_boot_ms, "target_system": target_system, "target_component": target_component,
+            "coordinate_frame": int(MavFrame.LOCAL_NED), "type_mask": int(mask),
+            "x": float(north_m), "y": float(east_m), "z": float(down_m), "vx": 0.0, "vy": 0.0, "vz": 0.0,
+            "afx": 0.0, "afy": 0.0, "afz": 0.0, "yaw": math.radians(yaw_deg) if yaw_deg is not None else 0.0, "yaw_rate": 0.0,
+        },
+    )
+
+
+def position_target_global_int(
+    target_system: int,
+    lat_deg: float,
+    lon_deg: float,
+    alt_m: float,
+    *,
+    relative_alt: bool,
+    yaw_deg: float | None = None,
+    target_component: int = 1,
+    time_boot_ms: int = 0,
+) -> MessageSpec:
+    """SET_POSITION_TARGET_GLOBAL_INT.
+
+    Args:
+        lat_deg, lon_deg: the position [deg].
+        alt_m: altitude [m]: AMSL (frame GLOBAL, what PX4 accepts) or, with ``relative_alt``,
+            above home (frame GLOBAL_RELATIVE_ALT, for ArduPilot).
+    """
+    _check({"lat_deg": lat_deg, "lon_deg": lon_deg, "alt_m": alt_m})
+    if not (-90.0 <= lat_deg <= 90.0 and -180.0 <= lon_deg <= 180.0):
+        raise ValueError(f"set-point latitude/longitude out of range: {lat_deg}, {lon_deg}")
+    if abs(alt_m) > 20_000:
+        raise ValueError(f"set-point altitude {alt_m} m is out of range")
+    if yaw_deg is not None:
+        _check({"yaw_deg": yaw_deg})
+    mask = POSITION_ONLY if yaw_deg is None else POSITION_YAW
+    frame = MavFrame.GLOBAL_RELATIVE_ALT if relative_alt else MavFrame.GLOBAL
+    return (
+        "set_position_target_global_int",
+        {
+            "time_boot_ms": time_boot_ms, "target_system": target_system, "target_component": target_component,
+            "coordinate_frame": int(frame), "type_mask": int(mask),
+            "lat_int": int(round(lat_deg * 1e7)), "lon_int": int(round(lon_deg * 1e7)), "alt": float(alt_m),
+            "vx": 0.0, "vy": 0.0, "vz": 0.0, "afx": 0.0, "afy": 0.0, "afz": 0.0,
+            "yaw": math.radians(yaw_deg) if yaw_deg is not None else 0.0, "yaw_rate": 0.0,
+        },
+    )
