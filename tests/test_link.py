@@ -1,0 +1,132 @@
+"""Ground-station links over real sockets against the simulator; URLs; the tlog."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+from typing import Any
+
+import pytest
+from pymavlink import mavutil
+
+from mbc_gcs.link import LinkError, MavCodec, create_link, parse_url
+from mbc_gcs.tlog import TlogWriter
+from sim.autopilot import VehicleConfig
+from sim.fleet import FleetConfig
+from sim.server import FleetServer
+
+
+def test_parse_url() -> None:
+    assert parse_url("udpin://0.0.0.0:14540").scheme == "udpin"
+    assert parse_url("udp://:14540").scheme == "udpin"
+    assert parse_url("udp://127.0.0.1:14540").scheme == "udpout"
+    assert parse_url("tcp://127.0.0.1:5760").port == 5760
+    for bad in ("serial:///dev/ttyUSB0", "udp://127.0.0.1", "tcp://:5760", "udpout://host:notaport"):
+        with pytest.raises(LinkError):
+            parse_url(bad)
+
+
+class Inbox:
+    def __init__(self) -> None:
+        self.msgs: list[Any] = []
+
+    def __call__(self, msg: Any, now: float) -> None:
+        self.msgs.append(msg)
+
+    def of(self, kind: str, sysid: int | None = None) -> list[Any]:
+        return [m for m in self.msgs if m.get_type() == kind and (sysid is None or m.get_srcSystem() == sysid)]
+
+
+async def wait_for(pred: Any, timeout: float = 5.0) -> None:
+    end = asyncio.get_running_loop().time() + timeout
+    while not pred():
+        if asyncio.get_running_loop().time() > end:
+            raise AssertionError("timed out")
+        await asyncio.sleep(0.02)
+
+
+async def test_several_vehicles_on_one_udpin_socket_routed_by_sysid(tmp_path: Path) -> None:
+    inbox = Inbox()
+    tlog = TlogWriter(tmp_path / "flight.tlog")
+    link = create_link("udpin://127.0.0.1:0", MavCodec(), inbox, tlog)
+    await link.open()
+    port = link.local_port
+    srv = FleetServer(FleetConfig([VehicleConfig(sysid=i + 1) for i in range(3)]), layout="px4", base_port=0,
+                      remote_ports=[port] * 3, speedup=2.0)
+    await srv.start()
+    try:
+        await wait_for(lambda: {m.get_srcSystem() for m in inbox.of("HEARTBEAT")} >= {1, 2, 3})
+        link.send(("command_long", dict(target_system=2, target_component=1, command=512, confirmation=0,
+                                        param1=148, param2=0, param3=0, param4=0, param5=0, param6=0, param7=0)), sysid=2)
+        await wait_for(lambda: inbox.of("COMMAND_ACK", 2) and inbox.of("AUTOPILOT_VERSION", 2))
+        assert not inbox.of("COMMAND_ACK", 1) and not inbox.of("COMMAND_ACK", 3)
+        assert link.tx_packets == 1 and link.rx_packets > 10
+    finally:
+        await srv.stop()
+        await link.close()
+        tlog.close()
+    # pymavlink's own reader reads the log, both directions, every vehicle
+    mlog = mavutil.mavlink_connection(str(tmp_path / "flight.tlog"))
+    seen: dict[int, int] = {}
+    links: set[int] = set()
+    try:
+        while (m := mlog.recv_match()) is not None:
+            seen[m.get_srcSystem()] = seen.get(m.get_srcSystem(), 0) + 1
+            links.add(mlog._link)
+    finally:
+        mlog.close()
+    assert {1, 2, 3, 255} <= set(seen)
+    assert seen[255] == 1 and links == {0, 3}
+
+
+async def test_tcp_link_to_an_ardupilot_style_vehicle() -> None:
+    inbox = Inbox()
+    srv = FleetServer(FleetConfig([VehicleConfig(sysid=7, autopilot="ardupilot", ekf_delay_s=0.5)]), layout="ardupilot", base_port=0, speedup=2.0)
+    await srv.start()
+    link = create_link(f"tcp://127.0.0.1:{srv.ports[0]}", MavCodec(), inbox)
+    await link.open()
+    try:
+        await wait_for(lambda: inbox.of("HEARTBEAT", 7))
+        assert inbox.of("HEARTBEAT", 7)[0].autopilot == 3
+        link.send(("command_long", dict(target_system=7, target_component=1, command=511, confirmation=0,
+                                        param1=32, param2=100_000, param3=0, param4=0, param5=0, param6=0, param7=0)))
+        await wait_for(lambda: len(inbox.of("LOCAL_POSITION_NED", 7)) > 3)
+    finally:
+        await link.close()
+        await srv.stop()
+
+
+async def test_unreachable_tcp_and_busy_udp_give_link_errors() -> None:
+    inbox = Inbox()
+    probe = create_link("udpin://127.0.0.1:0", MavCodec(), inbox)
+    await probe.open()
+    try:
+        busy = create_link(f"udpin://127.0.0.1:{probe.local_port}", MavCodec(), inbox)
+        with pytest.raises(LinkError):
+            await busy.open()
+        dead = create_link(f"tcp://127.0.0.1:{probe.local_port}", MavCodec(), inbox)  # nobody listens on TCP there
+        with pytest.raises(LinkError):
+            await dead.open()
+    finally:
+        await probe.close()
+
+
+async def test_signed_link_talks_to_a_signing_vehicle() -> None:
+    key = bytes(range(7, 39))
+    inbox = Inbox()
+    srv = FleetServer(FleetConfig([VehicleConfig(sysid=1, ekf_delay_s=0.2)]), speedup=2.0, signing_key=key)
+    await srv.start()
+    link = create_link(f"udpout://127.0.0.1:{srv.ports[0]}", MavCodec(signing_key=key), inbox)
+    await link.open()
+    try:
+        link.send(("heartbeat", dict(type=6, autopilot=8, base_mode=0, custom_mode=0, system_status=4)))
+        await wait_for(lambda: inbox.of("HEARTBEAT", 1))
+        assert inbox.of("HEARTBEAT", 1)[-1].get_signed()
+        await asyncio.sleep(0.2)
+        link.send(("command_long", dict(target_system=1, target_component=1, command=400, confirmation=0,
+                                        param1=1, param2=0, param3=0, param4=0, param5=0, param6=0, param7=0)))
+        await wait_for(lambda: inbox.of("COMMAND_ACK", 1))
+        assert inbox.of("COMMAND_ACK", 1)[-1].result == 0 and srv.fleet.autopilots[0].armed
+    finally:
+        await link.close()
+        await srv.stop()
