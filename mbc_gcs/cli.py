@@ -65,6 +65,21 @@ def _parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--seeds", type=int, default=5, help="seeds per case (medians reported)")
     cmp_.add_argument("--out", metavar="DIR", default="plans/compare", help="output folder")
     cmp_.add_argument("--base", metavar="MISSION", help="mission to take settings from (default: built-in thesis setup)")
+    fly = sub.add_parser(
+        "fly",
+        help="fly a mission (real vehicles, or simulated ones with --dry-run)",
+        description="Fly the mission: preflight checks, take-off, the closed MBC loop over MAVLink, "
+        "the end action. Ctrl-C lands every vehicle. The log goes to logs/<UTC time>-<mission>/.",
+    )
+    fly.add_argument("mission", help="mission file (YAML)")
+    fly.add_argument("--dry-run", action="store_true", help="fly simulated vehicles started in this process")
+    fly.add_argument("--speedup", type=float, default=25.0, help="dry run: simulation speed-up (default 25)")
+    fly.add_argument("--iterations", type=int, help="override the mission's iteration count")
+    fly.add_argument("--min-agents", type=int, help="proceed with at least this many healthy vehicles")
+    fly.add_argument("--logs", default="logs", metavar="DIR", help="where the run's log folder goes (default logs/)")
+    fly.add_argument("--no-tui", action="store_true", help="plain log lines instead of a live dashboard")
+    fly.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (32 bytes, or 64 hex digits)")
+
     sim = sub.add_parser(
         "sim",
         help="run simulated vehicles standalone (any ground station can fly them)",
@@ -245,6 +260,56 @@ def cmd_schema(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_fly(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from .flight import FlightError, FlightOptions, fly
+    from .mission import MissionError
+
+    try:
+        mission = _load(args.mission)
+    except MissionError as err:
+        return _report_mission_error(err)
+    if not args.speedup > 0 or (args.iterations is not None and args.iterations < 1):
+        print("error: --speedup and --iterations must be positive", file=sys.stderr)
+        return EXIT_USAGE
+    key = None
+    if args.signing_key:
+        from sim.cli import read_key
+
+        try:
+            key = read_key(args.signing_key)
+        except SystemExit as e:
+            print(e, file=sys.stderr)
+            return EXIT_USAGE
+    every = [0]
+
+    def progress(it: int, total: int, info: dict[str, Any]) -> None:
+        if it == total or it - every[0] >= max(1, total // 20):
+            every[0] = it
+            print(f"iteration {it}/{total}: J {info['j']:.1f} m^2, {info['active']} vehicles", file=sys.stderr, flush=True)
+
+    opts = FlightOptions(dry_run=args.dry_run, speedup=args.speedup, logs=Path(args.logs), min_agents=args.min_agents,
+                         iterations=args.iterations, signing_key=key, progress=progress)
+    try:
+        summary, logdir = asyncio.run(fly(mission, opts))
+    except FlightError as e:
+        for line in e.args[0] if e.args and isinstance(e.args[0], list) else [str(e)]:
+            print(f"error: {line}", file=sys.stderr)
+        return EXIT_FAILED
+    from rich.console import Console
+
+    con = Console()
+    summary.setdefault("per_iteration_ms", None)
+    keys = ("j_ratio", "converged_iteration_5pct", "mean_path_m", "path_ratio", "min_separation_m",
+            "separation_violations", "obstacle_violations", "geofence_violations", "landed_all", "wall_s")
+    for k in keys:
+        con.print(f"{k}: {_fmt(summary.get(k))}")
+    con.print(f"log: {logdir}")
+    ok = summary.get("landed_all") and not (summary["separation_violations"] or summary["obstacle_violations"] or summary["geofence_violations"])
+    return EXIT_OK if ok else EXIT_FAILED
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     from .compare import run_compare
     from .mission import MissionError
@@ -270,6 +335,7 @@ COMMANDS = {
     "validate": cmd_validate,
     "schema": cmd_schema,
     "compare": cmd_compare,
+    "fly": cmd_fly,
 }
 
 

@@ -1,0 +1,395 @@
+"""The flight: bring-up, take-off, the closed MBC loop over MAVLink, the end action, the log.
+
+First version (issue 4 in progress): the happy path with preflight checks, a 1 Hz heartbeat, a
+set-point stream per vehicle, vehicles that stop answering leave the MBC set, Ctrl-C lands
+everyone, and a log directory with flight.tlog, iterations.jsonl, the mission and summary.json.
+``dry_run`` starts the simulator in the same process with homes from the mission; everything
+else is the same path.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import shutil
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .engine import Engine, build_grid
+from .frames import Geodetic, enu_to_geodetic, mission_to_vehicle_ned, vehicle_ned_to_mission
+from .link import Link, LinkError, MavCodec, create_link
+from .metrics import converged_iteration, j_opt, path_lengths, path_lower_bound, separation_stats, violations
+from .mission import Mission
+from .telemetry import TelemetryCache
+from .tlog import TlogWriter
+from .vehicle import Clock, CommandError, MavlinkVehicle
+
+__all__ = ("FlightError", "FlightOptions", "fly")
+
+log = logging.getLogger("mbc_gcs").getChild("flight")
+
+LOST_AFTER_S = 3.0
+"""A vehicle silent this long [mission s] is lost and leaves the MBC set."""
+
+
+class FlightError(Exception):
+    """The flight cannot start or go on (listed reasons)."""
+
+
+@dataclass
+class FlightOptions:
+    """How to fly."""
+
+    dry_run: bool = False
+    speedup: float = 20.0
+    """Dry runs only: the simulator's (and the mission clock's) speed-up."""
+    logs: Path = Path("logs")
+    min_agents: int | None = None
+    """Fly with at least this many healthy vehicles (default: all)."""
+    iterations: int | None = None
+    """Override the mission's iteration count."""
+    signing_key: bytes | None = None
+    takeoff_alt_m: float = 5.0
+    """First climb (dimension 3; dimension 2 climbs to the target altitude)."""
+    progress: Any = None
+    """Called with (iteration, total, info dict) after every iteration."""
+    sim_faults: dict[int, Any] = field(default_factory=dict)
+
+
+class _Flight:
+    def __init__(self, mission: Mission, opts: FlightOptions) -> None:
+        self.m = mission
+        self.opts = opts
+        self.clock = Clock(opts.speedup if opts.dry_run else 1.0)
+        self.origin = Geodetic(mission.origin.lat_deg, mission.origin.lon_deg, mission.origin.alt_m)
+        self.agents = mission.agent_list()
+        self.ids = [a.id for a in self.agents]
+        self.cache = TelemetryCache(gcs_sysid=255)
+        self.links: dict[str, Link] = {}
+        self.vehicles: dict[int, MavlinkVehicle] = {}
+        self.targets_ned: dict[int, tuple[float, float, float]] = {}
+        self.streaming: set[int] = set()
+        self.lost: set[int] = set()
+        self.events: list[dict[str, Any]] = []
+        self.sim: Any = None
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        self.dir = opts.logs / f"{stamp}-{mission.display_name}"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.tlog = TlogWriter(self.dir / "flight.tlog")
+        self.jsonl = open(self.dir / "iterations.jsonl", "a", buffering=1)
+        self._tasks: list[asyncio.Task[None]] = []
+
+    def event(self, kind: str, **info: Any) -> None:
+        e = {"t": round(self.clock.now(), 3), "event": kind, **info}
+        self.events.append(e)
+        log.info("%s %s", kind, " ".join(f"{k}={v}" for k, v in info.items()))
+
+    # -- bring-up ----------------------------------------------------------------------------
+    async def start_sim(self) -> dict[int, str]:
+        from sim.autopilot import VehicleConfig
+        from sim.fleet import FleetConfig
+        from sim.server import FleetServer
+
+        cfgs = []
+        for a in self.agents:
+            lat, lon, alt = enu_to_geodetic(self.origin, np.array(a.start, dtype=float))
+            cfgs.append(VehicleConfig(sysid=a.id, autopilot=a.autopilot, home_lat_deg=float(lat), home_lon_deg=float(lon),
+                                      home_alt_m=float(alt), ekf_delay_s=2.0 if a.autopilot == "ardupilot" else 1.0,
+                                      params={"GF_MAX_HOR_DIST": 5000.0, "FENCE_RADIUS": 5000.0}))
+        self.sim = FleetServer(FleetConfig(cfgs), layout="udp-server", speedup=self.clock.speedup,
+                               signing_key=self.opts.signing_key, faults=self.opts.sim_faults)
+        await self.sim.start()
+        self.clock = Clock(self.clock.speedup)  # the mission clock starts with the simulator's
+        self.clock._t0 = self.sim.clock._t0
+        return {a.id: f"udpout://127.0.0.1:{port}" for a, port in zip(self.agents, self.sim.ports)}
+
+    async def open_links(self, urls: dict[int, str]) -> None:
+        codec = MavCodec(255, 190, self.opts.signing_key)
+        for aid, url in urls.items():
+            if url not in self.links:
+                link = create_link(url, codec, self._on_message, self.tlog)
+                await link.open()
+                self.links[url] = link
+            tel = self.cache.vehicles.get(aid)
+            self.vehicles[aid] = MavlinkVehicle(aid, self.links[url], tel, self.clock)  # type: ignore[arg-type]
+
+    def _on_message(self, msg: Any, now: float) -> None:
+        v = self.cache.feed(msg, self.clock.to_mission(now))
+        if v is None:
+            return
+        veh = self.vehicles.get(v.sysid)
+        if veh is not None:
+            if veh.tel is None:
+                veh.tel = v
+            veh.on_message(msg)
+
+    async def heartbeat(self) -> None:
+        hb = ("heartbeat", {"type": 6, "autopilot": 8, "base_mode": 0, "custom_mode": 0, "system_status": 4})
+        while True:
+            for link in self.links.values():
+                with contextlib.suppress(LinkError, OSError):
+                    link.send(hb)
+            await self.clock.sleep(1.0)
+
+    async def stream(self) -> None:
+        period = 1.0 / self.m.timing.setpoint_rate_hz
+        while True:
+            for aid in list(self.streaming):
+                t = self.targets_ned.get(aid)
+                if t is not None and aid not in self.lost:
+                    with contextlib.suppress(LinkError, OSError, ValueError):
+                        self.vehicles[aid].send_position_ned(*t)
+            await self.clock.sleep(period)
+
+    async def discover(self) -> list[int]:
+        deadline = self.clock.now() + 30.0
+        while self.clock.now() < deadline:
+            ready = [aid for aid in self.ids if (v := self.cache.vehicles.get(aid)) is not None and v.heartbeat_t is not None]
+            if len(ready) == len(self.ids):
+                break
+            await self.clock.sleep(0.2)
+        return [aid for aid in self.ids if aid in self.cache.vehicles]
+
+    def enu(self, aid: int) -> np.ndarray | None:
+        v = self.cache.vehicles.get(aid)
+        if v is None or v.pos_ned is None or v.origin is None:
+            return None
+        return vehicle_ned_to_mission(self.origin, v.origin, np.array(v.pos_ned))
+
+    def ned(self, aid: int, enu: np.ndarray) -> tuple[float, float, float]:
+        v = self.cache.vehicles[aid]
+        assert v.origin is not None
+        n = mission_to_vehicle_ned(self.origin, v.origin, enu)
+        return (float(n[0]), float(n[1]), float(n[2]))
+
+    async def preflight(self, found: list[int]) -> list[int]:
+        for aid in found:
+            await self.vehicles[aid].request_streams({32: 20.0, 33: 5.0, 242: 1.0, 245: 2.0, 1: 1.0, 49: 1.0})
+        deadline = self.clock.now() + 30.0
+        problems: dict[int, str] = {}
+        fence = self.m.geofence_box()
+        while self.clock.now() < deadline:
+            problems = {}
+            for aid in self.ids:
+                v = self.cache.vehicles.get(aid)
+                if v is None:
+                    problems[aid] = "no heartbeat"
+                elif v.pos_ned is None:
+                    problems[aid] = "no position"
+                elif v.origin is None:
+                    problems[aid] = "no home / local origin"
+                elif v.battery_pct is not None and v.battery_pct < 30:
+                    problems[aid] = f"battery {v.battery_pct:.0f} %"
+                else:
+                    p = self.enu(aid)
+                    # the floor gets a metre of slack: a vehicle on the ground reads z about 0
+                    lo = [fence.min[0], fence.min[1], fence.min[2] - 1.0]
+                    if p is None or not all(lo[k] <= p[k] <= fence.max[k] for k in range(3)):
+                        problems[aid] = f"outside the geofence at {None if p is None else np.round(p, 1).tolist()}"
+            if not problems:
+                break
+            await self.clock.sleep(0.5)
+        ok = [aid for aid in self.ids if aid not in problems]
+        need = self.opts.min_agents or len(self.ids)
+        if problems:
+            lines = [f"vehicle {aid}: {why}" for aid, why in sorted(problems.items())]
+            if len(ok) < need:
+                raise FlightError(["preflight checks failed:"] + lines)
+            for line in lines:
+                self.event("excluded", detail=line)
+        return ok
+
+    async def takeoff(self, ok: list[int]) -> list[int]:
+        dim2 = self.m.controller.dimension == 2
+        alt = self.m.altitude.target_m if dim2 else self.opts.takeoff_alt_m
+
+        async def one(aid: int) -> int | None:
+            veh = self.vehicles[aid]
+            for attempt in range(20):  # retry mode + arm + take-off as a unit while estimators settle
+                try:
+                    if veh.is_ardupilot:
+                        await veh.set_mode("GUIDED")
+                    await veh.arm()
+                    await veh.takeoff(alt)
+                    break
+                except CommandError as e:
+                    if attempt == 19:
+                        self.event("takeoff_failed", vehicle=aid, reason=str(e))
+                        return None
+                    await self.clock.sleep(1.0)
+            deadline = self.clock.now() + alt / 1.0 + 30.0
+            while self.clock.now() < deadline:
+                p = self.enu(aid)
+                if p is not None and p[2] - self.agents[self.ids.index(aid)].start[2] > 0.8 * alt:
+                    break
+                await self.clock.sleep(0.2)
+            p = self.enu(aid)
+            if p is None:
+                return None
+            self.targets_ned[aid] = self.ned(aid, p)
+            self.streaming.add(aid)
+            await self.clock.sleep(1.5)  # a second of stream before the switch (PX4 needs it)
+            try:
+                await veh.set_mode("OFFBOARD")
+            except CommandError as e:
+                self.event("offboard_failed", vehicle=aid, reason=str(e))
+                return None
+            return aid
+
+        results = await asyncio.gather(*(one(aid) for aid in ok))
+        flying = [aid for aid in results if aid is not None]
+        if len(flying) < (self.opts.min_agents or len(self.ids)):
+            raise FlightError([f"only {len(flying)} of {len(self.ids)} vehicles took off"])
+        return flying
+
+    # -- the loop ----------------------------------------------------------------------------
+    async def mbc(self, flying: list[int]) -> dict[str, Any]:
+        engine = Engine(self.m)
+        n = len(self.ids)
+        iters = self.opts.iterations or self.m.controller.iterations
+        period = self.m.timing.iteration_period_s
+        history: list[np.ndarray] = []
+        js: list[float] = []
+        active = np.array([aid in flying for aid in self.ids])
+        last = np.array([self.agents[k].start for k in range(n)], dtype=float)
+        t_next = self.clock.now()
+        for it in range(iters):
+            pos = last.copy()
+            for k, aid in enumerate(self.ids):
+                v = self.cache.vehicles.get(aid)
+                if active[k] and v is not None and v.age(self.clock.now()) > LOST_AFTER_S:
+                    active[k] = False
+                    self.lost.add(aid)
+                    self.event("vehicle_lost", vehicle=aid, silent_s=round(v.age(self.clock.now()), 1))
+                p = self.enu(aid)
+                if p is not None:
+                    pos[k] = p
+            last = pos
+            if not active.any():
+                raise FlightError(["every vehicle was lost"])
+            r = engine.step(pos, active)
+            for k, aid in enumerate(self.ids):
+                if active[k]:
+                    self.targets_ned[aid] = self.ned(aid, r.targets[k])
+            history.append(pos)
+            js.append(r.j_total)
+            rec = {"iteration": it, "t": round(self.clock.now(), 3), "measured_enu": np.round(pos, 4).tolist(),
+                   "commanded_enu": np.round(r.targets, 4).tolist(), "j": r.j, "j_alt": r.j_alt, "sigma": r.sigma.tolist(),
+                   "a": r.a, "c": r.c, "active": [self.ids[k] for k in np.flatnonzero(active)], "events": r.events}
+            self.jsonl.write(json.dumps(rec) + "\n")
+            if self.opts.progress:
+                self.opts.progress(it + 1, iters, {"j": r.j_total, "active": int(active.sum())})
+            t_next += period
+            await self.clock.sleep(t_next - self.clock.now())
+        final = np.array([self.enu(aid) if self.enu(aid) is not None else last[k] for k, aid in enumerate(self.ids)])
+        history.append(final)
+        return {"history": np.array(history), "j": js, "engine": engine, "active": active}
+
+    async def land_all(self, reason: str) -> bool:
+        self.event("land_all", reason=reason)
+        self.streaming.clear()
+        targets = [aid for aid in self.ids if aid in self.vehicles and aid not in self.lost]
+
+        async def one(aid: int) -> None:
+            with contextlib.suppress(CommandError, LinkError):
+                await self.vehicles[aid].land()
+
+        await asyncio.gather(*(one(a) for a in targets))
+        deadline = self.clock.now() + 600.0
+        while self.clock.now() < deadline:
+            if all((v := self.cache.vehicles.get(a)) is not None and v.landed and not v.armed for a in targets):
+                return True
+            await self.clock.sleep(0.5)
+        return False
+
+    def summary(self, res: dict[str, Any], landed: bool, wall_s: float) -> dict[str, Any]:
+        hist = res["history"]
+        grid = build_grid(self.m)
+        jo = j_opt(grid, int(res["active"].sum())).value
+        engine: Engine = res["engine"]
+        xc = hist[-1][res["active"], : grid.n]
+        full = grid.full_pass(xc)
+        mass = full.mass / grid.total_mass
+        zt = engine.z_targets(hist[-1])[res["active"]]
+        j_alt = float(np.sum(mass * (hist[-1][res["active"], 2] - zt) ** 2)) if engine.planar else 0.0
+        j_final = full.j / grid.total_mass + j_alt
+        js = list(res["j"]) + [j_final]
+        paths = path_lengths(hist)
+        bound = path_lower_bound(hist[0], hist[-1])
+        fence = self.m.geofence_box()
+        sep, sep_events = separation_stats(hist, self.m.safety.min_separation_m)
+        obst, fence_out = violations(hist, [(np.array(o.min), np.array(o.max)) for o in self.m.obstacles],
+                                     np.array(fence.min), np.array(fence.max))
+        iters = len(res["j"])
+        return {
+            "mission": self.m.display_name, "variant": self.m.controller.variant, "dimension": self.m.controller.dimension,
+            "agents": len(self.ids), "iterations": iters, "seed": engine.seed, "dry_run": self.opts.dry_run,
+            "j_final": j_final, "j_opt": jo, "j_ratio": j_final / jo,
+            "converged_iteration_5pct": converged_iteration(js, jo, 0.05), "converged_iteration_1pct": converged_iteration(js, jo, 0.01),
+            "lloyd_converged_iteration_5pct": None,
+            "mean_path_m": float(paths.mean()), "path_lower_bound_m": bound, "path_ratio": float(paths.mean() / bound) if bound else None,
+            "wall_s": wall_s, "per_iteration_ms": None,
+            "min_separation_m": sep, "separation_violations": sep_events, "obstacle_violations": obst, "geofence_violations": fence_out,
+            "landed_all": landed, "lost": sorted(self.lost), "events": self.events, "source": "telemetry",
+        }
+
+    async def close(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await t
+        for link in self.links.values():
+            await link.close()
+        if self.sim is not None:
+            await self.sim.stop()
+        self.tlog.close()
+        self.jsonl.close()
+
+
+async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], Path]:
+    """Fly a mission; returns its summary and the log directory.
+
+    Raises:
+        FlightError: the flight could not start (preflight, take-off) or every vehicle was lost.
+    """
+    f = _Flight(mission, opts)
+    t0 = time.monotonic()
+    if mission.source:
+        with contextlib.suppress(OSError):
+            shutil.copyfile(mission.source, f.dir / "mission.yaml")
+    (f.dir / "mission.sha256").write_text(f"{mission.sha256}\n")
+    landed = False
+    res: dict[str, Any] | None = None
+    try:
+        urls = await f.start_sim() if opts.dry_run else {a.id: a.url or "" for a in f.agents}
+        missing = [aid for aid, u in urls.items() if not u]
+        if missing:
+            raise FlightError([f"agent {aid}: no connection url in the mission" for aid in missing])
+        try:
+            await f.open_links(urls)
+        except LinkError as e:
+            raise FlightError([str(e)]) from None
+        f._tasks.append(asyncio.create_task(f.heartbeat(), name="gcs-heartbeat"))
+        f._tasks.append(asyncio.create_task(f.stream(), name="setpoint-stream"))
+        found = await f.discover()
+        ok = await f.preflight(found)
+        flying = await f.takeoff(ok)
+        f.event("mbc_start", vehicles=flying)
+        try:
+            res = await f.mbc(flying)
+        finally:
+            landed = await f.land_all("end of mission" if res is not None else "stopped")
+        summary = f.summary(res, landed, time.monotonic() - t0)
+        (f.dir / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+        return summary, f.dir
+    finally:
+        await f.close()

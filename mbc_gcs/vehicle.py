@@ -1,0 +1,201 @@
+"""One vehicle seen from the ground station: telemetry, commands with acknowledgement, dialects.
+
+:class:`MavlinkVehicle` wraps a :class:`~mbc_gcs.link.Link` (shared by several vehicles or its
+own) and a :class:`~mbc_gcs.telemetry.VehicleTelemetry`. Commands follow the MAVLink command
+protocol (mavlink.md section 2.3): COMMAND_LONG, wait for the matching COMMAND_ACK, resend with
+confirmation + 1 on time-out, a longer wait after IN_PROGRESS. The PX4 and ArduPilot dialects
+(modes, take-off) are chosen from HEARTBEAT.autopilot. Times come from a :class:`Clock`, so a
+dry run can run on the simulator's accelerated clock.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from .link import Link
+from .setpoints import MessageSpec, position_target_local_ned
+from .telemetry import MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4, VehicleTelemetry
+
+__all__ = ("Clock", "CommandError", "MavlinkVehicle")
+
+log = logging.getLogger("mbc_gcs").getChild("vehicle")
+
+CMD_NAV_LAND, CMD_NAV_TAKEOFF, CMD_NAV_RTL = 21, 22, 20
+CMD_DO_SET_MODE, CMD_ARM_DISARM, CMD_SET_MESSAGE_INTERVAL, CMD_REQUEST_MESSAGE = 176, 400, 511, 512
+RESULT_ACCEPTED, RESULT_IN_PROGRESS = 0, 5
+RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
+
+
+class Clock:
+    """Mission time: wall time times a speed-up (1 for real vehicles)."""
+
+    def __init__(self, speedup: float = 1.0) -> None:
+        self.speedup = speedup
+        self._t0 = time.monotonic()
+
+    def now(self) -> float:
+        """Mission seconds since the clock started."""
+        return (time.monotonic() - self._t0) * self.speedup
+
+    def to_mission(self, monotonic_s: float) -> float:
+        """A monotonic timestamp as mission seconds."""
+        return (monotonic_s - self._t0) * self.speedup
+
+    async def sleep(self, seconds: float) -> None:
+        """Sleep for mission seconds."""
+        await asyncio.sleep(max(0.0, seconds) / self.speedup)
+
+
+class CommandError(Exception):
+    """A command the vehicle refused or never acknowledged."""
+
+
+@dataclass
+class _Pending:
+    command: int
+    future: asyncio.Future[int]
+    in_progress: bool = False
+
+
+class MavlinkVehicle:
+    """A vehicle reached over MAVLink.
+
+    Args:
+        sysid: its system id.
+        link: the link it is reached through.
+        telemetry: its entry in the telemetry cache.
+        clock: mission time.
+    """
+
+    def __init__(self, sysid: int, link: Link, telemetry: VehicleTelemetry, clock: Clock) -> None:
+        self.sysid = sysid
+        self.link = link
+        self.tel = telemetry
+        self.clock = clock
+        self._pending: dict[int, _Pending] = {}
+
+    # -- incoming ----------------------------------------------------------------------------
+    def on_message(self, msg: Any) -> None:
+        """Called by the owner for every message from this vehicle (after the cache saw it)."""
+        if msg.get_type() == "COMMAND_ACK":
+            p = self._pending.get(int(msg.command))
+            if p is None or p.future.done():
+                return
+            if int(msg.result) == RESULT_IN_PROGRESS:
+                p.in_progress = True  # keep waiting, longer
+                return
+            p.future.set_result(int(msg.result))
+
+    # -- sending -----------------------------------------------------------------------------
+    def send(self, spec: MessageSpec) -> None:
+        """Send one message to this vehicle."""
+        self.link.send(spec, sysid=self.sysid)
+
+    async def command(self, command: int, *params: float, timeout_s: float = 0.5, retries: int = 3,
+                      in_progress_timeout_s: float = 3.0, check: bool = True) -> int:
+        """COMMAND_LONG with acknowledgement and resends.
+
+        Args:
+            command: MAV_CMD id.
+            params: up to 7 parameters (missing ones are 0).
+            timeout_s: wait per try [s, wall clock: it covers the link's latency, which a dry
+                run's speed-up does not shorten].
+            retries: tries in all.
+            in_progress_timeout_s: wait after an IN_PROGRESS answer [s, wall clock].
+            check: raise :class:`CommandError` unless the result is ACCEPTED.
+
+        Returns:
+            The MAV_RESULT.
+        """
+        p = list(params) + [0.0] * (7 - len(params))
+        if not all(math.isfinite(v) or math.isnan(v) for v in p):
+            raise CommandError(f"command {command}: non-finite parameter")
+        loop = asyncio.get_running_loop()
+        result: int | None = None
+        for attempt in range(retries):
+            fut: asyncio.Future[int] = loop.create_future()
+            pending = self._pending[command] = _Pending(command, fut)
+            self.send(("command_long", {"target_system": self.sysid, "target_component": 1, "command": command,
+                                        "confirmation": attempt, "param1": p[0], "param2": p[1], "param3": p[2],
+                                        "param4": p[3], "param5": p[4], "param6": p[5], "param7": p[6]}))
+            wait = timeout_s
+            while True:
+                try:
+                    result = await asyncio.wait_for(asyncio.shield(fut), wait)
+                    break
+                except asyncio.TimeoutError:
+                    if pending.in_progress:
+                        pending.in_progress = False
+                        wait = in_progress_timeout_s
+                        continue
+                    result = None
+                    break
+            if result is not None:
+                break
+        self._pending.pop(command, None)
+        if result is None:
+            if check:
+                raise CommandError(f"vehicle {self.sysid}: command {command} not acknowledged after {retries} tries")
+            return -1
+        if check and result != RESULT_ACCEPTED:
+            raise CommandError(f"vehicle {self.sysid}: command {command} {RESULT_NAMES.get(result, result)}")
+        return result
+
+    async def request_streams(self, rates_hz: dict[int, float]) -> None:
+        """SET_MESSAGE_INTERVAL for each message id [Hz] (ArduPilot streams nothing unasked)."""
+        for mid, hz in rates_hz.items():
+            await self.command(CMD_SET_MESSAGE_INTERVAL, mid, 1e6 / hz, check=False)
+
+    # -- dialects ----------------------------------------------------------------------------
+    @property
+    def is_px4(self) -> bool:
+        return self.tel.autopilot == MAV_AUTOPILOT_PX4
+
+    @property
+    def is_ardupilot(self) -> bool:
+        return self.tel.autopilot == MAV_AUTOPILOT_ARDUPILOTMEGA
+
+    async def set_mode(self, mode: str) -> None:
+        """Switch mode (OFFBOARD/GUIDED, HOLD, LAND, RTL) and confirm it from the heartbeat."""
+        if self.is_px4:
+            main, sub = {"OFFBOARD": (6, 0), "HOLD": (4, 3), "LAND": (4, 6), "RTL": (4, 5), "TAKEOFF": (4, 2)}[mode]
+            await self.command(CMD_DO_SET_MODE, 1 | (128 if self.tel.armed else 0), main, sub)
+            want = mode
+        else:
+            number = {"GUIDED": 4, "OFFBOARD": 4, "HOLD": 17, "BRAKE": 17, "LAND": 9, "RTL": 6, "LOITER": 5}[mode]
+            await self.command(CMD_DO_SET_MODE, 1, number)
+            want = {4: "GUIDED", 17: "BRAKE", 9: "LAND", 6: "RTL", 5: "LOITER"}[number]
+        # a mode command can be acknowledged while the vehicle stays in its old mode: confirm it
+        for _ in range(40):
+            if self.tel.mode == want:
+                return
+            await self.clock.sleep(0.1)
+        raise CommandError(f"vehicle {self.sysid}: mode {want} acknowledged but not entered (still {self.tel.mode})")
+
+    async def arm(self) -> None:
+        await self.command(CMD_ARM_DISARM, 1)
+
+    async def disarm(self, force: bool = False) -> None:
+        await self.command(CMD_ARM_DISARM, 0, 21196 if force else 0)
+
+    async def land(self) -> None:
+        await self.command(CMD_NAV_LAND, check=False) if self.is_px4 else await self.set_mode("LAND")
+
+    async def takeoff(self, alt_m: float) -> None:
+        """Take off to ``alt_m`` above home (PX4 reads MIS_TAKEOFF_ALT: it is set first)."""
+        if self.is_px4:
+            self.send(("param_set", {"target_system": self.sysid, "target_component": 1, "param_id": b"MIS_TAKEOFF_ALT",
+                                     "param_value": float(alt_m), "param_type": 9}))
+            await self.clock.sleep(0.2)
+            await self.command(CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+        else:
+            await self.command(CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt_m)
+
+    def send_position_ned(self, north_m: float, east_m: float, down_m: float) -> None:
+        """One position set-point in the vehicle's local NED frame (refuses non-finite values)."""
+        self.send(position_target_local_ned(self.sysid, north_m, east_m, down_m))

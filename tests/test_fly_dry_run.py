@@ -1,0 +1,56 @@
+"""`mbc-gcs fly --dry-run`: the thesis mission for 4 agents against simulated vehicles over UDP."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import yaml
+from conftest import MISSIONS, ROOT
+from pymavlink import mavutil
+
+
+def test_dry_run_four_agents_full_mission(tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    proc = subprocess.run(
+        [sys.executable, "-m", "mbc_gcs", "fly", "--dry-run", str(MISSIONS / "4agents.yaml"), "--no-tui", "--speedup", "25",
+         "--logs", str(logs)],
+        capture_output=True, text=True, cwd=ROOT, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+    (run,) = list(logs.iterdir())
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["landed_all"] is True
+    assert summary["j_ratio"] <= 1.02
+    assert summary["separation_violations"] == 0 and summary["geofence_violations"] == 0 and summary["obstacle_violations"] == 0
+    assert summary["iterations"] == 500 and summary["source"] == "telemetry"
+    # the log: iterations.jsonl line per iteration, the mission copy, a tlog pymavlink reads
+    lines = (run / "iterations.jsonl").read_text().splitlines()
+    assert len(lines) == 500
+    rec = json.loads(lines[-1])
+    assert len(rec["measured_enu"]) == 4 and len(rec["commanded_enu"]) == 4
+    assert yaml.safe_load((run / "mission.yaml").read_text())["name"] == "4agents"
+    mlog = mavutil.mavlink_connection(str(run / "flight.tlog"))
+    sysids: set[int] = set()
+    sent = 0
+    try:
+        while (m := mlog.recv_match()) is not None:
+            sysids.add(m.get_srcSystem())
+            sent += m.get_srcSystem() == 255 and m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+    finally:
+        mlog.close()
+    assert {1, 2, 3, 4, 255} <= sysids
+    assert sent > 1000
+
+
+def test_fly_bad_mission_exits_2_before_anything(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("fileversion: 1\nagents: 3\n")
+    proc = subprocess.run([sys.executable, "-m", "mbc_gcs", "fly", "--dry-run", str(bad), "--logs", str(tmp_path / "logs")],
+                          capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and "domain: required field is missing" in proc.stderr
+    assert not (tmp_path / "logs").exists()
