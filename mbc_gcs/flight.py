@@ -86,6 +86,9 @@ class _Flight:
         self.tlog = TlogWriter(self.dir / "flight.tlog")
         self.jsonl = open(self.dir / "iterations.jsonl", "a", buffering=1)
         self._tasks: list[asyncio.Task[None]] = []
+        self.stop = asyncio.Event()
+        """Set by Ctrl-C / SIGTERM: the loop ends and every vehicle lands."""
+        self.stopped_by: str | None = None
 
     def event(self, kind: str, **info: Any) -> None:
         e = {"t": round(self.clock.now(), 3), "event": kind, **info}
@@ -262,6 +265,9 @@ class _Flight:
         last = np.array([self.agents[k].start for k in range(n)], dtype=float)
         t_next = self.clock.now()
         for it in range(iters):
+            if self.stop.is_set():
+                self.event("operator_stop", iteration=it, signal=self.stopped_by)
+                break
             pos = last.copy()
             for k, aid in enumerate(self.ids):
                 v = self.cache.vehicles.get(aid)
@@ -288,7 +294,8 @@ class _Flight:
             if self.opts.progress:
                 self.opts.progress(it + 1, iters, {"j": r.j_total, "active": int(active.sum())})
             t_next += period
-            await self.clock.sleep(t_next - self.clock.now())
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self.stop.wait(), max(0.0, t_next - self.clock.now()) / self.clock.speedup)
         final = np.array([self.enu(aid) if self.enu(aid) is not None else last[k] for k, aid in enumerate(self.ids)])
         history.append(final)
         return {"history": np.array(history), "j": js, "engine": engine, "active": active}
@@ -363,6 +370,18 @@ async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], Pa
     """
     f = _Flight(mission, opts)
     t0 = time.monotonic()
+    loop = asyncio.get_running_loop()
+    import signal
+
+    def _stop(name: str) -> None:
+        if not f.stop.is_set():
+            f.stopped_by = name
+            log.warning("%s: stopping, every vehicle lands", name)
+            f.stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(sig, _stop, sig.name)
     if mission.source:
         with contextlib.suppress(OSError):
             shutil.copyfile(mission.source, f.dir / "mission.yaml")
@@ -389,7 +408,11 @@ async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], Pa
         finally:
             landed = await f.land_all("end of mission" if res is not None else "stopped")
         summary = f.summary(res, landed, time.monotonic() - t0)
+        summary["stopped_by"] = f.stopped_by
         (f.dir / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
         return summary, f.dir
     finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.remove_signal_handler(sig)
         await f.close()

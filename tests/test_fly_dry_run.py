@@ -54,3 +54,35 @@ def test_fly_bad_mission_exits_2_before_anything(tmp_path: Path) -> None:
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "domain: required field is missing" in proc.stderr
     assert not (tmp_path / "logs").exists()
+
+
+def test_ctrl_c_lands_everyone_and_closes_the_log(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    logs = tmp_path / "logs"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mbc_gcs", "fly", "--dry-run", str(MISSIONS / "4agents.yaml"), "--no-tui", "--speedup", "25",
+         "--logs", str(logs)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+    )
+    try:
+        deadline = time.time() + 120
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            if line.startswith("iteration") or time.time() > deadline:
+                break
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert "Traceback" not in err
+    (run,) = list(logs.iterdir())
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["stopped_by"] == "SIGINT"
+    assert summary["landed_all"] is True
+    assert summary["iterations"] < 500
+    assert any(e["event"] == "operator_stop" for e in summary["events"])
