@@ -77,7 +77,7 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument("--iterations", type=int, help="override the mission's iteration count")
     fly.add_argument("--min-agents", type=int, help="proceed with at least this many healthy vehicles")
     fly.add_argument("--logs", default="logs", metavar="DIR", help="where the run's log folder goes (default logs/)")
-    fly.add_argument("--no-tui", action="store_true", help="plain log lines instead of a live dashboard")
+    fly.add_argument("--no-tui", action="store_true", help="plain log lines instead of a live dashboard (the dashboard is not built yet: output is plain lines either way)")
     fly.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (32 bytes, or 64 hex digits)")
 
     sim = sub.add_parser(
