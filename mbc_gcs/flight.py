@@ -300,16 +300,29 @@ class _Flight:
         history.append(final)
         return {"history": np.array(history), "j": js, "engine": engine, "active": active}
 
-    async def land_all(self, reason: str) -> bool:
-        self.event("land_all", reason=reason)
+    async def land_all(self, reason: str, action: str = "land") -> bool:
+        """End the flight: ``land`` in place, ``rtl`` (return and land) or ``hold``.
+
+        Returns whether every reachable vehicle is on the ground and disarmed (for ``hold``:
+        whether every one is holding).
+        """
+        self.event("end_action", action=action, reason=reason)
         self.streaming.clear()
         targets = [aid for aid in self.ids if aid in self.vehicles and aid not in self.lost]
 
         async def one(aid: int) -> None:
+            veh = self.vehicles[aid]
             with contextlib.suppress(CommandError, LinkError):
-                await self.vehicles[aid].land()
+                if action == "rtl":
+                    await veh.command(20, check=False)
+                elif action == "hold":
+                    await veh.set_mode("HOLD")
+                else:
+                    await veh.land()
 
         await asyncio.gather(*(one(a) for a in targets))
+        if action == "hold":
+            return all((v := self.cache.vehicles.get(a)) is not None and v.mode in ("HOLD", "BRAKE", "LOITER") for a in targets)
         deadline = self.clock.now() + 600.0
         while self.clock.now() < deadline:
             if all((v := self.cache.vehicles.get(a)) is not None and v.landed and not v.armed for a in targets):
@@ -406,7 +419,10 @@ async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], Pa
         try:
             res = await f.mbc(flying)
         finally:
-            landed = await f.land_all("end of mission" if res is not None else "stopped")
+            if f.stop.is_set() or res is None:
+                landed = await f.land_all("operator stop" if f.stop.is_set() else "error", "land")
+            else:
+                landed = await f.land_all("end of mission", mission.end_action)
         summary = f.summary(res, landed, time.monotonic() - t0)
         summary["stopped_by"] = f.stopped_by
         (f.dir / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")

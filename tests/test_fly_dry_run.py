@@ -86,3 +86,39 @@ def test_ctrl_c_lands_everyone_and_closes_the_log(tmp_path: Path) -> None:
     assert summary["landed_all"] is True
     assert summary["iterations"] < 500
     assert any(e["event"] == "operator_stop" for e in summary["events"])
+
+
+def _short_mission(tmp_path: Path, autopilot: str = "px4", end_action: str = "land") -> Path:
+    raw = yaml.safe_load((MISSIONS / "4agents.yaml").read_text())
+    raw["agents"]["autopilot"] = autopilot
+    raw["controller"]["iterations"] = 100
+    raw["end_action"] = end_action
+    p = tmp_path / "m.yaml"
+    p.write_text(yaml.safe_dump(raw))
+    return p
+
+
+async def test_ardupilot_dry_run(tmp_path: Path) -> None:
+    from mbc_gcs.flight import FlightOptions, fly
+    from mbc_gcs.mission import load_mission
+
+    m = load_mission(_short_mission(tmp_path, "ardupilot"))
+    summary, run = await fly(m, FlightOptions(dry_run=True, speedup=25, logs=tmp_path / "logs"))
+    assert summary["landed_all"] and summary["j_ratio"] < 1.05
+    assert summary["separation_violations"] == summary["geofence_violations"] == 0
+
+
+async def test_a_dropped_link_leaves_the_set_and_the_others_finish(tmp_path: Path) -> None:
+    from mbc_gcs.flight import FlightOptions, fly
+    from mbc_gcs.mission import load_mission
+    from sim.server import Faults
+
+    m = load_mission(_short_mission(tmp_path))
+    opts = FlightOptions(dry_run=True, speedup=25, logs=tmp_path / "logs", sim_faults={1: Faults(link_drop_at=60.0)})
+    summary, run = await fly(m, opts)
+    assert summary["lost"] == [2]
+    assert summary["landed_all"]  # every reachable vehicle landed
+    lost = [e for e in summary["events"] if e["event"] == "vehicle_lost"]
+    assert lost and lost[0]["vehicle"] == 2
+    last = [json.loads(line) for line in (run / "iterations.jsonl").read_text().splitlines()][-1]
+    assert last["active"] == [1, 3, 4]  # not re-added
