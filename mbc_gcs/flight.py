@@ -89,6 +89,7 @@ class _Flight:
         self.stop = asyncio.Event()
         """Set by Ctrl-C / SIGTERM: the loop ends and every vehicle lands."""
         self.stopped_by: str | None = None
+        self._mode_retry: dict[int, float] = {}
 
     def event(self, kind: str, **info: Any) -> None:
         e = {"t": round(self.clock.now(), 3), "event": kind, **info}
@@ -106,7 +107,10 @@ class _Flight:
             lat, lon, alt = enu_to_geodetic(self.origin, np.array(a.start, dtype=float))
             cfgs.append(VehicleConfig(sysid=a.id, autopilot=a.autopilot, home_lat_deg=float(lat), home_lon_deg=float(lon),
                                       home_alt_m=float(alt), ekf_delay_s=2.0 if a.autopilot == "ardupilot" else 1.0,
-                                      params={"GF_MAX_HOR_DIST": 5000.0, "FENCE_RADIUS": 5000.0}))
+                                      params={"GF_MAX_HOR_DIST": 5000.0, "FENCE_RADIUS": 5000.0,
+                                              # a sped-up clock turns the event loop's wall-time
+                                              # jitter into long mission-time gaps: allow 100 ms
+                                              "COM_OF_LOSS_T": max(1.0, 0.1 * self.clock.speedup)}))
         self.sim = FleetServer(FleetConfig(cfgs), layout="udp-server", speedup=self.clock.speedup,
                                signing_key=self.opts.signing_key, faults=self.opts.sim_faults)
         await self.sim.start()
@@ -240,12 +244,16 @@ class _Flight:
             self.targets_ned[aid] = self.ned(aid, p)
             self.streaming.add(aid)
             await self.clock.sleep(1.5)  # a second of stream before the switch (PX4 needs it)
-            try:
-                await veh.set_mode("OFFBOARD")
-            except CommandError as e:
-                self.event("offboard_failed", vehicle=aid, reason=str(e))
-                return None
-            return aid
+            for attempt in range(5):
+                try:
+                    await veh.set_mode("OFFBOARD")
+                    return aid
+                except CommandError as e:
+                    if attempt == 4:
+                        self.event("offboard_failed", vehicle=aid, reason=str(e))
+                        return None
+                    await self.clock.sleep(1.0)
+            return None
 
         results = await asyncio.gather(*(one(aid) for aid in ok))
         flying = [aid for aid in results if aid is not None]
@@ -281,6 +289,7 @@ class _Flight:
             last = pos
             if not active.any():
                 raise FlightError(["every vehicle was lost"])
+            self._watch_modes(active)
             r = engine.step(pos, active)
             for k, aid in enumerate(self.ids):
                 if active[k]:
@@ -299,6 +308,25 @@ class _Flight:
         final = np.array([self.enu(aid) if self.enu(aid) is not None else last[k] for k, aid in enumerate(self.ids)])
         history.append(final)
         return {"history": np.array(history), "j": js, "engine": engine, "active": active}
+
+    def _watch_modes(self, active: np.ndarray) -> None:
+        """Report vehicles that left OFFBOARD / GUIDED (a failsafe, a pilot) and ask once a few
+        seconds to have them back; they stay in the set, holding where they are meanwhile."""
+        now = self.clock.now()
+        for k, aid in enumerate(self.ids):
+            v = self.cache.vehicles.get(aid)
+            if not active[k] or v is None or v.mode in ("OFFBOARD", "GUIDED"):
+                continue
+            if now - self._mode_retry.get(aid, -math.inf) < 5.0:
+                continue
+            self._mode_retry[aid] = now
+            self.event("left_offboard", vehicle=aid, mode=v.mode)
+
+            async def back(aid: int = aid) -> None:
+                with contextlib.suppress(CommandError, LinkError):
+                    await self.vehicles[aid].set_mode("OFFBOARD")
+
+            self._tasks.append(asyncio.create_task(back(), name=f"offboard-{aid}"))
 
     async def land_all(self, reason: str, action: str = "land") -> bool:
         """End the flight: ``land`` in place, ``rtl`` (return and land) or ``hold``.

@@ -96,7 +96,7 @@ class MavlinkVehicle:
         """Send one message to this vehicle."""
         self.link.send(spec, sysid=self.sysid)
 
-    async def command(self, command: int, *params: float, timeout_s: float = 0.5, retries: int = 3,
+    async def command(self, command: int, *params: float, timeout_s: float = 0.5, retries: int = 5,
                       in_progress_timeout_s: float = 3.0, check: bool = True) -> int:
         """COMMAND_LONG with acknowledgement and resends.
 
@@ -189,9 +189,10 @@ class MavlinkVehicle:
     async def takeoff(self, alt_m: float) -> None:
         """Take off to ``alt_m`` above home (PX4 reads MIS_TAKEOFF_ALT: it is set first)."""
         if self.is_px4:
-            self.send(("param_set", {"target_system": self.sysid, "target_component": 1, "param_id": b"MIS_TAKEOFF_ALT",
-                                     "param_value": float(alt_m), "param_type": 9}))
-            await self.clock.sleep(0.2)
+            for _ in range(3):  # idempotent: sent three times so a lossy link still delivers it
+                self.send(("param_set", {"target_system": self.sysid, "target_component": 1, "param_id": b"MIS_TAKEOFF_ALT",
+                                         "param_value": float(alt_m), "param_type": 9}))
+                await self.clock.sleep(0.1)
             await self.command(CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
         else:
             await self.command(CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt_m)

@@ -122,3 +122,16 @@ async def test_a_dropped_link_leaves_the_set_and_the_others_finish(tmp_path: Pat
     assert lost and lost[0]["vehicle"] == 2
     last = [json.loads(line) for line in (run / "iterations.jsonl").read_text().splitlines()][-1]
     assert last["active"] == [1, 3, 4]  # not re-added
+
+
+async def test_twenty_percent_packet_loss_both_ways_the_mission_completes(tmp_path: Path) -> None:
+    from mbc_gcs.flight import FlightOptions, fly
+    from mbc_gcs.mission import load_mission
+    from sim.server import Faults
+
+    m = load_mission(_short_mission(tmp_path))
+    opts = FlightOptions(dry_run=True, speedup=25, logs=tmp_path / "logs", sim_faults={i: Faults(packet_loss=0.2) for i in range(4)})
+    summary, _ = await fly(m, opts)
+    assert summary["landed_all"] and summary["lost"] == []
+    assert summary["iterations"] == 100
+    assert summary["separation_violations"] == summary["geofence_violations"] == summary["obstacle_violations"] == 0
