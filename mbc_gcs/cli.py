@@ -80,6 +80,17 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument("--no-tui", action="store_true", help="plain log lines instead of a live dashboard (the dashboard is not built yet: output is plain lines either way)")
     fly.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (32 bytes, or 64 hex digits)")
 
+    la = sub.add_parser("land-all", help="land every vehicle of a mission now (from another terminal)",
+                        description="Connect to every agent of the mission and command a landing in place.")
+    la.add_argument("mission", help="mission file (YAML)")
+    la.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each vehicle's heartbeat")
+    kill = sub.add_parser("kill", help="force-disarm every vehicle of a mission (they fall): asks first",
+                          description="Force-disarm every agent of the mission (COMPONENT_ARM_DISARM with 21196): "
+                          "the motors stop at once and flying vehicles fall. Asks for confirmation.")
+    kill.add_argument("mission", help="mission file (YAML)")
+    kill.add_argument("--yes", action="store_true", help="do not ask")
+    kill.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each vehicle's heartbeat")
+
     sim = sub.add_parser(
         "sim",
         help="run simulated vehicles standalone (any ground station can fly them)",
@@ -310,6 +321,39 @@ def cmd_fly(args: argparse.Namespace) -> int:
     return EXIT_OK if ok else EXIT_FAILED
 
 
+def _operator(args: argparse.Namespace, action: str) -> int:
+    import asyncio
+
+    from .mission import MissionError
+    from .operator import command_all
+
+    try:
+        mission = _load(args.mission)
+    except MissionError as err:
+        return _report_mission_error(err)
+    if action == "kill" and not args.yes:
+        if not sys.stdin.isatty():
+            print("error: kill needs confirmation: run it in a terminal or pass --yes", file=sys.stderr)
+            return EXIT_USAGE
+        answer = input(f"Force-disarm all {mission.n_agents} vehicles of {mission.display_name}? Flying ones fall. Type 'kill': ")
+        if answer.strip() != "kill":
+            print("not confirmed: nothing sent", file=sys.stderr)
+            return EXIT_FAILED
+    result = asyncio.run(command_all(mission, action, timeout_s=args.timeout))
+    for aid, what in result.items():
+        print(f"vehicle {aid}: {what}")
+    done = "killed" if action == "kill" else "landing"
+    return EXIT_OK if all(v == done for v in result.values()) else EXIT_FAILED
+
+
+def cmd_land_all(args: argparse.Namespace) -> int:
+    return _operator(args, "land")
+
+
+def cmd_kill(args: argparse.Namespace) -> int:
+    return _operator(args, "kill")
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     from .compare import run_compare
     from .mission import MissionError
@@ -336,6 +380,8 @@ COMMANDS = {
     "schema": cmd_schema,
     "compare": cmd_compare,
     "fly": cmd_fly,
+    "land-all": cmd_land_all,
+    "kill": cmd_kill,
 }
 
 

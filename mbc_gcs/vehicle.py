@@ -184,7 +184,11 @@ class MavlinkVehicle:
         await self.command(CMD_ARM_DISARM, 0, 21196 if force else 0)
 
     async def land(self) -> None:
-        await self.command(CMD_NAV_LAND, check=False) if self.is_px4 else await self.set_mode("LAND")
+        """Land in place (PX4: NAV_LAND; ArduPilot: LAND mode)."""
+        if self.is_px4:
+            await self.command(CMD_NAV_LAND)
+        else:
+            await self.set_mode("LAND")
 
     async def takeoff(self, alt_m: float) -> None:
         """Take off to ``alt_m`` above home (PX4 reads MIS_TAKEOFF_ALT: it is set first)."""

@@ -1,0 +1,77 @@
+"""land-all and kill from another process's point of view: real UDP to flying simulated vehicles."""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+from pathlib import Path
+
+import yaml
+from conftest import ROOT
+
+from mbc_gcs.mission import load_mission
+from mbc_gcs.operator import command_all
+from sim.autopilot import VehicleConfig
+from sim.fleet import FleetConfig
+from sim.server import FleetServer
+
+
+def mission_for(tmp_path: Path, ports: list[int]) -> Path:
+    raw = {
+        "fileversion": 1,
+        "name": "op",
+        "domain": {"min": [0, 0, 0], "max": [200, 200, 200]},
+        "agents": [{"id": i + 1, "start": [10.0 * i, 0, 0], "url": f"udpout://127.0.0.1:{p}"} for i, p in enumerate(ports)],
+        "altitude": {"target_m": 100},
+    }
+    p = tmp_path / "op.yaml"
+    p.write_text(yaml.safe_dump(raw))
+    return p
+
+
+async def flying_fleet(n: int) -> FleetServer:
+    srv = FleetServer(FleetConfig([VehicleConfig(sysid=i + 1, ekf_delay_s=0.0) for i in range(n)]), speedup=4.0)
+    for ap in srv.fleet.autopilots:
+        assert ap._arm_disarm([1.0] + [0.0] * 6, 0.0) == 0
+        ap.params["MIS_TAKEOFF_ALT"] = 10.0
+        assert ap._takeoff([float("nan")] * 7, 0.0) == 0
+    await srv.start()
+    await asyncio.sleep(2.5)  # 10 s simulated: up at 10 m
+    assert all(not ap.on_ground for ap in srv.fleet.autopilots)
+    return srv
+
+
+async def test_land_all_lands_every_vehicle(tmp_path: Path) -> None:
+    srv = await flying_fleet(3)
+    try:
+        m = load_mission(mission_for(tmp_path, srv.ports))
+        result = await command_all(m, "land", timeout_s=5)
+        assert result == {1: "landing", 2: "landing", 3: "landing"}
+        for _ in range(100):
+            if all(ap.on_ground and not ap.armed for ap in srv.fleet.autopilots):
+                break
+            await asyncio.sleep(0.1)
+        assert all(ap.on_ground and not ap.armed for ap in srv.fleet.autopilots)
+    finally:
+        await srv.stop()
+
+
+async def test_kill_force_disarms_and_they_fall(tmp_path: Path) -> None:
+    srv = await flying_fleet(2)
+    try:
+        m = load_mission(mission_for(tmp_path, srv.ports + [9]))  # a third agent that is not there
+        result = await command_all(m, "kill", timeout_s=1.5)
+        assert result[1] == result[2] == "killed" and result[3] == "no heartbeat"
+        assert not any(srv.fleet.motors)
+        await asyncio.sleep(1.0)
+        assert all(ap.on_ground for ap in srv.fleet.autopilots)
+    finally:
+        await srv.stop()
+
+
+def test_kill_without_a_terminal_needs_yes(tmp_path: Path) -> None:
+    p = mission_for(tmp_path, [9, 10])
+    proc = subprocess.run([sys.executable, "-m", "mbc_gcs", "kill", str(p)], capture_output=True, text=True, cwd=ROOT,
+                          stdin=subprocess.DEVNULL, timeout=60)
+    assert proc.returncode == 2 and "--yes" in proc.stderr and "Traceback" not in proc.stderr
