@@ -388,9 +388,7 @@ class Autopilot:
             if not self.px4:
                 mygcs = int(self.params.get("SYSID_MYGCS", 255))
                 if msg.get_srcSystem() != mygcs and mygcs != 0:
-                    # ArduPilot counts only its own GCS (SYSID_MYGCS) for the failsafe
-                    self.gcs_heartbeat_at = self.gcs_heartbeat_at
-                    return []
+                    return []  # ArduPilot counts only its own GCS (SYSID_MYGCS) for the failsafe
             self.gcs_heartbeat_at = now
             if self.gcs_lost:
                 self.gcs_lost = False
@@ -844,32 +842,22 @@ class Autopilot:
             if delay > 0 and now - self.armed_at > delay:
                 self._disarm("Disarming: no take-off" if self.px4 else "Disarming motors")
             return
-        takeoff = (self.main, self.sub) == (PX4_AUTO, PX4_SUB_TAKEOFF) if self.px4 else (
-            self.main == AP_GUIDED and self.target is None and self.taken_off and self.hold_ned is not None
-            and here[2] > self.hold_ned[2] + 0.5)
         if self._is_landing():
             self._write_sp(pos=(here[0], here[1], 0.0), descend=True)
         elif self._is_rtl():
             self._rtl_logic(here)
-        elif self.px4 and takeoff:
+        elif self.px4 and (self.main, self.sub) == (PX4_AUTO, PX4_SUB_TAKEOFF):
             assert self.hold_ned is not None
             self._write_sp(pos=self.hold_ned)
             if abs(here[2] - self.hold_ned[2]) < 0.3:
                 target = self.hold_ned
                 self._set_mode(PX4_AUTO, PX4_SUB_LOITER)
                 self.hold_ned = target  # hold the take-off point, not where the switch happened
-        elif self._in_offboard():
-            if self.px4 or self.target is not None:
-                t = self.target
-                if t is None:
-                    self._write_sp(pos=self.hold_ned or here)
-                else:
-                    self._write_sp(pos=t["pos"], vel=t["vel"], yaw=t["yaw"])
-            else:
-                self._write_sp(pos=self.hold_ned or here)  # ArduPilot take-off climb
-        elif self._is_hold_like() or (self.px4 and self.main == PX4_AUTO):
-            self._write_sp(pos=self.hold_ned or here)
+        elif self._in_offboard() and self.target is not None:
+            t = self.target
+            self._write_sp(pos=t["pos"], vel=t["vel"], yaw=t["yaw"])
         else:
+            # hold modes, offboard before the first set-point, ArduPilot's take-off climb
             self._write_sp(pos=self.hold_ned or here)
         # landed detection and auto-disarm
         if self.on_ground and self.taken_off and (self._is_landing() or now - getattr(self, "_takeoff_started", now) > 2.0):
