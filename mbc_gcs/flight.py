@@ -23,11 +23,12 @@ from typing import Any
 
 import numpy as np
 
-from .engine import Engine, build_grid
+from .engine import Engine
 from .frames import Geodetic, enu_to_geodetic, mission_to_vehicle_ned, vehicle_ned_to_mission
 from .link import Link, LinkError, MavCodec, create_link
-from .metrics import converged_iteration, j_opt, path_lengths, path_lower_bound, separation_stats, violations
+from .metrics import j_opt
 from .mission import Mission
+from .planner import final_j, history_metrics
 from .telemetry import TelemetryCache
 from .tlog import TlogWriter
 from .vehicle import Clock, CommandError, MavlinkVehicle
@@ -360,32 +361,16 @@ class _Flight:
 
     def summary(self, res: dict[str, Any], landed: bool, wall_s: float) -> dict[str, Any]:
         hist = res["history"]
-        grid = build_grid(self.m)
-        jo = j_opt(grid, int(res["active"].sum())).value
         engine: Engine = res["engine"]
-        xc = hist[-1][res["active"], : grid.n]
-        full = grid.full_pass(xc)
-        mass = full.mass / grid.total_mass
-        zt = engine.z_targets(hist[-1])[res["active"]]
-        j_alt = float(np.sum(mass * (hist[-1][res["active"], 2] - zt) ** 2)) if engine.planar else 0.0
-        j_final = full.j / grid.total_mass + j_alt
-        js = list(res["j"]) + [j_final]
-        paths = path_lengths(hist)
-        bound = path_lower_bound(hist[0], hist[-1])
-        fence = self.m.geofence_box()
-        sep, sep_events = separation_stats(hist, self.m.safety.min_separation_m)
-        obst, fence_out = violations(hist, [(np.array(o.min), np.array(o.max)) for o in self.m.obstacles],
-                                     np.array(fence.min), np.array(fence.max))
-        iters = len(res["j"])
+        jo = j_opt(engine.grid, int(res["active"].sum())).value
+        jf, j_alt, _ = final_j(engine, hist[-1], res["active"])
+        metrics = history_metrics(self.m, hist, list(res["j"]) + [jf + j_alt], jo)
         return {
             "mission": self.m.display_name, "variant": self.m.controller.variant, "dimension": self.m.controller.dimension,
-            "agents": len(self.ids), "iterations": iters, "seed": engine.seed, "dry_run": self.opts.dry_run,
-            "j_final": j_final, "j_opt": jo, "j_ratio": j_final / jo,
-            "converged_iteration_5pct": converged_iteration(js, jo, 0.05), "converged_iteration_1pct": converged_iteration(js, jo, 0.01),
+            "agents": len(self.ids), "iterations": len(res["j"]), "seed": engine.seed, "dry_run": self.opts.dry_run,
+            **metrics,
             "lloyd_converged_iteration_5pct": None,
-            "mean_path_m": float(paths.mean()), "path_lower_bound_m": bound, "path_ratio": float(paths.mean() / bound) if bound else None,
             "wall_s": wall_s, "per_iteration_ms": None,
-            "min_separation_m": sep, "separation_violations": sep_events, "obstacle_violations": obst, "geofence_violations": fence_out,
             "landed_all": landed, "lost": sorted(self.lost), "events": self.events, "source": "telemetry",
         }
 

@@ -28,7 +28,7 @@ from .metrics import (
 )
 from .mission import Mission
 
-__all__ = ("PlanResult", "RunTrace", "run_plan", "run_trace", "summary")
+__all__ = ("PlanResult", "RunTrace", "final_j", "history_metrics", "run_plan", "run_trace", "summary")
 
 FloatArray = NDArray[np.float64]
 Progress = Callable[[str, int, int], None]
@@ -117,12 +117,7 @@ def run_trace(
             progress(label, it + 1, iters)
     wall = time.perf_counter() - t0
     # J after the last step
-    xc = x[:, : eng.nc]
-    final = eng.grid.full_pass(xc)
-    mass = final.mass / eng.grid.total_mass
-    zt = eng.z_targets(x)
-    j_alt = float(np.sum(mass * (x[:, 2] - zt) ** 2)) if eng.planar else 0.0
-    jf = final.j / eng.grid.total_mass
+    jf, j_alt, mass = final_j(eng, x)
     js.append(jf + j_alt)
     jc.append(jf)
     return RunTrace(
@@ -183,11 +178,28 @@ def run_plan(
     return PlanResult(mission=mission, seed=seed, run=run, reference=ref, jopt=jo, metrics=metrics)
 
 
-def _metrics(mission: Mission, run: RunTrace, ref: RunTrace | None, jopt_value: float) -> dict[str, Any]:
-    hist = run.history
-    starts = hist[0]
+def final_j(engine: Engine, x: FloatArray, active: NDArray[np.bool_] | None = None) -> tuple[float, float, FloatArray]:
+    """Coverage J, the altitude term [m^2] and the normalised cell masses of the (active) agents
+    at positions ``x`` (shape (N, 3))."""
+    sel = np.ones(len(x), dtype=bool) if active is None else np.asarray(active, dtype=bool)
+    xa = x[sel]
+    full = engine.grid.full_pass(xa[:, : engine.nc])
+    mass = full.mass / engine.grid.total_mass
+    zt = engine.z_targets(x)[sel]
+    j_alt = float(np.sum(mass * (xa[:, 2] - zt) ** 2)) if engine.planar else 0.0
+    return full.j / engine.grid.total_mass, j_alt, mass
+
+
+def history_metrics(mission: Mission, hist: FloatArray, j: Any, jopt_value: float) -> dict[str, Any]:
+    """The metrics a run's positions and J series give (plan and flight alike).
+
+    Args:
+        hist: positions at every iteration [m, ENU], shape (T + 1, N, 3).
+        j: J (with the altitude term) at iterations 0..T [m^2].
+        jopt_value: J_opt [m^2].
+    """
     paths = path_lengths(hist)
-    bound = path_lower_bound(starts, hist[-1])
+    bound = path_lower_bound(hist[0], hist[-1])
     fence = mission.geofence_box()
     min_sep, sep_events = separation_stats(hist, mission.safety.min_separation_m)
     obst, fence_out = violations(
@@ -196,26 +208,35 @@ def _metrics(mission: Mission, run: RunTrace, ref: RunTrace | None, jopt_value: 
         np.array(fence.min),
         np.array(fence.max),
     )
-    iters = mission.controller.iterations
-    m = run.final_mass
-    out: dict[str, Any] = {
-        "j_final": float(run.j[-1]),
+    return {
+        "j_final": float(j[-1]),
         "j_opt": float(jopt_value),
-        "j_ratio": float(run.j[-1] / jopt_value),
-        "converged_iteration_5pct": converged_iteration(run.j, jopt_value, 0.05),
-        "converged_iteration_1pct": converged_iteration(run.j, jopt_value, 0.01),
-        "lloyd_converged_iteration_5pct": converged_iteration(ref.j, jopt_value, 0.05) if ref else None,
-        "lloyd_converged_iteration_1pct": converged_iteration(ref.j, jopt_value, 0.01) if ref else None,
+        "j_ratio": float(j[-1] / jopt_value),
+        "converged_iteration_5pct": converged_iteration(j, jopt_value, 0.05),
+        "converged_iteration_1pct": converged_iteration(j, jopt_value, 0.01),
         "mean_path_m": float(paths.mean()),
         "path_lower_bound_m": bound,
         "path_ratio": float(paths.mean() / bound) if bound > 0 else None,
-        "lloyd_path_ratio": None,
-        "wall_s": run.wall_s,
-        "per_iteration_ms": 1e3 * run.wall_s / iters,
         "min_separation_m": min_sep,
         "separation_violations": sep_events,
         "obstacle_violations": obst,
         "geofence_violations": fence_out,
+    }
+
+
+def _metrics(mission: Mission, run: RunTrace, ref: RunTrace | None, jopt_value: float) -> dict[str, Any]:
+    iters = mission.controller.iterations
+    m = run.final_mass
+    base = history_metrics(mission, run.history, run.j, jopt_value)
+    out: dict[str, Any] = {
+        **{k: base[k] for k in ("j_final", "j_opt", "j_ratio", "converged_iteration_5pct", "converged_iteration_1pct")},
+        "lloyd_converged_iteration_5pct": converged_iteration(ref.j, jopt_value, 0.05) if ref else None,
+        "lloyd_converged_iteration_1pct": converged_iteration(ref.j, jopt_value, 0.01) if ref else None,
+        **{k: base[k] for k in ("mean_path_m", "path_lower_bound_m", "path_ratio")},
+        "lloyd_path_ratio": None,
+        "wall_s": run.wall_s,
+        "per_iteration_ms": 1e3 * run.wall_s / iters,
+        **{k: base[k] for k in ("min_separation_m", "separation_violations", "obstacle_violations", "geofence_violations")},
         "safety_holds": run.held,
         "mass_balance": float(np.std(m) / np.mean(m)) if m.size and np.mean(m) > 0 else None,
         "climb_iterations": run.climb_steps,
