@@ -411,7 +411,7 @@ def _short(value: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-def _format_errors(err: ValidationError, raw: Any) -> list[str]:
+def _format_errors(err: ValidationError) -> list[str]:
     lines: list[str] = []
     seen: set[str] = set()
     for e in err.errors(include_url=False):
@@ -528,7 +528,7 @@ def parse_mission(raw: Any, source: str = "<mission>", sha256: str | None = None
     try:
         m = Mission.model_validate(raw)
     except ValidationError as err:
-        raise MissionError(source, _format_errors(err, raw)) from None
+        raise MissionError(source, _format_errors(err)) from None
     problems = _semantic_problems(m)
     if problems:
         raise MissionError(source, problems)

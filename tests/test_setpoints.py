@@ -46,9 +46,7 @@ def test_the_simulator_flies_to_a_built_setpoint() -> None:
 def test_global_setpoint_relative_altitude_for_ardupilot() -> None:
     h = Harness("ardupilot", ekf_delay_s=1.0)
     h.run(1.5)
-    h.command(176, 1, 4)
-    h.command(400, 1)
-    h.command(22, 0, 0, 0, 0, 0, 0, 5)
+    assert h.guided_takeoff(5) == (0, 0, 0)
     h.command(511, 32, 100_000)
     h.run(4.0)
     lat, lon = h.ap.ned_to_global(10.0, 5.0)

@@ -53,6 +53,10 @@ class Harness:
                 self.setpoint(*setpoint)
             self._deliver([spec for _, spec in self.fleet.advance(self.now)])
 
+    def guided_takeoff(self, alt_m: float) -> tuple[int | None, int | None, int | None]:
+        """ArduPilot: GUIDED, arm, take-off to ``alt_m``; the three results."""
+        return self.command(176, 1, 4), self.command(400, 1), self.command(22, 0, 0, 0, 0, 0, 0, alt_m)
+
     def setpoint(self, n: float, e: float, d: float, mask: int = 0x0DF8, frame: int = 1) -> None:
         self.send("set_position_target_local_ned", time_boot_ms=0, target_system=1, target_component=1,
                   coordinate_frame=frame, type_mask=mask, x=n, y=e, z=d, vx=0, vy=0, vz=0, afx=0, afy=0, afz=0, yaw=0, yaw_rate=0)
@@ -220,9 +224,7 @@ def test_ardupilot_position_target_while_landed_does_not_take_off() -> None:
 def test_ardupilot_gcs_failsafe_rtl() -> None:
     h = Harness("ardupilot", ekf_delay_s=1.0)
     h.run(1.5)
-    h.command(176, 1, 4)
-    h.command(400, 1)
-    h.command(22, 0, 0, 0, 0, 0, 0, 10)
+    assert h.guided_takeoff(10) == (0, 0, 0)
     h.run(6.0)
     t_last = h.now
     h.run(6.0, heartbeat=False)
