@@ -1,8 +1,12 @@
 """The flight: bring-up, take-off, the closed MBC loop over MAVLink, the end action, the log.
 
-First version (issue 4 in progress): the happy path with preflight checks, a 1 Hz heartbeat, a
-set-point stream per vehicle, vehicles that stop answering leave the MBC set, Ctrl-C lands
-everyone, and a log directory with flight.tlog, iterations.jsonl, the mission and summary.json.
+Bring-up (discovery, stream requests, preflight checks, arm and take-off per dialect), a set-point
+stream per vehicle started before OFFBOARD / GUIDED, the closed loop, the end action, Ctrl-C /
+SIGTERM landing everyone, and a log directory (flight.tlog, iterations.jsonl, the mission and
+summary.json). A supervisor task keeps a state machine per vehicle (:mod:`mbc_gcs.states`),
+reports lagging vehicles, takes lost and failsafe vehicles out of the MBC set, and watches the
+controller: the 1 Hz ground-station heartbeat and the set-point stream go out only while the
+controller beats, and a stalled controller is cancelled and every vehicle landed.
 ``dry_run`` starts the simulator in the same process with homes from the mission; everything
 else is the same path.
 """
@@ -22,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial.distance import pdist
 
 from .engine import Engine
 from .frames import Geodetic, enu_to_geodetic, mission_to_vehicle_ned, vehicle_ned_to_mission
@@ -29,6 +34,7 @@ from .link import Link, LinkError, MavCodec, create_link
 from .metrics import j_opt
 from .mission import Mission
 from .planner import final_j, history_metrics
+from .states import LagDetector, VehicleStateMachine, VState, Watchdog
 from .telemetry import TelemetryCache
 from .tlog import TlogWriter
 from .vehicle import Clock, CommandError, MavlinkVehicle
@@ -61,7 +67,10 @@ class FlightOptions:
     takeoff_alt_m: float = 5.0
     """First climb (dimension 3; dimension 2 climbs to the target altitude)."""
     progress: Any = None
-    """Called with (iteration, total, info dict) after every iteration."""
+    """Called with (iteration, total, info dict) after every iteration; may return an awaitable,
+    which the controller awaits (a slow one stalls the controller and trips its watchdog)."""
+    monitor: Any = None
+    """Called with :meth:`status` snapshots (a dict) about 4 times a wall second: the dashboard."""
     sim_faults: dict[int, Any] = field(default_factory=dict)
 
 
@@ -90,7 +99,24 @@ class _Flight:
         self.stop = asyncio.Event()
         """Set by Ctrl-C / SIGTERM: the loop ends and every vehicle lands."""
         self.stopped_by: str | None = None
-        self._mode_retry: dict[int, float] = {}
+        self.machines = {aid: VehicleStateMachine(aid, LOST_AFTER_S) for aid in self.ids}
+        # three iteration periods, and at least a wall second: a sped-up dry run turns the event
+        # loop's wall-time jitter into long mission-time gaps
+        self.watchdog = Watchdog(max(3.0 * mission.timing.iteration_period_s, self.clock.speedup))
+        self.stalled = asyncio.Event()
+        """Set by the supervisor when the armed watchdog times out."""
+        self.lag = LagDetector(len(self.ids))
+        self.phase = "starting"
+        self.iteration = 0
+        self.total = opts.iterations or mission.controller.iterations
+        self.j_now: float | None = None
+        self.j_opt_n: float | None = None
+        self.min_sep_m: float | None = None
+        self.commanded: dict[int, np.ndarray] = {}
+        self.active = np.zeros(len(self.ids), dtype=bool)
+        self.history: list[np.ndarray] = []
+        self.js: list[float] = []
+        self.engine: Engine | None = None
 
     def event(self, kind: str, **info: Any) -> None:
         e = {"t": round(self.clock.now(), 3), "event": kind, **info}
@@ -142,14 +168,18 @@ class _Flight:
     async def heartbeat(self) -> None:
         hb = ("heartbeat", {"type": 6, "autopilot": 8, "base_mode": 0, "custom_mode": 0, "system_status": 4})
         while True:
-            for link in self.links.values():
-                with contextlib.suppress(LinkError, OSError):
-                    link.send(hb)
+            if self.watchdog.healthy(self.clock.now()):
+                for link in self.links.values():
+                    with contextlib.suppress(LinkError, OSError):
+                        link.send(hb)
             await self.clock.sleep(1.0)
 
     async def stream(self) -> None:
         period = 1.0 / self.m.timing.setpoint_rate_hz
         while True:
+            if not self.watchdog.healthy(self.clock.now()):
+                await self.clock.sleep(period)
+                continue
             for aid in list(self.streaming):
                 t = self.targets_ned.get(aid)
                 if t is not None and aid not in self.lost:
@@ -262,72 +292,129 @@ class _Flight:
             raise FlightError([f"only {len(flying)} of {len(self.ids)} vehicles took off"])
         return flying
 
+    # -- the supervisor ----------------------------------------------------------------------
+    async def supervise(self) -> None:
+        """Every 0.2 mission s: the state machines, the watchdog; the monitor ~4 times a wall s."""
+        shown = -math.inf
+        while True:
+            now = self.clock.now()
+            for k, aid in enumerate(self.ids):
+                m = self.machines[aid]
+                tr = m.update(self.cache.vehicles.get(aid), now)
+                if tr is None:
+                    continue
+                old, new = tr
+                self.event("state", vehicle=aid, old=old.value, new=new.value)
+                if new is VState.LOST:
+                    self.lost.add(aid)
+                    self.streaming.discard(aid)
+                    v = self.cache.vehicles.get(aid)
+                    self.event("vehicle_lost", vehicle=aid, silent_s=round(v.age(now), 1) if v else None)
+                elif new is VState.FAILSAFE and self.active[k] and m.requested == "control":
+                    # the autopilot (or a pilot) took it: it leaves the MBC set and is not fought
+                    self.active[k] = False
+                    self.streaming.discard(aid)
+                    v = self.cache.vehicles.get(aid)
+                    self.event("vehicle_failsafe", vehicle=aid, mode=v.mode if v else None,
+                               system_status=v.system_status if v else None)
+            if not self.watchdog.healthy(now) and not self.stalled.is_set():
+                self.event("controller_stalled", silent_s=round(now - self.watchdog.last_beat, 1), iteration=self.iteration)
+                self.stalled.set()
+            if self.opts.monitor is not None and time.monotonic() - shown >= 0.25:
+                shown = time.monotonic()
+                self.opts.monitor(self.status())
+            await self.clock.sleep(0.2)
+
+    def status(self) -> dict[str, Any]:
+        """A snapshot for the dashboard: the flight and a row per vehicle (plain data)."""
+        now = self.clock.now()
+        rows = []
+        for k, aid in enumerate(self.ids):
+            v = self.cache.vehicles.get(aid)
+            pos = self.enu(aid)
+            tgt = self.commanded.get(aid)
+            err = self.lag.error_m[k]
+            rows.append({
+                "id": aid, "backend": "mavlink", "state": self.machines[aid].state.value,
+                "mode": v.mode if v else None, "armed": bool(v.armed) if v else None,
+                "active": bool(self.active[k]), "lagging": bool(self.lag.lagging[k]),
+                "pos_enu": None if pos is None else [round(float(x), 2) for x in pos],
+                "target_enu": None if tgt is None else [round(float(x), 2) for x in tgt],
+                "tracking_m": None if not np.isfinite(err) else round(float(err), 2),
+                "battery_pct": v.battery_pct if v else None,
+                "link_age_s": None if v is None or v.last_heard_t is None else round(v.age(now), 2),
+            })
+        jr = None if self.j_now is None or not self.j_opt_n else self.j_now / self.j_opt_n
+        return {"mission": self.m.display_name, "phase": self.phase, "t": round(now, 1), "iteration": self.iteration,
+                "total": self.total, "j": self.j_now, "j_ratio": jr, "min_separation_m": self.min_sep_m,
+                "active": int(self.active.sum()), "vehicles": rows, "events": self.events[-5:]}
+
     # -- the loop ----------------------------------------------------------------------------
     async def mbc(self, flying: list[int]) -> dict[str, Any]:
-        engine = Engine(self.m)
+        """The closed loop. Keeps its history on ``self`` so a cancelled loop still has a record."""
+        engine = self.engine = Engine(self.m)
         n = len(self.ids)
-        iters = self.opts.iterations or self.m.controller.iterations
+        iters = self.total
         period = self.m.timing.iteration_period_s
-        history: list[np.ndarray] = []
-        js: list[float] = []
-        active = np.array([aid in flying for aid in self.ids])
+        self.active[:] = [aid in flying for aid in self.ids]
+        self.j_opt_n = j_opt(engine.grid, int(self.active.sum())).value
+        for aid in flying:
+            self.machines[aid].request("control")
         last = np.array([self.agents[k].start for k in range(n)], dtype=float)
+        self.phase = "mbc"
+        self.watchdog.arm(self.clock.now())
         t_next = self.clock.now()
         for it in range(iters):
+            self.watchdog.beat(self.clock.now())
             if self.stop.is_set():
                 self.event("operator_stop", iteration=it, signal=self.stopped_by)
                 break
+            active = self.active
             pos = last.copy()
             for k, aid in enumerate(self.ids):
-                v = self.cache.vehicles.get(aid)
-                if active[k] and v is not None and v.age(self.clock.now()) > LOST_AFTER_S:
+                if active[k] and aid in self.lost:
                     active[k] = False
-                    self.lost.add(aid)
-                    self.event("vehicle_lost", vehicle=aid, silent_s=round(v.age(self.clock.now()), 1))
                 p = self.enu(aid)
                 if p is not None:
                     pos[k] = p
             last = pos
             if not active.any():
                 raise FlightError(["every vehicle was lost"])
-            self._watch_modes(active)
             r = engine.step(pos, active)
             for k, aid in enumerate(self.ids):
                 if active[k]:
                     self.targets_ned[aid] = self.ned(aid, r.targets[k])
-            history.append(pos)
-            js.append(r.j_total)
+                    self.commanded[aid] = r.targets[k]
+            started, caught = self.lag.update(pos, r.targets, active)
+            for k in started:
+                self.event("lagging", vehicle=self.ids[k], error_m=round(float(self.lag.error_m[k]), 2), iteration=it)
+            for k in caught:
+                self.event("caught_up", vehicle=self.ids[k], iteration=it)
+            self.history.append(pos)
+            self.js.append(r.j_total)
+            if active.sum() >= 2:
+                self.min_sep_m = float(pdist(pos[active]).min())
+            self.iteration, self.j_now = it + 1, r.j_total
             rec = {"iteration": it, "t": round(self.clock.now(), 3), "measured_enu": np.round(pos, 4).tolist(),
                    "commanded_enu": np.round(r.targets, 4).tolist(), "j": r.j, "j_alt": r.j_alt, "sigma": r.sigma.tolist(),
                    "a": r.a, "c": r.c, "active": [self.ids[k] for k in np.flatnonzero(active)], "events": r.events}
             self.jsonl.write(json.dumps(rec) + "\n")
             if self.opts.progress:
-                self.opts.progress(it + 1, iters, {"j": r.j_total, "active": int(active.sum())})
+                ret = self.opts.progress(it + 1, iters, {"j": r.j_total, "active": int(active.sum())})
+                if asyncio.iscoroutine(ret) or isinstance(ret, asyncio.Future):
+                    await ret
             t_next += period
             with contextlib.suppress(asyncio.TimeoutError):
                 await asyncio.wait_for(self.stop.wait(), max(0.0, t_next - self.clock.now()) / self.clock.speedup)
-        final = np.array([self.enu(aid) if self.enu(aid) is not None else last[k] for k, aid in enumerate(self.ids)])
-        history.append(final)
-        return {"history": np.array(history), "j": js, "engine": engine, "active": active}
+        return self.result()
 
-    def _watch_modes(self, active: np.ndarray) -> None:
-        """Report vehicles that left OFFBOARD / GUIDED (a failsafe, a pilot) and ask once a few
-        seconds to have them back; they stay in the set, holding where they are meanwhile."""
-        now = self.clock.now()
-        for k, aid in enumerate(self.ids):
-            v = self.cache.vehicles.get(aid)
-            if not active[k] or v is None or v.mode in ("OFFBOARD", "GUIDED"):
-                continue
-            if now - self._mode_retry.get(aid, -math.inf) < 5.0:
-                continue
-            self._mode_retry[aid] = now
-            self.event("left_offboard", vehicle=aid, mode=v.mode)
-
-            async def back(aid: int = aid) -> None:
-                with contextlib.suppress(CommandError, LinkError):
-                    await self.vehicles[aid].set_mode("OFFBOARD")
-
-            self._tasks.append(asyncio.create_task(back(), name=f"offboard-{aid}"))
+    def result(self) -> dict[str, Any]:
+        """The loop's record so far, closed with the positions measured now."""
+        assert self.engine is not None
+        last = self.history[-1] if self.history else np.array([a.start for a in self.agents], dtype=float)
+        final = np.array([p if (p := self.enu(aid)) is not None else last[k] for k, aid in enumerate(self.ids)])
+        return {"history": np.array(self.history + [final]), "j": list(self.js), "engine": self.engine,
+                "active": self.active.copy()}
 
     async def land_all(self, reason: str, action: str = "land") -> bool:
         """End the flight: ``land`` in place, ``rtl`` (return and land) or ``hold``.
@@ -336,8 +423,12 @@ class _Flight:
         whether every one is holding).
         """
         self.event("end_action", action=action, reason=reason)
+        self.phase = "landing" if action != "hold" else "holding"
+        self.watchdog.disarm()
         self.streaming.clear()
         targets = [aid for aid in self.ids if aid in self.vehicles and aid not in self.lost]
+        for aid in targets:
+            self.machines[aid].request(action)
 
         async def one(aid: int) -> None:
             veh = self.vehicles[aid]
@@ -371,7 +462,12 @@ class _Flight:
             **metrics,
             "lloyd_converged_iteration_5pct": None,
             "wall_s": wall_s, "per_iteration_ms": None,
-            "landed_all": landed, "lost": sorted(self.lost), "events": self.events, "source": "telemetry",
+            "landed_all": landed, "lost": sorted(self.lost),
+            "failsafe": sorted({e["vehicle"] for e in self.events if e["event"] == "vehicle_failsafe"}),
+            "lagging": sorted({e["vehicle"] for e in self.events if e["event"] == "lagging"}),
+            "controller_stalled": self.stalled.is_set(),
+            "final_states": {str(aid): self.machines[aid].state.value for aid in self.ids},
+            "events": self.events, "source": "telemetry",
         }
 
     async def close(self) -> None:
@@ -425,17 +521,37 @@ async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], Pa
             raise FlightError([str(e)]) from None
         f._tasks.append(asyncio.create_task(f.heartbeat(), name="gcs-heartbeat"))
         f._tasks.append(asyncio.create_task(f.stream(), name="setpoint-stream"))
+        f._tasks.append(asyncio.create_task(f.supervise(), name="supervisor"))
+        f.phase = "discovery"
         found = await f.discover()
+        f.phase = "preflight"
         ok = await f.preflight(found)
+        f.phase = "takeoff"
         flying = await f.takeoff(ok)
         f.event("mbc_start", vehicles=flying)
+        loop_task = asyncio.create_task(f.mbc(flying), name="mbc-controller")
+        stall = asyncio.create_task(f.stalled.wait(), name="watchdog")
         try:
-            res = await f.mbc(flying)
+            await asyncio.wait({loop_task, stall}, return_when=asyncio.FIRST_COMPLETED)
+            if loop_task.done():
+                res = loop_task.result()
+            else:  # the controller stopped beating: cancel it, keep what it recorded
+                loop_task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await loop_task
+                res = f.result()
         finally:
-            if f.stop.is_set() or res is None:
-                landed = await f.land_all("operator stop" if f.stop.is_set() else "error", "land")
+            stall.cancel()
+            if not loop_task.done():
+                loop_task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await loop_task
+            if f.stop.is_set() or f.stalled.is_set() or res is None:
+                why = "operator stop" if f.stop.is_set() else "controller stalled" if f.stalled.is_set() else "error"
+                landed = await f.land_all(why, "land")
             else:
                 landed = await f.land_all("end of mission", mission.end_action)
+            f.phase = "done"
         summary = f.summary(res, landed, time.monotonic() - t0)
         summary["stopped_by"] = f.stopped_by
         (f.dir / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")

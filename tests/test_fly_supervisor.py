@@ -1,0 +1,117 @@
+"""The flight's supervisor against simulated vehicles over UDP: the controller watchdog tied to the
+ground-station heartbeat, lag reports, and a failsafe vehicle leaving the MBC set."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+
+import yaml
+from conftest import MISSIONS
+
+from mbc_gcs.flight import FlightOptions, fly
+from mbc_gcs.mission import load_mission
+from sim.server import Faults
+
+
+def _mission(tmp_path: Path, iterations: int) -> Path:
+    raw = yaml.safe_load((MISSIONS / "4agents.yaml").read_text())
+    raw["controller"]["iterations"] = iterations
+    p = tmp_path / "m.yaml"
+    p.write_text(yaml.safe_dump(raw))
+    return p
+
+
+async def test_a_stalled_controller_silences_the_heartbeat_and_everyone_lands(tmp_path: Path) -> None:
+    hang = asyncio.Event()
+
+    def progress(it: int, total: int, info: dict[str, object]) -> object:
+        if it == 15:
+            return hang.wait()  # the controller never comes back from this iteration
+        return None
+
+    m = load_mission(_mission(tmp_path, 100))
+    summary, run = await fly(m, FlightOptions(dry_run=True, speedup=25, logs=tmp_path / "logs", progress=progress))
+    assert summary["controller_stalled"] is True
+    assert summary["iterations"] == 15
+    assert summary["landed_all"] is True
+    kinds = [e["event"] for e in summary["events"]]
+    stalled = next(e for e in summary["events"] if e["event"] == "controller_stalled")
+    land = next(e for e in summary["events"] if e["event"] == "end_action")
+    assert land["reason"] == "controller stalled" and kinds.index("controller_stalled") < kinds.index("end_action")
+    # detected after the watchdog's time-out: three periods, at least a wall second (25 mission s at 25x)
+    assert 25.0 <= stalled["silent_s"] < 30.0
+    assert summary["final_states"] == {"1": "landed", "2": "landed", "3": "landed", "4": "landed"}
+    assert len((run / "iterations.jsonl").read_text().splitlines()) == 15
+
+
+async def test_heartbeat_and_setpoints_go_out_only_while_the_controller_beats(tmp_path: Path) -> None:
+    from mbc_gcs.flight import _Flight
+
+    class Capture:
+        def __init__(self) -> None:
+            self.sent: list[str] = []
+
+        def send(self, spec: tuple[str, dict[str, object]]) -> None:
+            self.sent.append(spec[0])
+
+        async def close(self) -> None:
+            pass
+
+    class Veh:
+        def __init__(self, link: Capture) -> None:
+            self.link = link
+
+        def send_position_ned(self, n: float, e: float, d: float) -> None:
+            self.link.sent.append("set_position_target_local_ned")
+
+    m = load_mission(_mission(tmp_path, 10))
+    f = _Flight(m, FlightOptions(dry_run=True, speedup=50, logs=tmp_path / "logs"))
+    try:
+        link = Capture()
+        f.links = {"x": link}  # type: ignore[dict-item]
+        f.vehicles = {1: Veh(link)}  # type: ignore[dict-item]
+        f.targets_ned[1] = (0.0, 0.0, -5.0)
+        f.streaming.add(1)
+        tasks = [asyncio.create_task(f.heartbeat()), asyncio.create_task(f.stream())]
+        f.watchdog.arm(f.clock.now())
+        await asyncio.sleep(0.2)  # 10 mission s, beating
+        f.watchdog.beat(f.clock.now())
+        beating = list(link.sent)
+        assert beating.count("heartbeat") >= 5 and beating.count("set_position_target_local_ned") >= 50
+        await asyncio.sleep(1.5)  # the beat stops: silent once the time-out (50 mission s) is past
+        link.sent.clear()
+        await asyncio.sleep(0.3)
+        assert link.sent == []
+        f.watchdog.disarm()  # the landing supervisor takes over: the heartbeat is back
+        await asyncio.sleep(0.1)
+        assert "heartbeat" in link.sent
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+    finally:
+        await f.close()
+
+
+async def test_a_vehicle_that_follows_late_is_reported_lagging(tmp_path: Path) -> None:
+    m = load_mission(_mission(tmp_path, 60))
+    # 0.2 wall s each way at 25x: its set-points arrive 5 mission s late, its telemetry too
+    opts = FlightOptions(dry_run=True, speedup=25, logs=tmp_path / "logs", sim_faults={2: Faults(latency_s=0.2)})
+    summary, _ = await fly(m, opts)
+    assert summary["lagging"] == [3]
+    assert summary["landed_all"] and summary["lost"] == []
+
+
+async def test_a_failsafe_vehicle_leaves_the_set_and_is_not_fought(tmp_path: Path) -> None:
+    m = load_mission(_mission(tmp_path, 100))
+    opts = FlightOptions(dry_run=True, speedup=25, logs=tmp_path / "logs", sim_faults={3: Faults(low_battery_at=60.0)})
+    summary, run = await fly(m, opts)
+    assert summary["failsafe"] == [4]
+    ev = next(e for e in summary["events"] if e["event"] == "vehicle_failsafe")
+    assert ev["vehicle"] == 4 and ev["mode"] == "RTL"
+    recs = [json.loads(line) for line in (run / "iterations.jsonl").read_text().splitlines()]
+    assert len(recs) == 100 and recs[-1]["active"] == [1, 2, 3]
+    after = [r for r in recs if r["t"] > ev["t"] + 1.5]
+    assert after and all(4 not in r["active"] for r in after)  # not re-added
+    assert summary["landed_all"] and summary["final_states"]["4"] == "landed"
