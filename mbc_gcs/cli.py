@@ -77,7 +77,8 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument("--iterations", type=int, help="override the mission's iteration count")
     fly.add_argument("--min-agents", type=int, help="proceed with at least this many healthy vehicles")
     fly.add_argument("--logs", default="logs", metavar="DIR", help="where the run's log folder goes (default logs/)")
-    fly.add_argument("--no-tui", action="store_true", help="plain log lines instead of a live dashboard (the dashboard is not built yet: output is plain lines either way)")
+    fly.add_argument("--no-tui", action="store_true", help="plain log lines instead of the live dashboard (the default on a terminal; "
+                     "plain lines whenever stdout is not a terminal)")
     fly.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (32 bytes, or 64 hex digits)")
 
     la = sub.add_parser("land-all", help="land every vehicle of a mission now (from another terminal)",
@@ -300,10 +301,21 @@ def cmd_fly(args: argparse.Namespace) -> int:
             every[0] = it
             print(f"iteration {it}/{total}: J {info['j']:.1f} m^2, {info['active']} vehicles", file=sys.stderr, flush=True)
 
+    tui = sys.stdout.isatty() and not args.no_tui
+    dash: Any = None
+    if tui:
+        from .dashboard import Dashboard
+
+        dash = Dashboard()
     opts = FlightOptions(dry_run=args.dry_run, speedup=args.speedup, logs=Path(args.logs), min_agents=args.min_agents,
-                         iterations=args.iterations, signing_key=key, progress=progress)
+                         iterations=args.iterations, signing_key=key, progress=None if tui else progress,
+                         monitor=dash.update if dash is not None else None)
     try:
-        summary, logdir = asyncio.run(fly(mission, opts))
+        if dash is not None:
+            with dash:
+                summary, logdir = asyncio.run(fly(mission, opts))
+        else:
+            summary, logdir = asyncio.run(fly(mission, opts))
     except FlightError as e:
         for line in e.args[0] if e.args and isinstance(e.args[0], list) else [str(e)]:
             print(f"error: {line}", file=sys.stderr)

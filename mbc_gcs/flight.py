@@ -332,8 +332,8 @@ class _Flight:
         for k, aid in enumerate(self.ids):
             v = self.cache.vehicles.get(aid)
             pos = self.enu(aid)
-            tgt = self.commanded.get(aid)
-            err = self.lag.error_m[k]
+            tgt = self.commanded.get(aid) if self.phase == "mbc" else None
+            err = self.lag.error_m[k] if self.phase == "mbc" else math.nan
             rows.append({
                 "id": aid, "backend": "mavlink", "state": self.machines[aid].state.value,
                 "mode": v.mode if v else None, "armed": bool(v.armed) if v else None,
