@@ -115,3 +115,61 @@ async def test_a_failsafe_vehicle_leaves_the_set_and_is_not_fought(tmp_path: Pat
     after = [r for r in recs if r["t"] > ev["t"] + 1.5]
     assert after and all(4 not in r["active"] for r in after)  # not re-added
     assert summary["landed_all"] and summary["final_states"]["4"] == "landed"
+
+
+async def test_with_signing_on_unsigned_commands_injected_mid_flight_are_ignored(tmp_path: Path, monkeypatch) -> None:
+    import os
+
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from sim.server import FleetServer
+
+    servers: list[FleetServer] = []
+    start = FleetServer.start
+
+    async def spy(self: FleetServer) -> None:
+        servers.append(self)
+        await start(self)
+
+    monkeypatch.setattr(FleetServer, "start", spy)
+    key = os.urandom(32)
+    injected: dict[str, int] = {"frames": 0}
+    rejected_before: list[int] = []
+
+    def attack(it: int, total: int, info: dict[str, object]) -> None:
+        """A third party on the link, posing as the ground station (sysid 255), unsigned."""
+        if it not in (10, 11, 12):
+            return
+        import socket
+
+        (srv,) = servers
+        if not rejected_before:
+            rejected_before.extend(c.rejected + c.mav.signing.unsigned_count for c in srv.codecs)
+        mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+        frames = []
+        for sysid in range(1, 5):
+            frames += [
+                mav.command_long_encode(sysid, 1, 400, 0, 0.0, 21196.0, 0, 0, 0, 0, 0).pack(mav),  # force disarm
+                mav.command_long_encode(sysid, 1, 21, 0, 0, 0, 0, 0, 0, 0, 0).pack(mav),  # land
+                mav.set_position_target_local_ned_encode(0, sysid, 1, 1, 0b110111111000, 0.0, 0.0, -150.0,
+                                                         0, 0, 0, 0, 0, 0, 0, 0).pack(mav),  # out of the fence
+            ]
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for port in srv.ports:
+                for f in frames:
+                    s.sendto(f, ("127.0.0.1", port))
+                    injected["frames"] += 1
+
+    m = load_mission(_mission(tmp_path, 40))
+    summary, run = await fly(m, FlightOptions(dry_run=True, speedup=25, logs=tmp_path / "logs", signing_key=key,
+                                              progress=attack))
+    (srv,) = servers
+    assert injected["frames"] == 3 * 4 * 3 * 4
+    after = [c.rejected + c.mav.signing.unsigned_count for c in srv.codecs]
+    assert all(a - b >= 9 for a, b in zip(after, rejected_before)), (rejected_before, after)  # every frame dropped
+    # nobody disarmed, landed or left OFFBOARD before the end of the mission; all 40 iterations flown
+    assert summary["iterations"] == 40 and summary["failsafe"] == [] and summary["lost"] == []
+    end = next(e["t"] for e in summary["events"] if e["event"] == "end_action")
+    early = [e for e in summary["events"] if e["event"] == "state" and e["t"] < end and e["old"] == "offboard"]
+    assert early == []
+    assert summary["landed_all"] and summary["geofence_violations"] == 0
