@@ -47,6 +47,13 @@ LOST_AFTER_S = 3.0
 """A vehicle silent this long [mission s] is lost and leaves the MBC set."""
 
 
+STREAMS_HZ = {32: 20.0, 33: 5.0, 30: 5.0, 85: 1.0, 242: 1.0, 245: 2.0, 1: 1.0, 49: 1.0}
+"""The telemetry a flight asks each vehicle for [Hz by message id]: LOCAL_POSITION_NED 20,
+GLOBAL_POSITION_INT 5, ATTITUDE 5, POSITION_TARGET_LOCAL_NED 1, HOME_POSITION 1,
+EXTENDED_SYS_STATE 2, SYS_STATUS 1, GPS_GLOBAL_ORIGIN 1 (PX4 sends several of these at 50 Hz
+by default; a fleet does not need it)."""
+
+
 class FlightError(Exception):
     """The flight cannot start or go on (listed reasons)."""
 
@@ -175,17 +182,22 @@ class _Flight:
             await self.clock.sleep(1.0)
 
     async def stream(self) -> None:
+        """The set-point stream: every vehicle's latest target at ``setpoint_rate_hz``, on an
+        absolute schedule (no drift; after a stall it resynchronises instead of bursting)."""
         period = 1.0 / self.m.timing.setpoint_rate_hz
+        t_next = self.clock.now()
         while True:
-            if not self.watchdog.healthy(self.clock.now()):
-                await self.clock.sleep(period)
-                continue
-            for aid in list(self.streaming):
-                t = self.targets_ned.get(aid)
-                if t is not None and aid not in self.lost:
-                    with contextlib.suppress(LinkError, OSError, ValueError):
-                        self.vehicles[aid].send_position_ned(*t)
-            await self.clock.sleep(period)
+            if self.watchdog.healthy(self.clock.now()):
+                for aid in list(self.streaming):
+                    t = self.targets_ned.get(aid)
+                    if t is not None and aid not in self.lost:
+                        with contextlib.suppress(LinkError, OSError, ValueError):
+                            self.vehicles[aid].send_position_ned(*t)
+            t_next += period
+            now = self.clock.now()
+            if t_next < now - period:
+                t_next = now
+            await self.clock.sleep(t_next - now)
 
     async def discover(self) -> list[int]:
         deadline = self.clock.now() + 30.0
@@ -210,7 +222,7 @@ class _Flight:
 
     async def preflight(self, found: list[int]) -> list[int]:
         for aid in found:
-            await self.vehicles[aid].request_streams({32: 20.0, 33: 5.0, 242: 1.0, 245: 2.0, 1: 1.0, 49: 1.0})
+            await self.vehicles[aid].request_streams(STREAMS_HZ)
         deadline = self.clock.now() + 30.0
         problems: dict[int, str] = {}
         fence = self.m.geofence_box()

@@ -133,8 +133,11 @@ def make_server(args: argparse.Namespace) -> FleetServer:
         layout = "ardupilot" if vehicles[0].autopilot == "ardupilot" else "px4"
     key = read_key(args.signing_key) if args.signing_key else None
     faults = {i: Faults(packet_loss=args.packet_loss) for i in range(len(vehicles))} if args.packet_loss else None
-    return FleetServer(FleetConfig(vehicles, wind=wind), layout=layout, speedup=args.speedup,
-                       base_port=args.base_port, signing_key=key, faults=faults)
+    try:
+        cfg = FleetConfig(vehicles, wind=wind)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    return FleetServer(cfg, layout=layout, speedup=args.speedup, base_port=args.base_port, signing_key=key, faults=faults)
 
 
 async def run(args: argparse.Namespace) -> int:

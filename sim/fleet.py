@@ -46,6 +46,15 @@ class FleetConfig:
     """Perfect tracking (a fast test double) instead of the dynamics."""
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        ids = [v.sysid for v in self.vehicles]
+        bad = [i for i in ids if not 1 <= i <= 254]
+        if bad:
+            raise ValueError(f"MAVLink system ids are 1-254 (255 is the ground station's): {bad[:5]}")
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        if dup:
+            raise ValueError(f"system ids used twice: {dup[:5]}")
+
 
 class Fleet:
     """N vehicles stepped together.

@@ -50,3 +50,12 @@ def test_homes_from_a_mission_follow_the_enu_starts() -> None:
     sid, ap, lat, lon, alt = homes[2]
     assert abs(lat - lat0) < 1e-9 and (lon - lon0) * 111_320 * 0.6764 == pytest.approx(125, abs=0.5)
     assert ap == "px4" and alt == 488.0
+
+
+def test_more_vehicles_than_mavlink_ids_is_a_clear_error() -> None:
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "sim", "--count", "300", "--duration", "1"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    assert "system ids are 1-254" in proc.stderr and "Traceback" not in proc.stderr
