@@ -44,7 +44,7 @@ __all__ = ("FlightError", "FlightOptions", "fly")
 log = logging.getLogger("mbc_gcs").getChild("flight")
 
 LOST_AFTER_S = 3.0
-"""A vehicle silent this long [mission s] is lost and leaves the MBC set."""
+"""A vehicle silent this long [mission s; at least a wall second] is lost and leaves the MBC set."""
 
 
 STREAMS_HZ = {32: 20.0, 33: 5.0, 30: 5.0, 85: 1.0, 242: 1.0, 245: 2.0, 1: 1.0, 49: 1.0}
@@ -106,7 +106,10 @@ class _Flight:
         self.stop = asyncio.Event()
         """Set by Ctrl-C / SIGTERM: the loop ends and every vehicle lands."""
         self.stopped_by: str | None = None
-        self.machines = {aid: VehicleStateMachine(aid, LOST_AFTER_S) for aid in self.ids}
+        # a silence of LOST_AFTER_S mission seconds, and at least a wall second: at a dry run's
+        # speed-up a pause of the process (a garbage collection) is many mission seconds
+        self.lost_after_s = max(LOST_AFTER_S, self.clock.speedup)
+        self.machines = {aid: VehicleStateMachine(aid, self.lost_after_s) for aid in self.ids}
         # three iteration periods, and at least a wall second: a sped-up dry run turns the event
         # loop's wall-time jitter into long mission-time gaps
         self.watchdog = Watchdog(max(3.0 * mission.timing.iteration_period_s, self.clock.speedup))
@@ -160,7 +163,8 @@ class _Flight:
                 await link.open()
                 self.links[url] = link
             tel = self.cache.vehicles.get(aid)
-            self.vehicles[aid] = MavlinkVehicle(aid, self.links[url], tel, self.clock)  # type: ignore[arg-type]
+            self.vehicles[aid] = MavlinkVehicle(aid, self.links[url], tel, self.clock,  # type: ignore[arg-type]
+                                                command_timeout_s=0.15 if self.opts.dry_run else 0.5)
 
     def _on_message(self, msg: Any, now: float) -> None:
         v = self.cache.feed(msg, self.clock.to_mission(now))
@@ -222,11 +226,18 @@ class _Flight:
 
     async def preflight(self, found: list[int]) -> list[int]:
         for aid in found:
-            await self.vehicles[aid].request_streams(STREAMS_HZ)
+            await self.vehicles[aid].request_streams(STREAMS_HZ, wait=False)
         deadline = self.clock.now() + 30.0
         problems: dict[int, str] = {}
         fence = self.m.geofence_box()
+        asked = self.clock.now()
         while self.clock.now() < deadline:
+            if self.clock.now() - asked > 2.0:  # lost requests: ask the silent ones again
+                asked = self.clock.now()
+                for aid in found:
+                    v = self.cache.vehicles.get(aid)
+                    if v is not None and (v.pos_ned is None or v.origin is None or v.landed_state is None):
+                        await self.vehicles[aid].request_streams(STREAMS_HZ, wait=False)
             problems = {}
             for aid in self.ids:
                 v = self.cache.vehicles.get(aid)
@@ -437,20 +448,34 @@ class _Flight:
         self.event("end_action", action=action, reason=reason)
         self.phase = "landing" if action != "hold" else "holding"
         self.watchdog.disarm()
-        self.streaming.clear()
         targets = [aid for aid in self.ids if aid in self.vehicles and aid not in self.lost]
         for aid in targets:
             self.machines[aid].request(action)
+            p = self.enu(aid)
+            if aid in self.streaming and p is not None:
+                self.targets_ned[aid] = self.ned(aid, p)  # brake: hold where it is until the command is taken
 
         async def one(aid: int) -> None:
             veh = self.vehicles[aid]
-            with contextlib.suppress(CommandError, LinkError):
-                if action == "rtl":
-                    await veh.command(20, check=False)
-                elif action == "hold":
-                    await veh.set_mode("HOLD")
-                else:
-                    await veh.land()
+            try:
+                for attempt in range(5):
+                    try:
+                        if action == "rtl":
+                            await veh.command(20)
+                        elif action == "hold":
+                            await veh.set_mode("HOLD")
+                        else:
+                            await veh.land()
+                        return
+                    except (CommandError, LinkError) as e:
+                        if attempt == 4:
+                            self.event("end_action_failed", vehicle=aid, action=action, reason=str(e))
+                        else:
+                            await self.clock.sleep(0.5)
+            finally:
+                # the set-points stop once the vehicle took the command (or gave up: its
+                # offboard-loss failsafe then acts)
+                self.streaming.discard(aid)
 
         await asyncio.gather(*(one(a) for a in targets))
         if action == "hold":

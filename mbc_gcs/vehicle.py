@@ -72,8 +72,12 @@ class MavlinkVehicle:
         clock: mission time.
     """
 
-    def __init__(self, sysid: int, link: Link, telemetry: VehicleTelemetry, clock: Clock) -> None:
+    def __init__(self, sysid: int, link: Link, telemetry: VehicleTelemetry, clock: Clock,
+                 command_timeout_s: float = 0.5) -> None:
         self.sysid = sysid
+        self.command_timeout_s = command_timeout_s
+        """Wait per command try [s, wall]: covers a radio link's round trip; a dry run on
+        127.0.0.1 uses less, so a lost packet does not cost many accelerated seconds."""
         self.link = link
         self.tel = telemetry
         self.clock = clock
@@ -96,7 +100,7 @@ class MavlinkVehicle:
         """Send one message to this vehicle."""
         self.link.send(spec, sysid=self.sysid)
 
-    async def command(self, command: int, *params: float, timeout_s: float = 0.5, retries: int = 5,
+    async def command(self, command: int, *params: float, timeout_s: float | None = None, retries: int = 5,
                       in_progress_timeout_s: float = 3.0, check: bool = True) -> int:
         """COMMAND_LONG with acknowledgement and resends.
 
@@ -104,7 +108,7 @@ class MavlinkVehicle:
             command: MAV_CMD id.
             params: up to 7 parameters (missing ones are 0).
             timeout_s: wait per try [s, wall clock: it covers the link's latency, which a dry
-                run's speed-up does not shorten].
+                run's speed-up does not shorten]; default ``command_timeout_s``.
             retries: tries in all.
             in_progress_timeout_s: wait after an IN_PROGRESS answer [s, wall clock].
             check: raise :class:`CommandError` unless the result is ACCEPTED.
@@ -123,7 +127,7 @@ class MavlinkVehicle:
             self.send(("command_long", {"target_system": self.sysid, "target_component": 1, "command": command,
                                         "confirmation": attempt, "param1": p[0], "param2": p[1], "param3": p[2],
                                         "param4": p[3], "param5": p[4], "param6": p[5], "param7": p[6]}))
-            wait = timeout_s
+            wait = self.command_timeout_s if timeout_s is None else timeout_s
             while True:
                 try:
                     result = await asyncio.wait_for(asyncio.shield(fut), wait)
@@ -146,10 +150,21 @@ class MavlinkVehicle:
             raise CommandError(f"vehicle {self.sysid}: command {command} {RESULT_NAMES.get(result, result)}")
         return result
 
-    async def request_streams(self, rates_hz: dict[int, float]) -> None:
-        """SET_MESSAGE_INTERVAL for each message id [Hz] (ArduPilot streams nothing unasked)."""
+    async def request_streams(self, rates_hz: dict[int, float], wait: bool = True) -> None:
+        """SET_MESSAGE_INTERVAL for each message id [Hz] (ArduPilot streams nothing unasked).
+
+        ``wait=False`` sends them all at once without waiting for the acknowledgements (every
+        answer is COMMAND_ACK for command 511, so they cannot be told apart anyway); the caller
+        checks that the streams arrive and asks again if not.
+        """
         for mid, hz in rates_hz.items():
-            await self.command(CMD_SET_MESSAGE_INTERVAL, mid, 1e6 / hz, check=False)
+            if wait:
+                await self.command(CMD_SET_MESSAGE_INTERVAL, mid, 1e6 / hz, check=False)
+            else:
+                self.send(("command_long", {"target_system": self.sysid, "target_component": 1,
+                                            "command": CMD_SET_MESSAGE_INTERVAL, "confirmation": 0, "param1": float(mid),
+                                            "param2": 1e6 / hz, "param3": 0.0, "param4": 0.0, "param5": 0.0,
+                                            "param6": 0.0, "param7": 0.0}))
 
     # -- dialects ----------------------------------------------------------------------------
     @property
