@@ -80,6 +80,8 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument("--no-tui", action="store_true", help="plain log lines instead of the live dashboard (the default on a terminal; "
                      "plain lines whenever stdout is not a terminal)")
     fly.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (32 bytes, or 64 hex digits)")
+    fly.add_argument("--on-stop", choices=("land", "rtl", "hold"),
+                     help="what every vehicle does on Ctrl-C / SIGTERM, after braking (default: the mission's stop_action, land)")
 
     la = sub.add_parser("land-all", help="land every vehicle of a mission now (from another terminal)",
                         description="Connect to every agent of the mission and command a landing in place.")
@@ -309,6 +311,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
         dash = Dashboard()
     opts = FlightOptions(dry_run=args.dry_run, speedup=args.speedup, logs=Path(args.logs), min_agents=args.min_agents,
                          iterations=args.iterations, signing_key=key, progress=None if tui else progress,
+                         stop_action=args.on_stop,
                          monitor=dash.update if dash is not None else None)
     try:
         if dash is not None:
@@ -325,11 +328,11 @@ def cmd_fly(args: argparse.Namespace) -> int:
     con = Console()
     summary.setdefault("per_iteration_ms", None)
     keys = ("j_ratio", "converged_iteration_5pct", "mean_path_m", "path_ratio", "min_separation_m",
-            "separation_violations", "obstacle_violations", "geofence_violations", "landed_all", "wall_s")
+            "separation_violations", "obstacle_violations", "geofence_violations", "end_action", "end_action_done", "landed_all", "wall_s")
     for k in keys:
         con.print(f"{k}: {_fmt(summary.get(k))}")
     con.print(f"log: {logdir}")
-    ok = summary.get("landed_all") and not (summary["separation_violations"] or summary["obstacle_violations"] or summary["geofence_violations"])
+    ok = summary.get("end_action_done") and not (summary["separation_violations"] or summary["obstacle_violations"] or summary["geofence_violations"])
     return EXIT_OK if ok else EXIT_FAILED
 
 

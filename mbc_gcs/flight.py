@@ -79,6 +79,9 @@ class FlightOptions:
     monitor: Any = None
     """Called with :meth:`status` snapshots (a dict) about 4 times a wall second: the dashboard."""
     sim_faults: dict[int, Any] = field(default_factory=dict)
+    stop_action: str | None = None
+    """On Ctrl-C / SIGTERM / a stalled controller: land, rtl or hold (default: the mission's
+    ``stop_action``)."""
 
 
 class _Flight:
@@ -127,6 +130,7 @@ class _Flight:
         self.history: list[np.ndarray] = []
         self.js: list[float] = []
         self.engine: Engine | None = None
+        self.final_action: str | None = None
 
     def event(self, kind: str, **info: Any) -> None:
         e = {"t": round(self.clock.now(), 3), "event": kind, **info}
@@ -446,6 +450,7 @@ class _Flight:
         whether every one is holding).
         """
         self.event("end_action", action=action, reason=reason)
+        self.final_action = action
         self.phase = "landing" if action != "hold" else "holding"
         self.watchdog.disarm()
         targets = [aid for aid in self.ids if aid in self.vehicles and aid not in self.lost]
@@ -487,7 +492,12 @@ class _Flight:
             await self.clock.sleep(0.5)
         return False
 
-    def summary(self, res: dict[str, Any], landed: bool, wall_s: float) -> dict[str, Any]:
+    def all_landed(self) -> bool:
+        """Every vehicle that is not lost is on the ground and disarmed."""
+        return all((v := self.cache.vehicles.get(a)) is not None and v.landed and not v.armed
+                   for a in self.ids if a in self.vehicles and a not in self.lost)
+
+    def summary(self, res: dict[str, Any], done: bool, wall_s: float) -> dict[str, Any]:
         hist = res["history"]
         engine: Engine = res["engine"]
         jo = j_opt(engine.grid, int(res["active"].sum())).value
@@ -499,7 +509,8 @@ class _Flight:
             **metrics,
             "lloyd_converged_iteration_5pct": None,
             "wall_s": wall_s, "per_iteration_ms": None,
-            "landed_all": landed, "lost": sorted(self.lost),
+            "end_action": self.final_action, "end_action_done": done, "landed_all": self.all_landed(),
+            "lost": sorted(self.lost),
             "failsafe": sorted({e["vehicle"] for e in self.events if e["event"] == "vehicle_failsafe"}),
             "lagging": sorted({e["vehicle"] for e in self.events if e["event"] == "lagging"}),
             "controller_stalled": self.stalled.is_set(),
@@ -585,7 +596,7 @@ async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], Pa
                     await loop_task
             if f.stop.is_set() or f.stalled.is_set() or res is None:
                 why = "operator stop" if f.stop.is_set() else "controller stalled" if f.stalled.is_set() else "error"
-                landed = await f.land_all(why, "land")
+                landed = await f.land_all(why, opts.stop_action or mission.stop_action)
             else:
                 landed = await f.land_all("end of mission", mission.end_action)
             f.phase = "done"

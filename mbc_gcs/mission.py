@@ -317,6 +317,8 @@ class Mission(_Model):
     safety: SafetySpec = Field(default_factory=SafetySpec)
     timing: TimingSpec = Field(default_factory=TimingSpec)
     end_action: Literal["land", "hold", "rtl"] = "land"
+    stop_action: Literal["land", "hold", "rtl"] = Field(
+        "land", description="What every vehicle does on Ctrl-C / SIGTERM or a stalled controller (after braking).")
 
     source: str | None = Field(None, exclude=True)
     """Path the mission was read from (not part of the file)."""

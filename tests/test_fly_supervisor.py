@@ -173,3 +173,22 @@ async def test_with_signing_on_unsigned_commands_injected_mid_flight_are_ignored
     early = [e for e in summary["events"] if e["event"] == "state" and e["t"] < end and e["old"] == "offboard"]
     assert early == []
     assert summary["landed_all"] and summary["geofence_violations"] == 0
+
+
+async def test_sigterm_with_stop_action_hold_brakes_and_holds(tmp_path: Path) -> None:
+    import os
+    import signal
+
+    def progress(it: int, total: int, info: dict[str, object]) -> None:
+        if it == 10:
+            os.kill(os.getpid(), signal.SIGTERM)  # the flight's handler takes it
+
+    m = load_mission(_mission(tmp_path, 100))
+    summary, run = await fly(m, FlightOptions(dry_run=True, speedup=25, logs=tmp_path / "logs", progress=progress,
+                                              stop_action="hold"))
+    assert summary["stopped_by"] == "SIGTERM" and summary["iterations"] <= 12
+    assert summary["end_action"] == "hold" and summary["end_action_done"] is True
+    assert summary["landed_all"] is False  # holding in the air, as asked
+    assert set(summary["final_states"].values()) == {"airborne"}
+    end = next(e for e in summary["events"] if e["event"] == "end_action")
+    assert end["reason"] == "operator stop"
