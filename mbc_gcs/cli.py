@@ -94,6 +94,33 @@ def _parser() -> argparse.ArgumentParser:
     kill.add_argument("--yes", action="store_true", help="do not ask")
     kill.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each vehicle's heartbeat")
 
+    rp = sub.add_parser(
+        "replay",
+        help="a flight's report from its log; --verify, --to URL, --refly",
+        description="Rebuild a flight's metrics and plots from its log directory (trajectories measured beside "
+        "commanded, J and J/J_opt, separation, tracking error, events) and print a summary. Works on a log "
+        "cut short by a crash. --verify re-runs the controller offline and checks the commanded set-points "
+        "match exactly (exit 1 if not); --to re-broadcasts the tlog as live MAVLink; --refly drives the "
+        "simulator's vehicle model with the recorded set-points.",
+    )
+    rp.add_argument("logdir", help="a run's folder, e.g. logs/20261213T040602Z-9agents")
+    rp.add_argument("--out", metavar="DIR", help="where the plots and report.json go (default LOGDIR/report)")
+    rp.add_argument("--no-plots", action="store_true", help="numbers only")
+    rp.add_argument("--json", action="store_true", help="print the report as JSON")
+    rp.add_argument("--verify", action="store_true", help="re-run the controller on the recorded positions and seed")
+    rp.add_argument("--to", metavar="URL", help="re-broadcast flight.tlog to URL (udpout://HOST:PORT, udpin://, tcp://)")
+    rp.add_argument("--speed", type=float, default=1.0, help="--to: pace factor over the recorded one (default 1)")
+    rp.add_argument("--start", type=float, metavar="T", help="--to: from T seconds after the tlog's start")
+    rp.add_argument("--end", type=float, metavar="T", help="--to: until T seconds after the tlog's start")
+    rp.add_argument("--all", action="store_true", help="--to: the ground station's own packets too")
+    rp.add_argument("--refly", action="store_true", help="drive the vehicle model with the recorded set-points and compare")
+    rp.add_argument("--wind", type=float, nargs=3, metavar=("N", "E", "D"), default=(0.0, 0.0, 0.0),
+                    help="--refly: wind [m/s, NED]")
+    lg = sub.add_parser("logs", help="list the runs in a logs folder", description="List the runs in logs/ "
+                        "(or DIR) with mission, date, agents, iterations, duration and outcome.")
+    lg.add_argument("dir", nargs="?", default="logs", help="the logs folder (default logs/)")
+    lg.add_argument("--json", action="store_true", help="print JSON")
+
     sim = sub.add_parser(
         "sim",
         help="run simulated vehicles standalone (any ground station can fly them)",
@@ -389,7 +416,192 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .replay import LogError, build_report, load_log, plot_report, scan_tlog
+
+    try:
+        flog = load_log(args.logdir)
+    except LogError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.to:
+        return _replay_to(args, flog)
+    if args.verify:
+        from .replay import verify
+
+        ok, msg = verify(flog)
+        for p in flog.problems:
+            print(f"note: {p}", file=sys.stderr)
+        print(("identical: " if ok else "DIFFERENT: ") + msg)
+        return EXIT_OK if ok else EXIT_FAILED
+    if args.refly:
+        return _replay_refly(args, flog)
+    scan = None
+    tl = flog.path / "flight.tlog"
+    if tl.exists():
+        try:
+            scan = scan_tlog(tl)
+        except OSError as e:
+            flog.problems.append(f"flight.tlog: cannot read ({e.strerror or e})")
+    else:
+        flog.problems.append("no flight.tlog")
+    rep = build_report(flog, scan)
+    out = Path(args.out) if args.out else flog.path / "report"
+    files: list[Path] = []
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        if not args.no_plots:
+            files = plot_report(flog, rep, out)
+        (out / "report.json").write_text(json.dumps(rep, indent=1, default=float) + "\n")
+        files.append(out / "report.json")
+    except OSError as e:
+        print(f"error: cannot write the report to {out}: {e.strerror or e}", file=sys.stderr)
+        return EXIT_FAILED
+    if args.json:
+        print(json.dumps(rep, indent=1, default=float))
+        return EXIT_OK
+    _print_report(flog, rep, files)
+    return EXIT_OK
+
+
+def _print_report(flog: Any, rep: dict[str, Any], files: list[Path]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    con.print(f"[bold]{rep.get('mission', '?')}[/bold]  {flog.path}")
+    con.print(f"log: {rep['end']}" + (f", {rep['iterations']} of {rep.get('planned_iterations')} iterations"
+                                      if rep.get("planned_iterations") else ""))
+    for p in rep["problems"]:
+        con.print(f"[yellow]note:[/yellow] {p}")
+    m = rep.get("metrics")
+    if m:
+        t = Table(title="metrics rebuilt from the log")
+        t.add_column("metric")
+        t.add_column("value", justify="right")
+        for k in ("j_ratio", "converged_iteration_5pct", "converged_iteration_1pct", "mean_path_m", "path_ratio",
+                  "min_separation_m", "separation_violations", "obstacle_violations", "geofence_violations"):
+            t.add_row(k, _fmt(m.get(k)))
+        con.print(t)
+        if flog.summary:
+            differ = [k for k, v in m.items() if k in flog.summary and flog.summary[k] != v]
+            con.print("identical to summary.json" if not differ else f"[yellow]differs from summary.json:[/yellow] {', '.join(differ)}")
+    if rep.get("vehicles"):
+        t = Table(title="per vehicle")
+        for c in ("id", "tracking mean [m]", "p95", "max", "path [m]", "active at end", "final state"):
+            t.add_column(c, justify="right")
+        for v in rep["vehicles"]:
+            t.add_row(str(v["id"]), _fmt(v["tracking_mean_m"], 3), _fmt(v["tracking_p95_m"], 3), _fmt(v["tracking_max_m"], 3),
+                      f"{v['path_m']:.1f}", "yes" if v["active_at_end"] else "no", str(v.get("final_state") or "-"))
+        con.print(t)
+    events = rep.get("events") or []
+    if events:
+        con.print(f"events ({len(events)}):")
+        for e in events[:12]:
+            con.print(f"  {e.get('t', 0):8.1f}  {e.get('event')}  " + " ".join(f"{k}={v}" for k, v in e.items() if k not in ("t", "event")))
+        if len(events) > 12:
+            con.print(f"  ... {len(events) - 12} more in report.json")
+    if rep.get("tlog"):
+        tl = rep["tlog"]
+        con.print(f"flight.tlog: {sum(tl['packets_by_sysid'].values())} packets, by system id {tl['packets_by_sysid']}"
+                  + (f", {tl['bad_frames']} bad frames" if tl["bad_frames"] else ""))
+    if files:
+        con.print("wrote " + ", ".join(str(f) for f in files))
+
+
+def _replay_to(args: argparse.Namespace, flog: Any) -> int:
+    import asyncio
+
+    from .link import LinkError, parse_url
+    from .replay import rebroadcast
+
+    tl = flog.path / "flight.tlog"
+    if not tl.exists():
+        print(f"error: {flog.path}: no flight.tlog to re-broadcast", file=sys.stderr)
+        return EXIT_USAGE
+    if not args.speed > 0:
+        print("error: --speed must be positive", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        parse_url(args.to)
+    except (LinkError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+
+    def progress(k: int, n: int) -> None:
+        print(f"sent {k}/{n} packets", file=sys.stderr, flush=True)
+
+    try:
+        n = asyncio.run(rebroadcast(tl, args.to, speed=args.speed, start_s=args.start, end_s=args.end,
+                                    include_gcs=args.all, progress=progress))
+    except LinkError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_FAILED
+    print(f"re-broadcast {n} packets to {args.to}")
+    return EXIT_OK
+
+
+def _replay_refly(args: argparse.Namespace, flog: Any) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from .replay import LogError, refly
+
+    try:
+        res = refly(flog, wind_ned=tuple(args.wind))
+    except LogError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    if not res["vehicles"]:
+        print(f"error: {res.get('problem', 'nothing to re-fly')}", file=sys.stderr)
+        return EXIT_FAILED
+    out = Path(args.out) if args.out else flog.path / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "refly.json").write_text(json.dumps(res, indent=1) + "\n")
+    if args.json:
+        print(json.dumps(res, indent=1))
+        return EXIT_OK
+    t = Table(title=f"re-flown with the recorded set-points (wind {list(args.wind)} m/s NED): model vs recorded")
+    for c in ("vehicle", "from [s]", "to [s]", "set-points", "RMS [m]", "max [m]", "at the end [m]"):
+        t.add_column(c, justify="right")
+    for v in res["vehicles"]:
+        t.add_row(str(v["id"]), f"{v['from_s']:.1f}", f"{v['to_s']:.1f}", str(v["setpoints"]), f"{v['rms_m']:.2f}",
+                  f"{v['max_m']:.2f}", f"{v['final_m']:.2f}")
+    con = Console()
+    con.print(t)
+    con.print(f"wrote {out / 'refly.json'}")
+    return EXIT_OK
+
+
+def cmd_logs(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from .replay import list_runs
+
+    if not Path(args.dir).is_dir():
+        print(f"error: {args.dir}: no such folder", file=sys.stderr)
+        return EXIT_USAGE
+    rows = list_runs(args.dir)
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return EXIT_OK
+    if not rows:
+        print(f"no runs in {args.dir}")
+        return EXIT_OK
+    t = Table(title=f"runs in {args.dir}")
+    for c in ("run", "mission", "agents", "iterations", "duration [s]", "outcome"):
+        t.add_column(c)
+    for r in rows:
+        t.add_row(r["run"], str(r["mission"]), str(r["agents"] or "-"), str(r["iterations"] or "-"),
+                  "-" if r["duration_s"] is None else f"{r['duration_s']:.1f}", r["outcome"])
+    Console().print(t)
+    return EXIT_OK
+
+
 COMMANDS = {
+    "replay": cmd_replay,
+    "logs": cmd_logs,
     "plan": cmd_plan,
     "validate": cmd_validate,
     "schema": cmd_schema,

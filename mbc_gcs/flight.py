@@ -389,6 +389,9 @@ class _Flight:
             self.machines[aid].request("control")
         last = np.array([self.agents[k].start for k in range(n)], dtype=float)
         self.phase = "mbc"
+        self.jsonl.write(json.dumps({"kind": "start", "t": round(self.clock.now(), 3), "seed": engine.seed, "ids": self.ids,
+                                     "active": flying, "speedup": self.clock.speedup, "dry_run": self.opts.dry_run,
+                                     "iterations": iters, "period_s": period}) + "\n")
         self.watchdog.arm(self.clock.now())
         t_next = self.clock.now()
         for it in range(iters):
@@ -422,8 +425,9 @@ class _Flight:
             if active.sum() >= 2:
                 self.min_sep_m = float(pdist(pos[active]).min())
             self.iteration, self.j_now = it + 1, r.j_total
-            rec = {"iteration": it, "t": round(self.clock.now(), 3), "measured_enu": np.round(pos, 4).tolist(),
-                   "commanded_enu": np.round(r.targets, 4).tolist(), "j": r.j, "j_alt": r.j_alt, "sigma": r.sigma.tolist(),
+            # full precision (JSON floats round-trip exactly): replay --verify re-runs the engine on these
+            rec = {"iteration": it, "t": round(self.clock.now(), 3), "measured_enu": pos.tolist(),
+                   "commanded_enu": r.targets.tolist(), "j": r.j, "j_alt": r.j_alt, "sigma": r.sigma.tolist(),
                    "a": r.a, "c": r.c, "active": [self.ids[k] for k in np.flatnonzero(active)], "events": r.events}
             self.jsonl.write(json.dumps(rec) + "\n")
             if self.opts.progress:
@@ -440,6 +444,9 @@ class _Flight:
         assert self.engine is not None
         last = self.history[-1] if self.history else np.array([a.start for a in self.agents], dtype=float)
         final = np.array([p if (p := self.enu(aid)) is not None else last[k] for k, aid in enumerate(self.ids)])
+        if not self.jsonl.closed:
+            self.jsonl.write(json.dumps({"kind": "final", "t": round(self.clock.now(), 3), "measured_enu": final.tolist(),
+                                         "active": [self.ids[k] for k in np.flatnonzero(self.active)]}) + "\n")
         return {"history": np.array(self.history + [final]), "j": list(self.js), "engine": self.engine,
                 "active": self.active.copy()}
 

@@ -163,6 +163,11 @@ class Link(ABC):
             self.tlog.write(data, outgoing=True)
         return data
 
+    def send_raw(self, data: bytes) -> None:
+        """Send bytes that are already MAVLink packets (a replay) to every peer, unlogged."""
+        self._write(data, None)
+        self.tx_packets += 1
+
     def _deliver(self, data: bytes, datagram: bool, peer: Any = None) -> list[int]:
         now = time.monotonic()
         if datagram:

@@ -27,11 +27,13 @@ def test_dry_run_four_agents_full_mission(tmp_path: Path) -> None:
     assert summary["j_ratio"] <= 1.02
     assert summary["separation_violations"] == 0 and summary["geofence_violations"] == 0 and summary["obstacle_violations"] == 0
     assert summary["iterations"] == 500 and summary["source"] == "telemetry"
-    # the log: iterations.jsonl line per iteration, the mission copy, a tlog pymavlink reads
-    lines = (run / "iterations.jsonl").read_text().splitlines()
-    assert len(lines) == 500
-    rec = json.loads(lines[-1])
-    assert len(rec["measured_enu"]) == 4 and len(rec["commanded_enu"]) == 4
+    # the log: iterations.jsonl: a start record, a line per iteration, the final positions; the
+    # mission copy, a tlog pymavlink reads
+    recs = [json.loads(line) for line in (run / "iterations.jsonl").read_text().splitlines()]
+    assert [r.get("kind", "iteration") for r in recs] == ["start"] + ["iteration"] * 500 + ["final"]
+    assert recs[0]["seed"] == 1 and recs[0]["ids"] == [1, 2, 3, 4]
+    rec = recs[-2]
+    assert len(rec["measured_enu"]) == 4 and len(rec["commanded_enu"]) == 4 and len(recs[-1]["measured_enu"]) == 4
     assert yaml.safe_load((run / "mission.yaml").read_text())["name"] == "4agents"
     mlog = mavutil.mavlink_connection(str(run / "flight.tlog"))
     sysids: set[int] = set()
@@ -120,7 +122,7 @@ async def test_a_dropped_link_leaves_the_set_and_the_others_finish(tmp_path: Pat
     assert summary["landed_all"]  # every reachable vehicle landed
     lost = [e for e in summary["events"] if e["event"] == "vehicle_lost"]
     assert lost and lost[0]["vehicle"] == 2
-    last = [json.loads(line) for line in (run / "iterations.jsonl").read_text().splitlines()][-1]
+    last = [json.loads(line) for line in (run / "iterations.jsonl").read_text().splitlines()][-2]
     assert last["active"] == [1, 3, 4]  # not re-added
 
 

@@ -86,7 +86,8 @@ def test_sigkill_vehicles_hold_then_land_and_the_log_is_readable(tmp_path: Path)
             mlog.close()
         assert n > 100
         lines = (run / "iterations.jsonl").read_text().splitlines()
-        assert lines and all(json.loads(line)["iteration"] == k for k, line in enumerate(lines))
+        assert json.loads(lines[0])["kind"] == "start"  # no final record: the process was killed
+        assert len(lines) > 1 and all(json.loads(line)["iteration"] == k for k, line in enumerate(lines[1:]))
     finally:
         for c in clients:
             c.close()

@@ -43,7 +43,8 @@ async def test_a_stalled_controller_silences_the_heartbeat_and_everyone_lands(tm
     # detected after the watchdog's time-out: three periods, at least a wall second (25 mission s at 25x)
     assert 25.0 <= stalled["silent_s"] < 30.0
     assert summary["final_states"] == {"1": "landed", "2": "landed", "3": "landed", "4": "landed"}
-    assert len((run / "iterations.jsonl").read_text().splitlines()) == 15
+    kinds = [json.loads(line).get("kind", "iteration") for line in (run / "iterations.jsonl").read_text().splitlines()]
+    assert kinds == ["start"] + ["iteration"] * 15 + ["final"]
 
 
 async def test_heartbeat_and_setpoints_go_out_only_while_the_controller_beats(tmp_path: Path) -> None:
@@ -110,7 +111,7 @@ async def test_a_failsafe_vehicle_leaves_the_set_and_is_not_fought(tmp_path: Pat
     assert summary["failsafe"] == [4]
     ev = next(e for e in summary["events"] if e["event"] == "vehicle_failsafe")
     assert ev["vehicle"] == 4 and ev["mode"] == "RTL"
-    recs = [json.loads(line) for line in (run / "iterations.jsonl").read_text().splitlines()]
+    recs = [r for line in (run / "iterations.jsonl").read_text().splitlines() if "iteration" in (r := json.loads(line))]
     assert len(recs) == 100 and recs[-1]["active"] == [1, 2, 3]
     after = [r for r in recs if r["t"] > ev["t"] + 1.5]
     assert after and all(4 not in r["active"] for r in after)  # not re-added

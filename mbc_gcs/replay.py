@@ -1,0 +1,608 @@
+"""Reading flight logs back: the report, the offline re-run check, the tlog scanner and the run list.
+
+A log directory (written by :mod:`mbc_gcs.flight`) holds ``mission.yaml`` + ``mission.sha256``,
+``iterations.jsonl`` (a ``start`` record, one record per iteration, a ``final`` record),
+``flight.tlog`` and ``summary.json``. Every reader here takes what is there: a log cut short by a
+crash (no summary, a half-written last line, garbage appended to the tlog) gives what it holds and
+a list of problems, never a traceback.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from .mission import Mission, MissionError, load_mission
+
+__all__ = ("FlightLog", "LogError", "list_runs", "load_log", "log_metrics", "scan_tlog", "verify")
+
+_MAGIC_V1, _MAGIC_V2 = 0xFE, 0xFD
+
+
+class LogError(Exception):
+    """The directory is not a flight log at all."""
+
+
+@dataclass
+class FlightLog:
+    path: Path
+    mission: Mission | None = None
+    start: dict[str, Any] | None = None
+    records: list[dict[str, Any]] = field(default_factory=list)
+    final: dict[str, Any] | None = None
+    summary: dict[str, Any] | None = None
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def complete(self) -> bool:
+        return self.final is not None and self.summary is not None
+
+    @property
+    def ids(self) -> list[int]:
+        if self.start is not None:
+            return list(self.start["ids"])
+        return [a.id for a in self.mission.agent_list()] if self.mission is not None else []
+
+    def measured(self) -> np.ndarray:
+        """Measured positions per iteration [m, ENU], shape (T, N, 3)."""
+        return np.array([r["measured_enu"] for r in self.records], dtype=float).reshape(len(self.records), -1, 3)
+
+    def commanded(self) -> np.ndarray:
+        return np.array([r["commanded_enu"] for r in self.records], dtype=float).reshape(len(self.records), -1, 3)
+
+    def times(self) -> np.ndarray:
+        return np.array([r["t"] for r in self.records], dtype=float)
+
+    def end_text(self) -> str:
+        """Where the log ends, in words."""
+        if self.complete:
+            return f"complete, end action {self.summary.get('end_action')}"  # type: ignore[union-attr]
+        if not self.records:
+            return "ends before the first iteration"
+        last = self.records[-1]
+        return (f"cut short: ends at iteration {last['iteration']} (t = {last['t']:.1f} s)"
+                + ("" if self.final is not None else ", no final positions") + ("" if self.summary else ", no summary.json"))
+
+
+def _read_records(path: Path, log: FlightLog) -> None:
+    try:
+        raw = path.read_bytes()
+    except OSError as e:
+        log.problems.append(f"iterations.jsonl: cannot read ({e.strerror or e})")
+        return
+    lines = raw.split(b"\n")
+    if lines and lines[-1] == b"":
+        lines.pop()
+    n_agents: int | None = None
+    for k, line in enumerate(lines, 1):
+        try:
+            rec = json.loads(line)
+            if not isinstance(rec, dict):
+                raise ValueError("not a record")
+        except (ValueError, UnicodeDecodeError):
+            where = "the last line is cut short" if k == len(lines) else f"line {k} is not a JSON record"
+            log.problems.append(f"iterations.jsonl: {where}; {'ignored' if k == len(lines) else 'skipped'}")
+            continue
+        kind = rec.get("kind", "iteration")
+        if kind == "start":
+            log.start = rec
+            continue
+        if kind == "final":
+            log.final = rec
+            continue
+        try:
+            m, c = np.asarray(rec["measured_enu"], dtype=float), np.asarray(rec["commanded_enu"], dtype=float)
+            int(rec["iteration"]), float(rec["t"]), list(rec["active"])
+            if m.ndim != 2 or m.shape[1] != 3 or c.shape != m.shape or (n_agents is not None and m.shape[0] != n_agents):
+                raise ValueError("shape")
+        except (KeyError, TypeError, ValueError):
+            log.problems.append(f"iterations.jsonl: line {k} is not a valid iteration record; skipped")
+            continue
+        n_agents = m.shape[0]
+        if log.records and rec["iteration"] != log.records[-1]["iteration"] + 1:
+            log.problems.append(f"iterations.jsonl: iteration {rec['iteration']} follows {log.records[-1]['iteration']}")
+        log.records.append(rec)
+
+
+def load_log(path: str | Path) -> FlightLog:
+    """Read a log directory (whatever of it is there).
+
+    Raises:
+        LogError: ``path`` is not a directory or holds neither iterations.jsonl nor flight.tlog.
+    """
+    p = Path(path)
+    if not p.is_dir():
+        raise LogError(f"{p}: not a directory")
+    if not (p / "iterations.jsonl").exists() and not (p / "flight.tlog").exists():
+        raise LogError(f"{p}: not a flight log (no iterations.jsonl, no flight.tlog)")
+    log = FlightLog(p)
+    mfile = p / "mission.yaml"
+    if mfile.exists():
+        try:
+            log.mission = load_mission(mfile)
+        except MissionError as e:
+            log.problems.append(f"mission.yaml: {e.problems[0] if getattr(e, 'problems', None) else e}")
+        want = p / "mission.sha256"
+        if want.exists():
+            have = hashlib.sha256(mfile.read_bytes()).hexdigest()
+            if want.read_text().strip() != have:
+                log.problems.append("mission.yaml does not match mission.sha256 (edited after the flight?)")
+    else:
+        log.problems.append("no mission.yaml: metrics need the mission")
+    if (p / "iterations.jsonl").exists():
+        _read_records(p / "iterations.jsonl", log)
+    else:
+        log.problems.append("no iterations.jsonl")
+    sfile = p / "summary.json"
+    if sfile.exists():
+        try:
+            log.summary = json.loads(sfile.read_text())
+        except (ValueError, OSError):
+            log.problems.append("summary.json is unreadable")
+    else:
+        log.problems.append("no summary.json: the flight did not finish")
+    return log
+
+
+def log_metrics(log: FlightLog) -> dict[str, Any] | None:
+    """The summary's metrics rebuilt from the iteration records (None without mission or records).
+
+    The same computation as the flight's summary (``planner.history_metrics`` on the measured
+    positions of every iteration plus the final ones), so a complete log gives the same numbers.
+    """
+    from .engine import Engine
+    from .metrics import j_opt
+    from .planner import final_j, history_metrics
+
+    if log.mission is None or not log.records:
+        return None
+    hist = log.measured()
+    if log.final is not None:
+        final = np.array(log.final["measured_enu"], dtype=float)
+        active_ids = set(log.final["active"])
+    else:
+        final = hist[-1]
+        active_ids = set(log.records[-1]["active"])
+    active = np.array([aid in active_ids for aid in log.ids])
+    seed = log.start.get("seed") if log.start else None
+    engine = Engine(log.mission, seed=seed)
+    jo = j_opt(engine.grid, int(active.sum())).value
+    jf, j_alt, _ = final_j(engine, final, active)
+    js = [float(r["j"]) + float(r["j_alt"]) for r in log.records] + [jf + j_alt]
+    full = np.concatenate([hist, final[None]], axis=0)
+    return {"iterations": len(log.records), **history_metrics(log.mission, full, js, jo)}
+
+
+def verify(log: FlightLog) -> tuple[bool, str]:
+    """Re-run the controller offline on the recorded measured positions and active sets, with the
+    recorded seed; the commanded positions must equal the log's exactly.
+
+    Returns (identical, message).
+    """
+    from .engine import Engine
+
+    if log.mission is None:
+        return False, "cannot verify: no readable mission.yaml"
+    if not log.records:
+        return False, "cannot verify: no iteration records"
+    seed = log.start.get("seed") if log.start else None
+    engine = Engine(log.mission, seed=seed)
+    ids = log.ids
+    for rec in log.records:
+        pos = np.array(rec["measured_enu"], dtype=float)
+        active = np.array([aid in set(rec["active"]) for aid in ids])
+        r = engine.step(pos, active)
+        want = np.array(rec["commanded_enu"], dtype=float)
+        diff = np.flatnonzero(np.any(r.targets != want, axis=1))
+        if len(diff):
+            k = int(diff[0])
+            return False, (f"iteration {rec['iteration']}, vehicle {ids[k]}: logged {want[k].tolist()}, "
+                           f"re-run {r.targets[k].tolist()} (|d| = {float(np.linalg.norm(r.targets[k] - want[k])):.3g} m)")
+    return True, f"{len(log.records)} iterations re-run: every commanded position identical"
+
+
+# -- the tlog ------------------------------------------------------------------------------------
+def iter_tlog(data: bytes) -> Iterator[tuple[float, int, int, bytes]]:
+    """Frames of a tlog: (time [s], system id, message id, raw packet), without decoding.
+
+    A tlog record is an 8-byte big-endian timestamp [us] followed by one MAVLink packet. After
+    garbage or a cut the scanner looks for the next position where a record plausibly starts.
+    """
+    i, n = 0, len(data)
+    last_t: float | None = None
+    while i + 8 + 8 <= n:
+        magic = data[i + 8]
+        ok = False
+        if magic == _MAGIC_V2 and i + 18 <= n:
+            ln = data[i + 9]
+            flags = data[i + 10]
+            size = 12 + ln + (13 if flags & 1 else 0)
+            sysid, msgid = data[i + 13], data[i + 15] | data[i + 16] << 8 | data[i + 17] << 16
+            ok = True
+        elif magic == _MAGIC_V1:
+            ln = data[i + 9]
+            size = 8 + ln
+            sysid, msgid = data[i + 11], data[i + 13]
+            ok = True
+        if ok:
+            (us,) = struct.unpack_from(">Q", data, i)
+            t = us * 1e-6
+            if i + 8 + size <= n and (last_t is None or abs(t - last_t) < 86400.0):
+                last_t = t
+                yield t, sysid, msgid, data[i + 8 : i + 8 + size]
+                i += 8 + size
+                continue
+        i += 1
+
+
+def scan_tlog(path: str | Path, decode: set[int] | frozenset[int] = frozenset({0, 253})) -> dict[str, Any]:
+    """Count a tlog's packets per system id and decode only the message ids in ``decode``
+    (default HEARTBEAT and STATUSTEXT); bad frames (a CRC that does not match) are counted."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    data = Path(path).read_bytes()
+    mav = mavlink.MAVLink(None)
+    mav.robust_parsing = True
+    counts: dict[int, int] = {}
+    decoded: list[tuple[float, Any]] = []
+    bad = 0
+    t0 = t1 = None
+    for t, sysid, msgid, raw in iter_tlog(data):
+        counts[sysid] = counts.get(sysid, 0) + 1
+        t0 = t if t0 is None else t0
+        t1 = t
+        if msgid in decode:
+            try:
+                msg = mav.decode(bytearray(raw))
+            except Exception:  # noqa: BLE001 - pymavlink raises MAVError and struct errors on bad frames
+                bad += 1
+                continue
+            decoded.append((t, msg))
+    return {"packets_by_sysid": counts, "messages": decoded, "bad_frames": bad, "t0": t0, "t1": t1, "bytes": len(data)}
+
+
+def tlog_events(scan: dict[str, Any], gcs_sysid: int = 255) -> list[dict[str, Any]]:
+    """Mode and arming changes and warnings per vehicle from a tlog scan (seconds from its start)."""
+    from .telemetry import mode_name
+
+    events: list[dict[str, Any]] = []
+    last: dict[int, tuple[str, bool]] = {}
+    t0 = scan["t0"] or 0.0
+    for t, msg in scan["messages"]:
+        sysid = msg.get_srcSystem()
+        if sysid == gcs_sysid or sysid == 0:
+            continue
+        if msg.get_type() == "HEARTBEAT" and msg.type != 6 and msg.get_srcComponent() == 1:
+            state = (mode_name(msg.autopilot, msg.base_mode, msg.custom_mode), bool(msg.base_mode & 128))
+            if last.get(sysid) != state:
+                if sysid in last:
+                    if last[sysid][0] != state[0]:
+                        events.append({"t_wall": round(t - t0, 3), "vehicle": sysid, "event": "mode", "mode": state[0]})
+                    if last[sysid][1] != state[1]:
+                        events.append({"t_wall": round(t - t0, 3), "vehicle": sysid, "event": "armed" if state[1] else "disarmed"})
+                last[sysid] = state
+        elif msg.get_type() == "STATUSTEXT" and msg.severity <= 4:
+            text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+            events.append({"t_wall": round(t - t0, 3), "vehicle": sysid, "event": "text", "text": text.rstrip("\x00")})
+    return events
+
+
+# -- the run list --------------------------------------------------------------------------------
+def list_runs(root: str | Path) -> list[dict[str, Any]]:
+    """The runs under ``root`` (a logs/ directory), oldest first: a row each."""
+    rows = []
+    base = Path(root)
+    if not base.is_dir():
+        return rows
+    for d in sorted(p for p in base.iterdir() if p.is_dir()):
+        if not (d / "iterations.jsonl").exists() and not (d / "flight.tlog").exists():
+            continue
+        stamp, _, name = d.name.partition("-")
+        row: dict[str, Any] = {"run": d.name, "date": stamp, "mission": name, "agents": None, "iterations": None,
+                               "duration_s": None, "outcome": "incomplete (no summary.json)"}
+        summary = None
+        try:
+            summary = json.loads((d / "summary.json").read_text())
+        except (OSError, ValueError):
+            pass
+        if summary:
+            row.update(mission=summary.get("mission", name), agents=summary.get("agents"), iterations=summary.get("iterations"),
+                       duration_s=summary.get("wall_s"))
+            broken = sum(int(summary.get(k) or 0) for k in ("separation_violations", "obstacle_violations", "geofence_violations"))
+            if summary.get("controller_stalled"):
+                outcome = "controller stalled"
+            elif summary.get("stopped_by"):
+                outcome = f"stopped ({summary['stopped_by']})"
+            else:
+                outcome = "completed"
+            done = summary.get("end_action_done", summary.get("landed_all"))
+            outcome += f", {summary.get('end_action') or 'end action'} {'done' if done else 'NOT done'}"
+            if summary.get("lost"):
+                outcome += f", lost {summary['lost']}"
+            if broken:
+                outcome += f", {broken} violations"
+            row["outcome"] = outcome
+            if summary.get("dry_run"):
+                row["outcome"] += " (dry run)"
+        else:
+            try:
+                lines = (d / "iterations.jsonl").read_bytes().splitlines()
+                recs = []
+                for line in lines:
+                    with_ok = line.strip()
+                    if not with_ok:
+                        continue
+                    try:
+                        recs.append(json.loads(with_ok))
+                    except ValueError:
+                        continue
+                its = [r for r in recs if isinstance(r, dict) and r.get("kind", "iteration") == "iteration"]
+                if its:
+                    row["iterations"] = len(its)
+                    row["agents"] = len(its[-1].get("measured_enu", []))
+                    row["duration_s"] = None if not math.isfinite(float(its[-1].get("t", math.nan))) else its[-1]["t"]
+            except OSError:
+                pass
+        rows.append(row)
+    return rows
+
+
+# -- the report ----------------------------------------------------------------------------------
+def build_report(log: FlightLog, scan: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Everything the report shows, as plain data (JSON-ready)."""
+    rep: dict[str, Any] = {"log": str(log.path), "end": log.end_text(), "problems": list(log.problems),
+                           "complete": log.complete, "iterations": len(log.records)}
+    if log.mission is not None:
+        rep["mission"] = log.mission.display_name
+        rep["planned_iterations"] = (log.start or {}).get("iterations", log.mission.controller.iterations)
+    rep["metrics"] = log_metrics(log)
+    if log.records:
+        meas, cmd, t = log.measured(), log.commanded(), log.times()
+        ids = log.ids
+        # tracking error: where each vehicle was one iteration after it was given a target
+        err = np.linalg.norm(meas[1:] - cmd[:-1], axis=2) if len(meas) > 1 else np.zeros((0, meas.shape[1]))
+        act = np.array([[aid in set(r["active"]) for aid in ids] for r in log.records])
+        err = np.where(act[:-1] & act[1:], err, np.nan) if len(err) else err
+        from scipy.spatial.distance import pdist
+
+        sep = np.array([pdist(m[a]).min() if a.sum() >= 2 else np.nan for m, a in zip(meas, act)])
+        rep["t"] = t.tolist()
+        rep["separation_m"] = sep.tolist()
+        rep["j"] = [float(r["j"]) + float(r["j_alt"]) for r in log.records]
+        rep["tracking_m"] = np.where(np.isfinite(err), err, None).tolist() if len(err) else []
+        per = []
+        for k, aid in enumerate(ids):
+            e = err[:, k] if len(err) else np.array([])
+            e = e[np.isfinite(e)]
+            path = float(np.linalg.norm(np.diff(meas[:, k], axis=0), axis=1).sum()) if len(meas) > 1 else 0.0
+            per.append({"id": aid, "tracking_mean_m": float(e.mean()) if len(e) else None,
+                        "tracking_p95_m": float(np.percentile(e, 95)) if len(e) else None,
+                        "tracking_max_m": float(e.max()) if len(e) else None, "path_m": path,
+                        "active_at_end": bool(act[-1, k])})
+        rep["vehicles"] = per
+    if log.summary is not None:
+        for row in rep.get("vehicles", []):
+            row["final_state"] = (log.summary.get("final_states") or {}).get(str(row["id"]))
+        rep["events"] = [e for e in log.summary.get("events", []) if e.get("event") != "state"]
+    if scan is not None:
+        speed = float((log.start or {}).get("speedup") or 1.0)
+        tev = tlog_events(scan)
+        for e in tev:
+            e["t"] = round(e.pop("t_wall") * speed, 2)
+        rep["tlog"] = {"packets_by_sysid": {str(k): v for k, v in sorted(scan["packets_by_sysid"].items())},
+                       "bad_frames": scan["bad_frames"], "bytes": scan["bytes"]}
+        rep["tlog_events"] = tev
+        if not log.summary:
+            rep["events"] = tev
+    return rep
+
+
+def plot_report(log: FlightLog, rep: dict[str, Any], out: Path) -> list[Path]:
+    """Trajectories (measured beside commanded), J and J/J_opt, separation, tracking error."""
+    from .plots import _plt
+
+    plt = _plt()
+    out.mkdir(parents=True, exist_ok=True)
+    files: list[Path] = []
+    if not log.records:
+        return files
+    meas, cmd, t = log.measured(), log.commanded(), log.times()
+    ids = log.ids
+    colors = plt.get_cmap("tab10" if len(ids) <= 10 else "tab20")
+    fig, ax = plt.subplots(1, 2, figsize=(12, 5.2), dpi=100)
+    for k, aid in enumerate(ids):
+        c = colors(k % colors.N)
+        ax[0].plot(meas[:, k, 0], meas[:, k, 1], "-", color=c, lw=1.2, label=f"{aid}")
+        ax[0].plot(cmd[:, k, 0], cmd[:, k, 1], "--", color=c, lw=0.7)
+        ax[1].plot(t, meas[:, k, 2], "-", color=c, lw=1.2)
+        ax[1].plot(t, cmd[:, k, 2], "--", color=c, lw=0.7)
+    ax[0].set_xlabel("x east [m]")
+    ax[0].set_ylabel("y north [m]")
+    ax[0].set_aspect("equal", adjustable="datalim")
+    ax[0].set_title("top view: measured (solid), commanded (dashed)")
+    ax[0].legend(fontsize=7, ncol=2, title="vehicle")
+    ax[1].set_xlabel("mission time [s]")
+    ax[1].set_ylabel("altitude z [m]")
+    ax[1].set_title("altitude")
+    fig.tight_layout()
+    files.append(out / "trajectories.png")
+    fig.savefig(files[-1])
+    plt.close(fig)
+
+    m = rep.get("metrics") or {}
+    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=100)
+    j = np.array(rep["j"])
+    if m.get("j_opt"):
+        ax.semilogy(t, j / m["j_opt"], label="J / J_opt")
+        ax.axhline(1.05, color="grey", ls=":", lw=0.8, label="J_opt + 5 %")
+        ax.set_ylabel("J / J_opt")
+    else:
+        ax.semilogy(t, j, label="J")
+        ax.set_ylabel("J [m^2]")
+    ax.set_xlabel("mission time [s]")
+    ax.legend()
+    ax.set_title("coverage cost from telemetry")
+    fig.tight_layout()
+    files.append(out / "j.png")
+    fig.savefig(files[-1])
+    plt.close(fig)
+
+    fig, ax = plt.subplots(2, 1, figsize=(8, 6.5), dpi=100, sharex=True)
+    ax[0].plot(t, rep["separation_m"], "-", lw=1.0)
+    if log.mission is not None:
+        ax[0].axhline(log.mission.safety.min_separation_m, color="red", ls="--", lw=0.8, label="min_separation_m")
+        ax[0].legend()
+    ax[0].set_ylabel("min separation [m]")
+    ax[0].set_title("separation and tracking over time")
+    trk = np.array([[np.nan if x is None else x for x in row] for row in rep["tracking_m"]], dtype=float)
+    for k, aid in enumerate(ids):
+        if len(trk):
+            ax[1].plot(t[1:], trk[:, k], lw=0.8, color=colors(k % colors.N), label=f"{aid}")
+    ax[1].set_ylabel("tracking error [m]")
+    ax[1].set_xlabel("mission time [s]")
+    fig.tight_layout()
+    files.append(out / "separation_tracking.png")
+    fig.savefig(files[-1])
+    plt.close(fig)
+    return files
+
+
+# -- re-broadcast and re-fly -----------------------------------------------------------------------
+async def rebroadcast(tlog: str | Path, url: str, speed: float = 1.0, start_s: float | None = None,
+                      end_s: float | None = None, include_gcs: bool = False, gcs_sysid: int = 255,
+                      progress: Any = None) -> int:
+    """Send a tlog's packets to ``url`` as live MAVLink at the recorded pace times ``speed``.
+
+    Only the vehicles' packets by default (another ground station watching wants those; ours
+    would look like a second ground station). ``start_s`` / ``end_s`` are seconds from the
+    tlog's first packet. Returns the packets sent.
+    """
+    import asyncio
+    import time
+
+    from .link import MavCodec, create_link
+
+    data = Path(tlog).read_bytes()
+    frames = [(t, raw) for t, sysid, _, raw in iter_tlog(data) if include_gcs or sysid != gcs_sysid]
+    if not frames:
+        return 0
+    t_first = frames[0][0]
+    lo = -math.inf if start_s is None else start_s
+    hi = math.inf if end_s is None else end_s
+    frames = [(t - t_first, raw) for t, raw in frames if lo <= t - t_first <= hi]
+    link = create_link(url, MavCodec(gcs_sysid, 190), lambda msg, now: None)
+    await link.open()
+    sent = 0
+    try:
+        if not frames:
+            return 0
+        t0_log = frames[0][0]
+        t0 = time.monotonic()
+        for k, (t, raw) in enumerate(frames):
+            due = t0 + (t - t0_log) / speed
+            delay = due - time.monotonic()
+            if delay > 0.001:
+                await asyncio.sleep(delay)
+            link.send_raw(raw)
+            sent += 1
+            if progress is not None and k % 2000 == 0:
+                progress(k, len(frames))
+        if progress is not None:
+            progress(len(frames), len(frames))
+    finally:
+        await link.close()
+    return sent
+
+
+def refly(log: FlightLog, wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0), rate_hz: float = 100.0,
+          gcs_sysid: int = 255) -> dict[str, Any]:
+    """Drive the simulator's vehicle model with the set-points recorded in the tlog and compare
+    its trajectories with the recorded LOCAL_POSITION_NED.
+
+    Each vehicle starts from its recorded state at its first set-point and follows its recorded
+    set-points until its last one; times come from the vehicles' own clocks (time_boot_ms), the
+    set-points' from the tlog mapped onto them. Returns per-vehicle deviations [m].
+    """
+    from sim.quad import FleetState, QuadParams, Setpoints, step
+
+    tl = log.path / "flight.tlog"
+    if not tl.exists():
+        raise LogError(f"{log.path}: no flight.tlog to re-fly")
+    scan = scan_tlog(tl, decode=frozenset({32, 84}))
+    sp: dict[int, list[tuple[float, tuple[float, float, float]]]] = {}
+    pos: dict[int, list[tuple[float, float, tuple[float, ...]]]] = {}
+    for t, msg in scan["messages"]:
+        sysid = msg.get_srcSystem()
+        if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and sysid == gcs_sysid:
+            if msg.type_mask & 0b111 == 0:  # a position target
+                sp.setdefault(int(msg.target_system), []).append((t, (msg.x, msg.y, msg.z)))
+        elif msg.get_type() == "LOCAL_POSITION_NED" and sysid != gcs_sysid:
+            pos.setdefault(sysid, []).append((t, msg.time_boot_ms * 1e-3, (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)))
+    ids = sorted(v for v in sp if v in pos and len(pos[v]) > 10)
+    if not ids:
+        return {"vehicles": [], "problem": "no set-points with matching position telemetry in the tlog"}
+    # each vehicle's clock against the tlog's: boot = a * wall + b (a = the speed-up)
+    fits = {}
+    for v in ids:
+        w = np.array([p[0] for p in pos[v]])
+        b = np.array([p[1] for p in pos[v]])
+        a, c = np.polyfit(w - w[0], b, 1)
+        fits[v] = (a, c, w[0])
+    n = len(ids)
+    t_start = np.array([fits[v][0] * (sp[v][0][0] - fits[v][2]) + fits[v][1] for v in ids])
+    t_end = np.array([fits[v][0] * (sp[v][-1][0] - fits[v][2]) + fits[v][1] for v in ids])
+    spt = [np.array([fits[v][0] * (t - fits[v][2]) + fits[v][1] for t, _ in sp[v]]) for v in ids]
+    spx = [np.array([x for _, x in sp[v]]) for v in ids]
+    rec_t = [np.array([p[1] for p in pos[v]]) for v in ids]
+    rec_x = [np.array([p[2] for p in pos[v]]) for v in ids]
+    state = FleetState.on_the_ground(n)
+    for k in range(n):
+        j = max(0, int(np.searchsorted(rec_t[k], t_start[k])) - 1)
+        state.pos_ned[k] = rec_x[k][j][:3]
+        state.vel_ned[k] = rec_x[k][j][3:]
+    state.on_ground[:] = False
+    setp = Setpoints.hold(n)
+    params = QuadParams()
+    motors = np.ones(n, dtype=bool)
+    wind = np.array(wind_ned, dtype=float)
+    dt = 1.0 / rate_hz
+    t = float(t_start.min())
+    t_stop = float(t_end.max())
+    out_t: list[float] = []
+    out_x: list[np.ndarray] = []
+    idx = np.zeros(n, dtype=int)
+    while t <= t_stop:
+        for k in range(n):
+            while idx[k] + 1 < len(spt[k]) and spt[k][idx[k] + 1] <= t:
+                idx[k] += 1
+            if t < t_start[k]:  # not started yet: held on its recorded track
+                j = max(0, int(np.searchsorted(rec_t[k], t)) - 1)
+                state.pos_ned[k] = rec_x[k][j][:3]
+                state.vel_ned[k] = rec_x[k][j][3:]
+            setp.pos_ned[k] = spx[k][idx[k]]
+        step(state, setp, params, dt, motors, wind)
+        out_t.append(t)
+        out_x.append(state.pos_ned.copy())
+        t += dt
+    sim_t = np.array(out_t)
+    sim_x = np.array(out_x)
+    rows = []
+    for k, v in enumerate(ids):
+        sel = (rec_t[k] >= t_start[k]) & (rec_t[k] <= t_end[k])
+        if not sel.any():
+            continue
+        rt = rec_t[k][sel]
+        rx = rec_x[k][sel][:, :3]
+        simx = np.stack([np.interp(rt, sim_t, sim_x[:, k, c]) for c in range(3)], axis=1)
+        d = np.linalg.norm(simx - rx, axis=1)
+        rows.append({"id": v, "from_s": round(float(t_start[k]), 2), "to_s": round(float(t_end[k]), 2),
+                     "setpoints": len(spt[k]), "rms_m": float(np.sqrt(np.mean(d**2))), "max_m": float(d.max()),
+                     "final_m": float(d[-1])})
+    return {"vehicles": rows, "wind_ned": list(wind_ned), "rate_hz": rate_hz}

@@ -1,0 +1,199 @@
+"""`mbc-gcs replay` and `mbc-gcs logs` on a real dry-run log (4 simulated vehicles over UDP)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+from conftest import MISSIONS, ROOT
+
+from mbc_gcs.replay import load_log, log_metrics, rebroadcast, refly, scan_tlog, verify
+
+ITERATIONS = 40
+
+
+@pytest.fixture(scope="module")
+def flown(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One dry-run log, flown once for the module (copy it before changing it)."""
+    from mbc_gcs.flight import FlightOptions, fly
+    from mbc_gcs.mission import load_mission
+
+    tmp = tmp_path_factory.mktemp("flown")
+    raw = yaml.safe_load((MISSIONS / "4agents.yaml").read_text())
+    raw["controller"]["iterations"] = ITERATIONS
+    (tmp / "m.yaml").write_text(yaml.safe_dump(raw))
+    _, run = asyncio.run(fly(load_mission(tmp / "m.yaml"), FlightOptions(dry_run=True, speedup=25, logs=tmp / "logs")))
+    return run
+
+
+def _copy(run: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "logs" / run.name
+    shutil.copytree(run, dst)
+    return dst
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "mbc_gcs", *args], capture_output=True, text=True, cwd=ROOT, timeout=120)
+
+
+def test_replay_reproduces_the_summary_metrics_exactly(flown: Path) -> None:
+    summary = json.loads((flown / "summary.json").read_text())
+    log = load_log(flown)
+    assert log.complete and log.problems == []
+    metrics = log_metrics(log)
+    assert metrics is not None
+    assert metrics["iterations"] == summary["iterations"] == ITERATIONS
+    for key, value in metrics.items():
+        assert summary[key] == value, key  # exactly: the same computation on the same numbers
+    proc = _cli("replay", str(flown), "--json", "--no-plots")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["metrics"] == metrics
+
+
+def test_the_report_writes_plots_and_a_summary_screen(flown: Path, tmp_path: Path) -> None:
+    proc = _cli("replay", str(flown), "--out", str(tmp_path / "rep"))
+    assert proc.returncode == 0, proc.stderr
+    for name in ("trajectories.png", "j.png", "separation_tracking.png", "report.json"):
+        assert (tmp_path / "rep" / name).stat().st_size > 1000 or name == "report.json"
+    assert "complete" in proc.stdout and "identical to summary.json" in proc.stdout and "j_ratio" in proc.stdout
+    rep = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert [v["id"] for v in rep["vehicles"]] == [1, 2, 3, 4]
+    assert all(v["final_state"] == "landed" for v in rep["vehicles"])
+    assert len(rep["separation_m"]) == ITERATIONS and min(rep["separation_m"]) >= 5.0
+    modes = {(e["vehicle"], e.get("mode")) for e in rep["tlog_events"] if e["event"] == "mode"}
+    assert {(v, "OFFBOARD") for v in (1, 2, 3, 4)} <= modes and {(v, "LAND") for v in (1, 2, 3, 4)} <= modes
+
+
+def test_verify_passes_on_the_log_and_fails_on_one_altered_setpoint(flown: Path, tmp_path: Path) -> None:
+    ok, msg = verify(load_log(flown))
+    assert ok, msg
+    assert _cli("replay", str(flown), "--verify").returncode == 0
+    bad = _copy(flown, tmp_path)
+    lines = (bad / "iterations.jsonl").read_text().splitlines()
+    recs = [json.loads(line) for line in lines]
+    k = next(i for i, r in enumerate(recs) if r.get("iteration") == 17)
+    recs[k]["commanded_enu"][2][0] += 1e-9  # vehicle 3, a nanometre
+    (bad / "iterations.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    ok, msg = verify(load_log(bad))
+    assert not ok and msg.startswith("iteration 17, vehicle 3:")
+    proc = _cli("replay", str(bad), "--verify")
+    assert proc.returncode == 1 and "iteration 17, vehicle 3" in proc.stdout
+
+
+def test_pymavlink_reads_the_tlog_every_vehicle(flown: Path) -> None:
+    from pymavlink import mavutil
+
+    tlog = flown / "flight.tlog"
+    mlog = mavutil.mavlink_connection(str(tlog))
+    seen: set[int] = set()
+    try:
+        while (m := mlog.recv_match(type="HEARTBEAT")) is not None:
+            seen.add(m.get_srcSystem())
+    finally:
+        mlog.close()
+    assert seen == {1, 2, 3, 4, 255}
+    tool = Path(sys.executable).parent / "mavlogdump.py"
+    if not tool.exists():
+        tool = Path(shutil.which("mavlogdump.py") or "mavlogdump.py")
+    proc = subprocess.run([sys.executable, str(tool), "--types", "HEARTBEAT", "--show-source", str(tlog)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-500:]
+    assert all(f"srcSystem={s} " in proc.stdout for s in (1, 2, 3, 4, 255))
+    # and our own scanner agrees with pymavlink on the count
+    scan = scan_tlog(tlog)
+    assert scan["bad_frames"] == 0 and set(scan["packets_by_sysid"]) == {1, 2, 3, 4, 255}
+
+
+def test_a_truncated_and_corrupted_log_reports_what_is_there(flown: Path, tmp_path: Path) -> None:
+    cut = _copy(flown, tmp_path)
+    (cut / "summary.json").unlink()
+    data = (cut / "iterations.jsonl").read_bytes()
+    lines = data.split(b"\n")
+    # keep the start record and 25 iterations, then half of the next line (a crash mid-write)
+    kept = b"\n".join(lines[:26]) + b"\n" + lines[26][: len(lines[26]) // 2]
+    (cut / "iterations.jsonl").write_bytes(kept)
+    tl = (cut / "flight.tlog").read_bytes()
+    (cut / "flight.tlog").write_bytes(tl[: len(tl) * 2 // 3 + 5] + b"\x00\xfd garbage \xff" * 50)
+    log = load_log(cut)
+    assert len(log.records) == 25 and not log.complete
+    assert "ends at iteration 24" in log.end_text()
+    assert any("last line is cut short" in p for p in log.problems)
+    proc = _cli("replay", str(cut))
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stdout + proc.stderr
+    assert "cut short: ends at iteration 24" in proc.stdout and "no summary.json" in proc.stdout
+    assert "j_ratio" in proc.stdout  # the metrics of what is there
+    assert _cli("replay", str(cut), "--verify").returncode == 0  # the 25 iterations there re-run identically
+    # a line of garbage in the middle is skipped with a note; a folder that is no log is a clear error
+    lines = (cut / "iterations.jsonl").read_bytes().split(b"\n")
+    (cut / "iterations.jsonl").write_bytes(b"\n".join(lines[:10] + [b"{not json"] + lines[10:]))
+    log = load_log(cut)
+    assert len(log.records) == 25 and any("line 11 is not a JSON record; skipped" in p for p in log.problems)
+    proc = _cli("replay", str(tmp_path))
+    assert proc.returncode == 2 and "not a flight log" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_logs_lists_the_runs(flown: Path, tmp_path: Path) -> None:
+    done = _copy(flown, tmp_path)
+    crashed = tmp_path / "logs" / "20990101T000000Z-crashed"
+    shutil.copytree(flown, crashed)
+    (crashed / "summary.json").unlink()
+    proc = _cli("logs", str(tmp_path / "logs"), "--json")
+    assert proc.returncode == 0, proc.stderr
+    rows = {r["run"]: r for r in json.loads(proc.stdout)}
+    assert rows[done.name]["agents"] == 4 and rows[done.name]["iterations"] == ITERATIONS
+    assert rows[done.name]["outcome"].startswith("completed, land done")
+    assert rows[crashed.name]["outcome"] == "incomplete (no summary.json)" and rows[crashed.name]["iterations"] == ITERATIONS
+    assert _cli("logs", str(tmp_path / "nowhere")).returncode == 2
+
+
+async def test_rebroadcast_to_another_ground_station_every_vehicle(flown: Path) -> None:
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+    port = rx.getsockname()[1]
+    mav = mavlink.MAVLink(None)
+    mav.robust_parsing = True
+    got: list[tuple[int, str]] = []
+    loop = asyncio.get_running_loop()
+    done = asyncio.Event()
+
+    def readable() -> None:
+        while True:
+            try:
+                data = rx.recv(65536)
+            except BlockingIOError:
+                return
+            for m in mav.parse_buffer(data) or []:
+                got.append((m.get_srcSystem(), m.get_type()))
+
+    loop.add_reader(rx.fileno(), readable)
+    try:
+        n = await rebroadcast(flown / "flight.tlog", f"udpout://127.0.0.1:{port}", speed=20.0, start_s=1.0, end_s=3.0)
+        await asyncio.sleep(0.2)
+        done.set()
+    finally:
+        loop.remove_reader(rx.fileno())
+        rx.close()
+    assert n > 1000 and len(got) >= 0.95 * n
+    assert {s for s, k in got if k == "HEARTBEAT"} == {1, 2, 3, 4}
+    assert 255 not in {s for s, _ in got}  # the vehicles' side only, unless --all
+
+
+def test_refly_with_the_same_model_reproduces_the_trajectories(flown: Path, tmp_path: Path) -> None:
+    res = refly(load_log(flown))
+    assert [v["id"] for v in res["vehicles"]] == [1, 2, 3, 4]
+    for v in res["vehicles"]:
+        assert v["setpoints"] > 200 and v["rms_m"] < 1.0, v
+    proc = _cli("replay", str(flown), "--refly", "--out", str(tmp_path))
+    assert proc.returncode == 0 and (tmp_path / "refly.json").exists()
