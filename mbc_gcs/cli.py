@@ -116,6 +116,8 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--refly", action="store_true", help="drive the vehicle model with the recorded set-points and compare")
     rp.add_argument("--wind", type=float, nargs=3, metavar=("N", "E", "D"), default=(0.0, 0.0, 0.0),
                     help="--refly: wind [m/s, NED]")
+    rp.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
+                    help="--refly: change the vehicle model (e.g. max_speed_xy_m_s=4, pos_p=0.5); repeatable")
     lg = sub.add_parser("logs", help="list the runs in a logs folder", description="List the runs in logs/ "
                         "(or DIR) with mission, date, agents, iterations, duration and outcome.")
     lg.add_argument("dir", nargs="?", default="logs", help="the logs folder (default logs/)")
@@ -547,8 +549,18 @@ def _replay_refly(args: argparse.Namespace, flog: Any) -> int:
 
     from .replay import LogError, refly
 
+    model: dict[str, float] = {}
+    for item in args.model:
+        key, sep, value = item.partition("=")
+        try:
+            model[key.strip()] = float(value)
+            if not sep:
+                raise ValueError
+        except ValueError:
+            print(f"error: --model {item!r}: expected KEY=NUMBER", file=sys.stderr)
+            return EXIT_USAGE
     try:
-        res = refly(flog, wind_ned=tuple(args.wind))
+        res = refly(flog, wind_ned=tuple(args.wind), model=model)
     except LogError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
@@ -561,7 +573,8 @@ def _replay_refly(args: argparse.Namespace, flog: Any) -> int:
     if args.json:
         print(json.dumps(res, indent=1))
         return EXIT_OK
-    t = Table(title=f"re-flown with the recorded set-points (wind {list(args.wind)} m/s NED): model vs recorded")
+    t = Table(title=f"re-flown with the recorded set-points (wind {list(args.wind)} m/s NED"
+                    + (f", {model}" if model else "") + "): model vs recorded")
     for c in ("vehicle", "from [s]", "to [s]", "set-points", "RMS [m]", "max [m]", "at the end [m]"):
         t.add_column(c, justify="right")
     for v in res["vehicles"]:

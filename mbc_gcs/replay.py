@@ -522,15 +522,26 @@ async def rebroadcast(tlog: str | Path, url: str, speed: float = 1.0, start_s: f
 
 
 def refly(log: FlightLog, wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0), rate_hz: float = 100.0,
-          gcs_sysid: int = 255) -> dict[str, Any]:
+          gcs_sysid: int = 255, model: dict[str, float] | None = None) -> dict[str, Any]:
     """Drive the simulator's vehicle model with the set-points recorded in the tlog and compare
     its trajectories with the recorded LOCAL_POSITION_NED.
 
     Each vehicle starts from its recorded state at its first set-point and follows its recorded
     set-points until its last one; times come from the vehicles' own clocks (time_boot_ms), the
-    set-points' from the tlog mapped onto them. Returns per-vehicle deviations [m].
+    set-points' from the tlog mapped onto them. ``model`` overrides fields of the simulator's
+    ``QuadParams`` (``max_speed_xy_m_s``, ``pos_p``...). Returns per-vehicle deviations [m].
+
+    Raises:
+        LogError: no tlog, or an unknown model parameter.
     """
+    import dataclasses
+
     from sim.quad import FleetState, QuadParams, Setpoints, step
+
+    known = {f.name for f in dataclasses.fields(QuadParams)}
+    unknown = sorted(set(model or {}) - known)
+    if unknown:
+        raise LogError(f"unknown model parameter(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
 
     tl = log.path / "flight.tlog"
     if not tl.exists():
@@ -569,7 +580,7 @@ def refly(log: FlightLog, wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
         state.vel_ned[k] = rec_x[k][j][3:]
     state.on_ground[:] = False
     setp = Setpoints.hold(n)
-    params = QuadParams()
+    params = QuadParams(**(model or {}))
     motors = np.ones(n, dtype=bool)
     wind = np.array(wind_ned, dtype=float)
     dt = 1.0 / rate_hz
@@ -605,4 +616,4 @@ def refly(log: FlightLog, wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
         rows.append({"id": v, "from_s": round(float(t_start[k]), 2), "to_s": round(float(t_end[k]), 2),
                      "setpoints": len(spt[k]), "rms_m": float(np.sqrt(np.mean(d**2))), "max_m": float(d.max()),
                      "final_m": float(d[-1])})
-    return {"vehicles": rows, "wind_ned": list(wind_ned), "rate_hz": rate_hz}
+    return {"vehicles": rows, "wind_ned": list(wind_ned), "rate_hz": rate_hz, "model": dict(model or {})}
