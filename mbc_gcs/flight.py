@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -35,7 +36,7 @@ from .metrics import j_opt
 from .mission import Mission
 from .planner import final_j, history_metrics
 from .states import LagDetector, VehicleStateMachine, VState, Watchdog
-from .telemetry import TelemetryCache
+from .telemetry import TelemetryCache, VehicleTelemetry
 from .tlog import TlogWriter
 from .vehicle import Clock, CommandError, MavlinkVehicle
 
@@ -46,6 +47,10 @@ log = logging.getLogger("mbc_gcs").getChild("flight")
 LOST_AFTER_S = 3.0
 """A vehicle silent this long [mission s; at least a wall second] is lost and leaves the MBC set."""
 
+
+MAVSDK_MAX_SPEEDUP = 10.0
+"""Dry runs with MAVSDK agents run at most this fast: at 25x MAVSDK's callback thread cannot get
+its telemetry into a busy event loop (it drops callbacks; measured, see docs/benchmarks.md)."""
 
 STREAMS_HZ = {32: 20.0, 33: 5.0, 30: 5.0, 85: 1.0, 242: 1.0, 245: 2.0, 1: 1.0, 49: 1.0}
 """The telemetry a flight asks each vehicle for [Hz by message id]: LOCAL_POSITION_NED 20,
@@ -94,7 +99,8 @@ class _Flight:
         self.ids = [a.id for a in self.agents]
         self.cache = TelemetryCache(gcs_sysid=255)
         self.links: dict[str, Link] = {}
-        self.vehicles: dict[int, MavlinkVehicle] = {}
+        self.vehicles: dict[int, Any] = {}
+        """The vehicle interface per agent: MavlinkVehicle or mavsdk_backend.MavsdkVehicle."""
         self.targets_ned: dict[int, tuple[float, float, float]] = {}
         self.streaming: set[int] = set()
         self.lost: set[int] = set()
@@ -131,6 +137,8 @@ class _Flight:
         self.js: list[float] = []
         self.engine: Engine | None = None
         self.final_action: str | None = None
+        self.hub: Any = None
+        """The MAVSDK instance, when an agent uses ``backend: mavsdk``."""
 
     def event(self, kind: str, **info: Any) -> None:
         e = {"t": round(self.clock.now(), 3), "event": kind, **info}
@@ -161,7 +169,11 @@ class _Flight:
 
     async def open_links(self, urls: dict[int, str]) -> None:
         codec = MavCodec(255, 190, self.opts.signing_key)
+        backends = {a.id: a.backend for a in self.agents}
         for aid, url in urls.items():
+            if backends.get(aid) == "mavsdk":
+                await self._open_mavsdk(aid, url)
+                continue
             if url not in self.links:
                 link = create_link(url, codec, self._on_message, self.tlog)
                 await link.open()
@@ -170,12 +182,24 @@ class _Flight:
             self.vehicles[aid] = MavlinkVehicle(aid, self.links[url], tel, self.clock,  # type: ignore[arg-type]
                                                 command_timeout_s=0.15 if self.opts.dry_run else 0.5)
 
+    async def _open_mavsdk(self, aid: int, url: str) -> None:
+        from .mavsdk_backend import MavsdkHub, MavsdkVehicle
+
+        if self.opts.signing_key is not None:
+            raise FlightError([f"agent {aid}: the MAVSDK backend does not sign; use backend: mavlink with --signing-key"])
+        if self.hub is None:
+            self.hub = MavsdkHub(self.tlog)
+            await self.hub.open()
+        await self.hub.add(url)
+        tel = self.cache.vehicles.setdefault(aid, VehicleTelemetry(aid))
+        self.vehicles[aid] = MavsdkVehicle(aid, self.hub, tel, self.clock, url)
+
     def _on_message(self, msg: Any, now: float) -> None:
         v = self.cache.feed(msg, self.clock.to_mission(now))
         if v is None:
             return
         veh = self.vehicles.get(v.sysid)
-        if veh is not None:
+        if isinstance(veh, MavlinkVehicle):
             if veh.tel is None:
                 veh.tel = v
             veh.on_message(msg)
@@ -187,6 +211,11 @@ class _Flight:
                 for link in self.links.values():
                     with contextlib.suppress(LinkError, OSError):
                         link.send(hb)
+                # MAVSDK's vehicles get ours too (through their relays): MAVSDK's own heartbeat
+                # is a wall-clock second, and does not stop when our controller does
+                for relay in self.hub.relays.values() if self.hub is not None else ():
+                    with contextlib.suppress(LinkError, OSError):
+                        relay.send(hb)
             await self.clock.sleep(1.0)
 
     async def stream(self) -> None:
@@ -208,13 +237,13 @@ class _Flight:
             await self.clock.sleep(t_next - now)
 
     async def discover(self) -> list[int]:
-        deadline = self.clock.now() + 30.0
+        deadline = self.clock.now() + max(30.0, 10.0 * self.clock.speedup)
         while self.clock.now() < deadline:
             ready = [aid for aid in self.ids if (v := self.cache.vehicles.get(aid)) is not None and v.heartbeat_t is not None]
             if len(ready) == len(self.ids):
                 break
             await self.clock.sleep(0.2)
-        return [aid for aid in self.ids if aid in self.cache.vehicles]
+        return [aid for aid in self.ids if (v := self.cache.vehicles.get(aid)) is not None and v.heartbeat_t is not None]
 
     def enu(self, aid: int) -> np.ndarray | None:
         v = self.cache.vehicles.get(aid)
@@ -231,7 +260,7 @@ class _Flight:
     async def preflight(self, found: list[int]) -> list[int]:
         for aid in found:
             await self.vehicles[aid].request_streams(STREAMS_HZ, wait=False)
-        deadline = self.clock.now() + 30.0
+        deadline = self.clock.now() + max(30.0, 10.0 * self.clock.speedup)
         problems: dict[int, str] = {}
         fence = self.m.geofence_box()
         asked = self.clock.now()
@@ -245,7 +274,7 @@ class _Flight:
             problems = {}
             for aid in self.ids:
                 v = self.cache.vehicles.get(aid)
-                if v is None:
+                if v is None or v.heartbeat_t is None:
                     problems[aid] = "no heartbeat"
                 elif v.pos_ned is None:
                     problems[aid] = "no position"
@@ -362,7 +391,8 @@ class _Flight:
             tgt = self.commanded.get(aid) if self.phase == "mbc" else None
             err = self.lag.error_m[k] if self.phase == "mbc" else math.nan
             rows.append({
-                "id": aid, "backend": "mavlink", "state": self.machines[aid].state.value,
+                "id": aid, "backend": getattr(self.vehicles.get(aid), "backend", None) or self.agents[k].backend,
+                "state": self.machines[aid].state.value,
                 "mode": v.mode if v else None, "armed": bool(v.armed) if v else None,
                 "active": bool(self.active[k]), "lagging": bool(self.lag.lagging[k]),
                 "pos_enu": None if pos is None else [round(float(x), 2) for x in pos],
@@ -473,7 +503,7 @@ class _Flight:
                 for attempt in range(5):
                     try:
                         if action == "rtl":
-                            await veh.command(20)
+                            await veh.rtl()
                         elif action == "hold":
                             await veh.set_mode("HOLD")
                         else:
@@ -531,8 +561,13 @@ class _Flight:
         for t in self._tasks:
             with contextlib.suppress(asyncio.CancelledError):
                 await t
+        for veh in self.vehicles.values():
+            with contextlib.suppress(Exception):
+                await veh.close()
         for link in self.links.values():
             await link.close()
+        if self.hub is not None:
+            await self.hub.close()
         if self.sim is not None:
             await self.sim.stop()
         self.tlog.close()
@@ -545,6 +580,10 @@ async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], Pa
     Raises:
         FlightError: the flight could not start (preflight, take-off) or every vehicle was lost.
     """
+    if opts.dry_run and opts.speedup > MAVSDK_MAX_SPEEDUP and any(a.backend == "mavsdk" for a in mission.agent_list()):
+        log.warning("MAVSDK backend: the dry run runs at %gx instead of %gx (MAVSDK drops telemetry callbacks "
+                    "beyond that on this clock)", MAVSDK_MAX_SPEEDUP, opts.speedup)
+        opts = dataclasses.replace(opts, speedup=MAVSDK_MAX_SPEEDUP)
     f = _Flight(mission, opts)
     t0 = time.monotonic()
     loop = asyncio.get_running_loop()

@@ -142,6 +142,8 @@ class Link(ABC):
         self.tx_packets = 0
         self.last_rx: float | None = None
         """Monotonic time of the last message received."""
+        self.on_raw: Callable[[bytes], None] | None = None
+        """Called with every chunk of bytes received, before parsing (a relay forwards them)."""
 
     @abstractmethod
     async def open(self) -> None:
@@ -170,6 +172,8 @@ class Link(ABC):
 
     def _deliver(self, data: bytes, datagram: bool, peer: Any = None) -> list[int]:
         now = time.monotonic()
+        if self.on_raw is not None:
+            self.on_raw(data)
         if datagram:
             self.codec.reset()
         sysids = []

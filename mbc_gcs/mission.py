@@ -23,6 +23,7 @@ from pydantic import (
     Tag,
     ValidationError,
     field_validator,
+    model_validator,
 )
 
 __all__ = (
@@ -120,6 +121,14 @@ class AgentSpec(_Model):
     start: Vec3 = Field(description="Start position [m] (ENU from the mission origin).")
     url: str | None = Field(None, description="Connection URL used when flying (udp://, tcp://...).")
     autopilot: Literal["px4", "ardupilot"] = "px4"
+    backend: Literal["mavlink", "mavsdk"] = Field(
+        "mavlink", description="How the ground station talks to it: pymavlink (mavlink) or MAVSDK-Python (mavsdk, PX4 only).")
+
+    @model_validator(mode="after")
+    def _mavsdk_is_px4(self) -> AgentSpec:
+        if self.backend == "mavsdk" and self.autopilot != "px4":
+            raise ValueError("backend mavsdk flies PX4 vehicles only (use backend: mavlink for ArduPilot)")
+        return self
 
 
 class GridLayout(_Model):
@@ -137,11 +146,18 @@ class AgentsCount(_Model):
     count: int = Field(ge=1, le=4096)
     layout: GridLayout
     autopilot: Literal["px4", "ardupilot"] = "px4"
+    backend: Literal["mavlink", "mavsdk"] = Field("mavlink", description="mavlink (pymavlink) or mavsdk (MAVSDK-Python, PX4 only).")
     url_template: str = Field(
         "udp://127.0.0.1:{port}",
         description="Connection URL per agent; {port} = base_port + index, {id} = agent id.",
     )
     base_port: int = Field(14540, ge=1, le=65535)
+
+    @model_validator(mode="after")
+    def _mavsdk_is_px4(self) -> AgentsCount:
+        if self.backend == "mavsdk" and self.autopilot != "px4":
+            raise ValueError("backend mavsdk flies PX4 vehicles only (use backend: mavlink for ArduPilot)")
+        return self
 
 
 def _auto_or_positive(value: Any) -> Any:
@@ -343,7 +359,7 @@ class Mission(_Model):
         out = []
         for i, start in enumerate(starts):
             url = spec.url_template.format(port=spec.base_port + i, id=i + 1, index=i)
-            out.append(AgentSpec(id=i + 1, start=list(start), url=url, autopilot=spec.autopilot))
+            out.append(AgentSpec(id=i + 1, start=list(start), url=url, autopilot=spec.autopilot, backend=spec.backend))
         return out
 
     @property

@@ -550,12 +550,13 @@ def refly(log: FlightLog, wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
     sp: dict[int, list[tuple[float, tuple[float, float, float]]]] = {}
     pos: dict[int, list[tuple[float, float, tuple[float, ...]]]] = {}
     for t, msg in scan["messages"]:
-        sysid = msg.get_srcSystem()
-        if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and sysid == gcs_sysid:
+        if msg.get_type() == "LOCAL_POSITION_NED" and msg.get_srcSystem() != gcs_sysid:
+            pos.setdefault(msg.get_srcSystem(), []).append((t, msg.time_boot_ms * 1e-3, (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)))
+    for t, msg in scan["messages"]:
+        # set-points from any ground station in the log (ours: 255; MAVSDK's, through the relay: 245)
+        if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and msg.get_srcSystem() not in pos:
             if msg.type_mask & 0b111 == 0:  # a position target
                 sp.setdefault(int(msg.target_system), []).append((t, (msg.x, msg.y, msg.z)))
-        elif msg.get_type() == "LOCAL_POSITION_NED" and sysid != gcs_sysid:
-            pos.setdefault(sysid, []).append((t, msg.time_boot_ms * 1e-3, (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)))
     ids = sorted(v for v in sp if v in pos and len(pos[v]) > 10)
     if not ids:
         return {"vehicles": [], "problem": "no set-points with matching position telemetry in the tlog"}

@@ -63,7 +63,9 @@ class _Pending:
 
 
 class MavlinkVehicle:
-    """A vehicle reached over MAVLink.
+    """A vehicle reached over MAVLink (the ``mavlink`` backend; ``mavsdk_backend.MavsdkVehicle``
+    has the same interface: ``request_streams``, ``set_mode``, ``arm``, ``disarm``, ``takeoff``,
+    ``land``, ``rtl``, ``send_position_ned``, ``close``, ``tel``, ``sysid``, ``backend``).
 
     Args:
         sysid: its system id.
@@ -191,6 +193,15 @@ class MavlinkVehicle:
                 return
             await self.clock.sleep(0.1)
         raise CommandError(f"vehicle {self.sysid}: mode {want} acknowledged but not entered (still {self.tel.mode})")
+
+    backend = "mavlink"
+
+    async def close(self) -> None:
+        """Nothing to release (the link belongs to the flight)."""
+
+    async def rtl(self) -> None:
+        """Return to launch and land there."""
+        await self.command(CMD_NAV_RTL)
 
     async def arm(self) -> None:
         await self.command(CMD_ARM_DISARM, 1)
