@@ -137,3 +137,35 @@ async def test_twenty_percent_packet_loss_both_ways_the_mission_completes(tmp_pa
     assert summary["landed_all"] and summary["lost"] == []
     assert summary["iterations"] == 100
     assert summary["separation_violations"] == summary["geofence_violations"] == summary["obstacle_violations"] == 0
+
+
+async def test_mavsdk_backend_dry_run_full_mission(tmp_path: Path) -> None:
+    """The same checks as the pymavlink 4-agent run, flown through MAVSDK-Python 4."""
+    from mbc_gcs.flight import FlightOptions, fly
+    from mbc_gcs.mission import load_mission
+    from mbc_gcs.replay import load_log, verify
+
+    raw = yaml.safe_load((MISSIONS / "4agents.yaml").read_text())
+    raw["agents"]["backend"] = "mavsdk"
+    p = tmp_path / "m.yaml"
+    p.write_text(yaml.safe_dump(raw))
+    seen: list[dict] = []
+    summary, run = await fly(load_mission(p), FlightOptions(dry_run=True, speedup=25, logs=tmp_path / "logs",
+                                                            monitor=seen.append))
+    assert summary["landed_all"] is True and summary["end_action_done"] is True
+    assert summary["j_ratio"] <= 1.02
+    assert summary["separation_violations"] == 0 and summary["geofence_violations"] == 0 and summary["obstacle_violations"] == 0
+    assert summary["iterations"] == 500 and summary["lost"] == [] and summary["failsafe"] == []
+    # the dashboard's rows name the backend
+    assert seen and {r["backend"] for r in seen[-1]["vehicles"]} == {"mavsdk"}
+    # the relay kept the tlog complete: MAVSDK's set-points and the vehicles' telemetry are in it
+    mlog = mavutil.mavlink_connection(str(run / "flight.tlog"))
+    kinds: set[tuple[int, str]] = set()
+    try:
+        while (m := mlog.recv_match(type=["HEARTBEAT", "SET_POSITION_TARGET_LOCAL_NED"])) is not None:
+            kinds.add((m.get_srcSystem(), m.get_type()))
+    finally:
+        mlog.close()
+    assert {(s, "HEARTBEAT") for s in (1, 2, 3, 4)} <= kinds and (245, "SET_POSITION_TARGET_LOCAL_NED") in kinds
+    ok, msg = verify(load_log(run))
+    assert ok, msg
