@@ -8,6 +8,8 @@ ones), and each ground station in turn in its own process, connected to every ve
 * ``mbc``: the flight's own code path (``mbc_gcs.flight``): a link per vehicle, every packet
   decoded into the telemetry cache and written to flight.tlog, the 1 Hz heartbeat, the
   supervisor, and the set-point stream at ``timing.setpoint_rate_hz`` = 10 Hz.
+* ``mbc-mavsdk``: the same flight code with every agent on ``backend: mavsdk`` (MAVSDK's
+  Offboard and Telemetry plugins through the logging relays of ``mbc_gcs.mavsdk_backend``).
 * ``mavsdk``: one ``mavsdk.asyncio.Mavsdk`` with a connection per vehicle, an ``Offboard``
   plugin per system, ``set_position_ned`` called for every vehicle every 100 ms. (MAVSDK's
   Offboard plugin also re-sends the last set-point at 20 Hz by itself, so its vehicles receive
@@ -95,34 +97,36 @@ def sim_process(n: int, ports_q: Any, cmd_q: Any, out_q: Any) -> None:
 
 
 # -- the ground stations -------------------------------------------------------------------------
-def _mission(ports: list[int]) -> Any:
+def _mission(ports: list[int], backend: str = "mavlink") -> Any:
     from mbc_gcs.mission import parse_mission
 
     n = len(ports)
     side = int(np.ceil(np.sqrt(n)))
-    agents = [{"id": i + 1, "start": [10.0 * (i % side), 10.0 * (i // side), 0.0], "url": f"udpout://127.0.0.1:{p}"}
-              for i, p in enumerate(ports)]
+    agents = [{"id": i + 1, "start": [10.0 * (i % side), 10.0 * (i // side), 0.0], "url": f"udpout://127.0.0.1:{p}",
+               "backend": backend} for i, p in enumerate(ports)]
     size = 10.0 * side + 20
     return parse_mission({"fileversion": 1, "name": "stream-bench", "domain": {"min": [-10, -10, 0], "max": [size, size, 50]},
                           "agents": agents, "controller": {"grid_m": 10.0}, "altitude": {"target_m": 20},
                           "timing": {"setpoint_rate_hz": 1.0 / PERIOD_S}})
 
 
-def gcs_mbc(ports: list[int], seconds: float, out_q: Any) -> None:
+def gcs_mbc(ports: list[int], seconds: float, out_q: Any, backend: str = "mavlink") -> None:
     from mbc_gcs.flight import FlightOptions, _Flight
+    from mbc_gcs.mavsdk_backend import MavsdkVehicle
     from mbc_gcs.vehicle import MavlinkVehicle
 
     sent: dict[int, list[float]] = {}
-    send = MavlinkVehicle.send_position_ned
+    cls: Any = MavlinkVehicle if backend == "mavlink" else MavsdkVehicle
+    send = cls.send_position_ned
 
-    def timed(self: MavlinkVehicle, *a: Any, **k: Any) -> None:
+    def timed(self: Any, *a: Any, **k: Any) -> None:
         send(self, *a, **k)
         sent.setdefault(self.sysid, []).append(time.monotonic())
 
-    MavlinkVehicle.send_position_ned = timed  # type: ignore[method-assign]
+    cls.send_position_ned = timed
 
     async def main() -> dict[str, Any]:
-        m = _mission(ports)
+        m = _mission(ports, backend)
         base = _rss_mb()
         with tempfile.TemporaryDirectory() as tmp:
             f = _Flight(m, FlightOptions(logs=Path(tmp)))
@@ -143,7 +147,7 @@ def gcs_mbc(ports: list[int], seconds: float, out_q: Any) -> None:
             w1, c1 = time.monotonic(), time.process_time()
             rss = _rss_mb()
             await f.close()
-        return {"backend": "mbc", "connected": len(found), "discovery_s": discovery, "window": [w0, w1],
+        return {"backend": "mbc" if backend == "mavlink" else "mbc-mavsdk", "connected": len(found), "discovery_s": discovery, "window": [w0, w1],
                 "cpu_s": c1 - c0, "rss_base_mb": base, "rss_mb": rss, "sent": list(sent.values())}
 
     out_q.put(asyncio.run(main()))
@@ -231,7 +235,7 @@ def analyse(res: dict[str, Any], arrivals: list[list[float]], n: int) -> dict[st
         "deadlines_met_pct": round(100.0 * (1.0 - missed / expected), 3),
         "vehicles_per_core_at_10hz": int(n / cpu_frac) if cpu_frac > 0 else None,
     }
-    if res["backend"] == "mbc":
+    if res["backend"] == "mbc":  # a single 10 Hz stream (MAVSDK adds its own 20 Hz re-sends)
         out["jitter_p99_ms"] = round(float(np.percentile(np.abs(gaps - PERIOD_S), 99)) * 1e3, 2)
     # sender side: when the API call returned (mbc: the datagram was handed to the kernel)
     sg = [np.diff([x for x in a if w0 <= x <= w1]) for a in res.get("sent", [])]
@@ -246,7 +250,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--vehicles", type=int, default=100)
     ap.add_argument("--seconds", type=float, default=20.0)
-    ap.add_argument("--backends", default="mbc,mavsdk")
+    ap.add_argument("--backends", default="mbc,mbc-mavsdk,mavsdk")
     ap.add_argument("--name", default="streaming", help="results file name (bench/results/NAME.json)")
     args = ap.parse_args()
     ctx = mp.get_context("spawn")
@@ -257,8 +261,8 @@ def main() -> None:
     results = []
     for backend in args.backends.split(","):
         q = ctx.Queue()
-        target = {"mbc": gcs_mbc, "mavsdk": gcs_mavsdk}[backend]
-        p = ctx.Process(target=target, args=(ports, args.seconds, q), daemon=True)
+        target, extra = {"mbc": (gcs_mbc, ()), "mbc-mavsdk": (gcs_mbc, ("mavsdk",)), "mavsdk": (gcs_mavsdk, ())}[backend]
+        p = ctx.Process(target=target, args=(ports, args.seconds, q, *extra), daemon=True)
         p.start()
         results.append(q.get(timeout=args.seconds + 180))
         p.join(30)

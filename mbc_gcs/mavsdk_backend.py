@@ -120,6 +120,9 @@ class MavsdkHub:
         self.tlog = tlog
         self.mavsdk: Any = None
         self.relays: dict[str, Relay] = {}
+        self._systems: dict[int, Any] = {}
+        self._lookup = asyncio.Lock()
+        self._looked = -1e9
 
     async def open(self) -> None:
         try:
@@ -139,15 +142,23 @@ class MavsdkHub:
         await self.mavsdk.add_any_connection(relay.mavsdk_url)
 
     async def system(self, sysid: int, timeout_s: float = 30.0) -> Any:
-        """The MAVSDK system with this id, once discovered (None after ``timeout_s`` wall s)."""
+        """The MAVSDK system with this id, once discovered (None after ``timeout_s`` wall s).
+
+        One shared look-up for every vehicle waiting (at most five a second), not one each.
+        """
         loop = asyncio.get_running_loop()
         end = loop.time() + timeout_s
         while loop.time() < end:
-            for s in await self.mavsdk.get_systems():
-                if await s.get_system_id() == sysid:
-                    return s
-            await asyncio.sleep(0.1)
-        return None
+            if sysid in self._systems:
+                return self._systems[sysid]
+            async with self._lookup:
+                if sysid not in self._systems and loop.time() - self._looked >= 0.2:
+                    self._looked = loop.time()
+                    for s in await self.mavsdk.get_systems():
+                        self._systems.setdefault(await s.get_system_id(), s)
+            if sysid not in self._systems:
+                await asyncio.sleep(0.05)
+        return self._systems.get(sysid)
 
     async def close(self) -> None:
         for r in self.relays.values():
@@ -203,8 +214,6 @@ class MavsdkVehicle:
         self.action, self.offboard, self.telemetry = ActionAsync(system), OffboardAsync(system), TelemetryAsync(system)
         tel = self.telemetry
         self.tel.autopilot = MAV_AUTOPILOT_PX4
-        with contextlib.suppress(Exception):
-            await tel.set_rate_position_velocity_ned(10.0)
         # only what the flight reads: every callback crosses from MAVSDK's thread into the loop
         for name, gen, fn in (
             ("pos", tel.subscribe_position_velocity_ned, self._on_pos),
@@ -216,6 +225,17 @@ class MavsdkVehicle:
         ):
             self._tasks.append(asyncio.create_task(self._pump(gen, fn), name=f"mavsdk-{self.sysid}-{name}"))
         self.ready.set()
+        # (no Telemetry.set_rate_*: those block a worker thread until the vehicle answers, and one
+        # that never answers would hang the process's exit; rates go through the relay instead)
+
+    @staticmethod
+    async def _first(gen: Any) -> Any:
+        """The first item of a subscription (then unsubscribed)."""
+        agen = gen()
+        try:
+            return await agen.__anext__()
+        finally:
+            await agen.aclose()
 
     async def _pump(self, gen: Any, fn: Any) -> None:
         async for item in gen():
@@ -347,7 +367,7 @@ class MavsdkVehicle:
             if self._yaw_deg is None:  # keep the heading it has
                 self._yaw_deg = 0.0
                 with contextlib.suppress(Exception):
-                    e = await asyncio.wait_for(self.telemetry.attitude_euler(), 1.0)
+                    e = await asyncio.wait_for(self._first(self.telemetry.subscribe_attitude_euler), 2.0)
                     self._on_attitude(e, self.clock.now())
                     self._yaw_deg = float(e.yaw_deg)
             with contextlib.suppress(MavsdkError):
