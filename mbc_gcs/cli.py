@@ -87,13 +87,21 @@ def _parser() -> argparse.ArgumentParser:
                         description="Connect to every agent of the mission and command a landing in place.")
     la.add_argument("mission", help="mission file (YAML)")
     la.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each vehicle's heartbeat")
+    la.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key, for vehicles that require signed commands")
     kill = sub.add_parser("kill", help="force-disarm every vehicle of a mission (they fall): asks first",
                           description="Force-disarm every agent of the mission (COMPONENT_ARM_DISARM with 21196): "
                           "the motors stop at once and flying vehicles fall. Asks for confirmation.")
     kill.add_argument("mission", help="mission file (YAML)")
     kill.add_argument("--yes", action="store_true", help="do not ask")
     kill.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each vehicle's heartbeat")
+    kill.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key, for vehicles that require signed commands")
 
+    ss = sub.add_parser("setup-signing", help="provision a MAVLink 2 signing key on every vehicle (SETUP_SIGNING)",
+                        description="Send SETUP_SIGNING with the key to every agent of the mission, then check that each "
+                        "one signs with it. The key travels in the clear: do this over a link you trust (USB, a cable).")
+    ss.add_argument("mission", help="mission file (YAML)")
+    ss.add_argument("--signing-key", required=True, metavar="FILE", help="the key (32 bytes, or 64 hex digits)")
+    ss.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each phase (default 10)")
     rp = sub.add_parser(
         "replay",
         help="a flight's report from its log; --verify, --to URL, --refly",
@@ -138,7 +146,7 @@ def _setup_logging(verbose: bool) -> None:
         format="%(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
-    for noisy in ("matplotlib", "PIL"):
+    for noisy in ("matplotlib", "PIL", "pymavlink"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
@@ -383,7 +391,16 @@ def _operator(args: argparse.Namespace, action: str) -> int:
         if answer.strip() != "kill":
             print("not confirmed: nothing sent", file=sys.stderr)
             return EXIT_FAILED
-    result = asyncio.run(command_all(mission, action, timeout_s=args.timeout))
+    key = None
+    if args.signing_key:
+        from sim.cli import read_key
+
+        try:
+            key = read_key(args.signing_key)
+        except SystemExit as e:
+            print(e, file=sys.stderr)
+            return EXIT_USAGE
+    result = asyncio.run(command_all(mission, action, timeout_s=args.timeout, signing_key=key))
     for aid, what in result.items():
         print(f"vehicle {aid}: {what}")
     done = "killed" if action == "kill" else "landing"
@@ -416,6 +433,29 @@ def cmd_compare(args: argparse.Namespace) -> int:
     print(md)
     print(f"wrote {', '.join(str(f) for f in files)}")
     return EXIT_OK
+
+
+def cmd_setup_signing(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from sim.cli import read_key
+
+    from .mission import MissionError
+    from .operator import setup_signing
+
+    try:
+        mission = _load(args.mission)
+    except MissionError as err:
+        return _report_mission_error(err)
+    try:
+        key = read_key(args.signing_key)
+    except SystemExit as e:
+        print(e, file=sys.stderr)
+        return EXIT_USAGE
+    result = asyncio.run(setup_signing(mission, key, timeout_s=args.timeout))
+    for aid, what in result.items():
+        print(f"vehicle {aid}: {what}")
+    return EXIT_OK if all(w == "signing on" for w in result.values()) else EXIT_FAILED
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -613,6 +653,7 @@ def cmd_logs(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {
+    "setup-signing": cmd_setup_signing,
     "replay": cmd_replay,
     "logs": cmd_logs,
     "plan": cmd_plan,

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import time
 from typing import Any
 
 from .link import Link, LinkError, MavCodec, create_link
@@ -22,7 +23,7 @@ from .mission import Mission
 from .telemetry import TelemetryCache
 from .vehicle import Clock, CommandError, MavlinkVehicle
 
-__all__ = ("command_all",)
+__all__ = ("command_all", "setup_signing")
 
 
 async def command_all(mission: Mission, action: str, timeout_s: float = 10.0, signing_key: bytes | None = None) -> dict[int, str]:
@@ -89,4 +90,79 @@ async def command_all(mission: Mission, action: str, timeout_s: float = 10.0, si
         for link in links.values():
             with contextlib.suppress(Exception):
                 await link.close()
+    return dict(sorted(out.items()))
+
+
+async def setup_signing(mission: Mission, key: bytes, timeout_s: float = 10.0) -> dict[int, str]:
+    """Provision a MAVLink 2 signing key on every agent (SETUP_SIGNING, sent unsigned: do this
+    over a link you trust), then check that each vehicle now signs with it.
+
+    Returns:
+        For each agent id: 'signing on', 'no heartbeat', or why it could not be confirmed.
+    """
+    if len(key) != 32:
+        raise ValueError("a MAVLink 2 signing key has 32 bytes")
+    stamp = int((time.time() - 1420070400) * 1e5)  # 10 us units since 2015-01-01
+    out: dict[int, str] = {}
+    agents = [a for a in mission.agent_list() if a.url]
+    for a in mission.agent_list():
+        if not a.url:
+            out[a.id] = "no connection url"
+    hb = ("heartbeat", {"type": 6, "autopilot": 8, "base_mode": 0, "custom_mode": 0, "system_status": 4})
+
+    async def session(codec: MavCodec, until_s: float, send: Any) -> set[int]:
+        """Open every URL with ``codec``, heartbeat, call ``send(link, agent)`` once per agent
+        heard, and return the ids heard within ``until_s``."""
+        heard: set[int] = set()
+        done: set[int] = set()
+        links: dict[str, Link] = {}
+
+        def on_message(msg: Any, now: float) -> None:
+            if msg.get_type() == "HEARTBEAT" and msg.type != 6:
+                heard.add(msg.get_srcSystem())
+
+        try:
+            for a in agents:
+                if a.url not in links:
+                    link = create_link(a.url, codec, on_message)
+                    try:
+                        await link.open()
+                    except LinkError as e:
+                        out.setdefault(a.id, str(e))
+                        continue
+                    links[a.url] = link
+            end = time.monotonic() + until_s
+            while time.monotonic() < end and not all(a.id in heard and a.id in done for a in agents if a.url in links):
+                for link in links.values():
+                    with contextlib.suppress(LinkError, OSError):
+                        link.send(hb)
+                for a in agents:
+                    if a.id in heard and a.id not in done and a.url in links:
+                        send(links[a.url], a)
+                        done.add(a.id)
+                await asyncio.sleep(0.2)
+        finally:
+            for link in links.values():
+                with contextlib.suppress(Exception):
+                    await link.close()
+        return heard
+
+    def provision(link: Link, a: Any) -> None:
+        for _ in range(3):  # no acknowledgement exists for SETUP_SIGNING: send it a few times
+            link.send(("setup_signing", {"target_system": a.id, "target_component": 1, "secret_key": key,
+                                         "initial_timestamp": stamp}), sysid=a.id)
+
+    seen = await session(MavCodec(255, 190), timeout_s, provision)
+    await asyncio.sleep(0.5)
+    # a signing codec drops every unsigned packet: a heartbeat heard now was signed with our key
+    signed = await session(MavCodec(255, 190, key), timeout_s, lambda link, a: None)
+    for a in agents:
+        if a.id in out:
+            continue
+        if a.id not in seen:
+            out[a.id] = "no heartbeat"
+        elif a.id in signed:
+            out[a.id] = "signing on"
+        else:
+            out[a.id] = "sent, but no signed heartbeat came back (not provisioned, or another key was set)"
     return dict(sorted(out.items()))

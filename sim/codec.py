@@ -76,16 +76,30 @@ class Codec:
         self.compid = compid
         self.rejected = 0
         """Packets dropped: bad CRC, unknown id, failed signature."""
+        self.link_id = link_id
         if signing_key is not None:
-            if len(signing_key) != 32:
-                raise ValueError("a MAVLink 2 signing key has 32 bytes")
-            s = self.mav.signing
-            s.secret_key = signing_key
-            s.sign_outgoing = True
-            s.link_id = link_id
-            s.allow_unsigned_callback = None
-            if initial_timestamp is not None:
-                s.timestamp = initial_timestamp
+            self.enable_signing(signing_key, initial_timestamp)
+
+    @property
+    def signing(self) -> bool:
+        return self.mav.signing.secret_key is not None
+
+    def enable_signing(self, key: bytes, initial_timestamp: int | None = None) -> None:
+        """Sign from now on with ``key``; drop unsigned, badly signed and replayed packets."""
+        if len(key) != 32:
+            raise ValueError("a MAVLink 2 signing key has 32 bytes")
+        s = self.mav.signing
+        s.secret_key = bytes(key)
+        s.sign_outgoing = True
+        s.link_id = self.link_id
+        s.allow_unsigned_callback = None
+        if initial_timestamp is not None:
+            s.timestamp = max(int(initial_timestamp), s.timestamp)
+
+    def disable_signing(self) -> None:
+        s = self.mav.signing
+        s.secret_key = None
+        s.sign_outgoing = False
 
     def encode(self, spec: MessageSpec) -> bytes:
         """Pack one message (assigns the sequence number; signs when signing is on).

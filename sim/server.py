@@ -212,8 +212,27 @@ class FleetServer:
         for msg in self.codecs[i].decode(data, datagram=peer[0] == "udp"):
             if msg.get_srcSystem() == self.cfg.vehicles[i].sysid:
                 continue  # our own echo
+            if msg.get_msgId() == 256:  # SETUP_SIGNING: the key lives with the link, not the autopilot
+                self._setup_signing(i, msg)
+                continue
             for spec in self.fleet.handle(i, msg, now):
                 self._send(i, spec, now)
+
+    def _setup_signing(self, i: int, msg: Any) -> None:
+        """PX4's rules (docs.px4.io, MAVLink message signing): with no key, a SETUP_SIGNING with a
+        key provisions it; with a key, only a signed SETUP_SIGNING (the codec dropped unsigned
+        ones) changes it, and an all-zero key with a zero timestamp turns signing off."""
+        if msg.target_system not in (0, self.cfg.vehicles[i].sysid):
+            return
+        key = bytes(msg.secret_key)
+        codec = self.codecs[i]
+        if not any(key) and msg.initial_timestamp == 0:
+            if codec.signing:
+                codec.disable_signing()
+                log.info("vehicle %d: signing off", self.cfg.vehicles[i].sysid)
+            return
+        codec.enable_signing(key, int(msg.initial_timestamp))
+        log.info("vehicle %d: signing key provisioned", self.cfg.vehicles[i].sysid)
 
     def _send(self, i: int, spec: MessageSpec, now: float, batch: dict[int, list[bytes]] | None = None) -> None:
         f = self.faults.get(i) if self.faults else None

@@ -75,3 +75,46 @@ def test_kill_without_a_terminal_needs_yes(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, "-m", "mbc_gcs", "kill", str(p)], capture_output=True, text=True, cwd=ROOT,
                           stdin=subprocess.DEVNULL, timeout=60)
     assert proc.returncode == 2 and "--yes" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_setup_signing_provisions_the_vehicles_then_only_signed_commands_count(tmp_path: Path) -> None:
+    """`mbc-gcs setup-signing` over real UDP to a simulator in its own process; then land-all
+    without the key is ignored (never acknowledged) and with it answered (the vehicles stand on
+    the ground, so the answer is DENIED: what counts is that they heard it)."""
+    import os
+    import re
+
+    sim = subprocess.Popen([sys.executable, "-m", "sim", "--count", "2", "--layout", "udp-server", "--base-port", "0"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        assert sim.stdout is not None
+        ports: list[int] = []
+        while len(ports) < 2:
+            line = sim.stdout.readline()
+            assert line, "the simulator stopped"
+            if m := re.search(r"udp://127\.0\.0\.1:(\d+)", line):
+                ports.append(int(m.group(1)))
+        mission = mission_for(tmp_path, ports)
+        keyfile = tmp_path / "k.key"
+        keyfile.write_text(os.urandom(32).hex())
+        wrong = tmp_path / "wrong.key"
+        wrong.write_text(os.urandom(32).hex())
+
+        def cli(*args: str) -> subprocess.CompletedProcess[str]:
+            return subprocess.run([sys.executable, "-m", "mbc_gcs", *args], capture_output=True, text=True, cwd=ROOT, timeout=60)
+
+        proc = cli("setup-signing", str(mission), "--signing-key", str(keyfile), "--timeout", "5")
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        assert proc.stdout.splitlines() == ["vehicle 1: signing on", "vehicle 2: signing on"]
+        # unsigned, or signed with another key: the vehicles ignore the command
+        # unsigned: heard, but the vehicles ignore the command; another key: not even heard
+        for extra, what in (([], "not acknowledged"), (["--signing-key", str(wrong)], "no heartbeat")):
+            proc = cli("land-all", str(mission), "--timeout", "3", *extra)
+            assert proc.returncode == 1 and "Traceback" not in proc.stderr
+            assert proc.stdout.count(what) == 2, proc.stdout
+        proc = cli("land-all", str(mission), "--timeout", "5", "--signing-key", str(keyfile))
+        assert proc.stdout.count("command 21 DENIED") == 2, proc.stdout + proc.stderr
+        assert "pymavlink" not in proc.stderr
+    finally:
+        sim.terminate()
+        sim.communicate(timeout=10)
