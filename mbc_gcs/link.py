@@ -130,6 +130,27 @@ def parse_url(url: str) -> Endpoint:
     return Endpoint(scheme, host or "0.0.0.0", port)
 
 
+def split_frames(data: bytes) -> list[bytes]:
+    """MAVLink frames in ``data`` by their headers alone (no decoding, no CRC check): for logging
+    traffic that is only passed through. Bytes that are not a frame start are skipped."""
+    out = []
+    i, n = 0, len(data)
+    while i < n:
+        b = data[i]
+        if b == 0xFD and i + 3 <= n:
+            size = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+        elif b == 0xFE and i + 2 <= n:
+            size = 8 + data[i + 1]
+        else:
+            i += 1
+            continue
+        if i + size > n:
+            break
+        out.append(data[i : i + size])
+        i += size
+    return out
+
+
 class Link(ABC):
     """A MAVLink connection: open it, send specs, receive messages through ``on_message``."""
 
@@ -144,6 +165,8 @@ class Link(ABC):
         """Monotonic time of the last message received."""
         self.on_raw: Callable[[bytes], None] | None = None
         """Called with every chunk of bytes received, before parsing (a relay forwards them)."""
+        self.decode = True
+        """False: received bytes are only logged, frame by frame, not decoded (a relay)."""
 
     @abstractmethod
     async def open(self) -> None:
@@ -174,6 +197,14 @@ class Link(ABC):
         now = time.monotonic()
         if self.on_raw is not None:
             self.on_raw(data)
+        if not self.decode:
+            frames = split_frames(data)
+            self.rx_packets += len(frames)
+            self.last_rx = now
+            if self.tlog is not None:
+                for raw in frames:
+                    self.tlog.write(raw, outgoing=False)
+            return []
         if datagram:
             self.codec.reset()
         sysids = []

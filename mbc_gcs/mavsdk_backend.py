@@ -24,7 +24,7 @@ import math
 from typing import Any
 
 from .frames import Geodetic
-from .link import Link, LinkError, MavCodec, create_link
+from .link import Link, LinkError, MavCodec, create_link, split_frames
 from .telemetry import MAV_AUTOPILOT_PX4, VehicleTelemetry
 from .tlog import TlogWriter
 from .vehicle import Clock, CommandError
@@ -67,7 +67,6 @@ class Relay:
         self._vehicle: Link | None = None
         self._transport: asyncio.DatagramTransport | None = None
         self._mavsdk_addr: tuple[str, int] | None = None
-        self._parse = MavCodec(0, 0)
 
     async def open(self) -> None:
         relay = self
@@ -76,8 +75,7 @@ class Relay:
             def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
                 relay._mavsdk_addr = addr
                 if relay.tlog is not None:
-                    relay._parse.reset()
-                    for _, raw in relay._parse.parse(data):
+                    for raw in split_frames(data):
                         relay.tlog.write(raw, outgoing=True)
                 if relay._vehicle is not None:
                     with contextlib.suppress(LinkError, OSError):
@@ -85,6 +83,7 @@ class Relay:
 
         self._vehicle = create_link(self.url, MavCodec(255, 190), lambda msg, now: None, self.tlog)
         self._vehicle.on_raw = self._from_vehicle
+        self._vehicle.decode = False  # logged frame by frame; MAVSDK decodes
         await self._vehicle.open()
         loop = asyncio.get_running_loop()
         transport, _ = await loop.create_datagram_endpoint(_FromMavsdk, local_addr=("127.0.0.1", 0))

@@ -560,17 +560,18 @@ def refly(log: FlightLog, wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
     ids = sorted(v for v in sp if v in pos and len(pos[v]) > 10)
     if not ids:
         return {"vehicles": [], "problem": "no set-points with matching position telemetry in the tlog"}
-    # each vehicle's clock against the tlog's: boot = a * wall + b (a = the speed-up)
-    fits = {}
-    for v in ids:
+    # each vehicle's clock against the tlog's, piecewise between its telemetry packets: the
+    # simulator's clock does not keep a constant ratio to the wall (a loaded machine slows it),
+    # so one straight line over a flight is off by seconds
+    def boot_at(v: int, wall: np.ndarray) -> np.ndarray:
         w = np.array([p[0] for p in pos[v]])
         b = np.array([p[1] for p in pos[v]])
-        a, c = np.polyfit(w - w[0], b, 1)
-        fits[v] = (a, c, w[0])
+        return np.interp(wall, w, b)
+
     n = len(ids)
-    t_start = np.array([fits[v][0] * (sp[v][0][0] - fits[v][2]) + fits[v][1] for v in ids])
-    t_end = np.array([fits[v][0] * (sp[v][-1][0] - fits[v][2]) + fits[v][1] for v in ids])
-    spt = [np.array([fits[v][0] * (t - fits[v][2]) + fits[v][1] for t, _ in sp[v]]) for v in ids]
+    spt = [boot_at(v, np.array([t for t, _ in sp[v]])) for v in ids]
+    t_start = np.array([s[0] for s in spt])
+    t_end = np.array([s[-1] for s in spt])
     spx = [np.array([x for _, x in sp[v]]) for v in ids]
     rec_t = [np.array([p[1] for p in pos[v]]) for v in ids]
     rec_x = [np.array([p[2] for p in pos[v]]) for v in ids]

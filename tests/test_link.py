@@ -130,3 +130,16 @@ async def test_signed_link_talks_to_a_signing_vehicle() -> None:
     finally:
         await link.close()
         await srv.stop()
+
+
+def test_split_frames_matches_the_decoder() -> None:
+    from mbc_gcs.link import MavCodec, split_frames
+
+    tx = MavCodec(1, 1)
+    frames = [tx.pack(("heartbeat", {"type": 2, "autopilot": 12, "base_mode": 1, "custom_mode": 0, "system_status": 4})),
+              tx.pack(("local_position_ned", {"time_boot_ms": 5, "x": 1.0, "y": 2.0, "z": -3.0, "vx": 0.0, "vy": 0.0, "vz": 0.0}))]
+    signed = MavCodec(1, 1, bytes(range(32))).pack(("ping", {"time_usec": 1, "seq": 2, "target_system": 0, "target_component": 0}))
+    data = b"\x00junk" + frames[0] + signed + frames[1]
+    assert split_frames(data) == [frames[0], signed, frames[1]]
+    assert split_frames(data + frames[0][:5]) == [frames[0], signed, frames[1]]  # a cut frame is left out
+    assert [raw for _, raw in MavCodec(255, 190).parse(frames[0] + frames[1])] == frames

@@ -195,7 +195,8 @@ def test_refly_with_the_same_model_reproduces_the_trajectories(flown: Path, tmp_
     assert [v["id"] for v in res["vehicles"]] == [1, 2, 3, 4]
     for v in res["vehicles"]:
         # the tlog's wall-clock stamps map the set-points onto the vehicles' clocks; at 25x a few
-        # ms of event-loop delay is a fraction of a mission second: 0.4-1.8 m RMS in repeated runs
+        # ms of event-loop delay is a fraction of a mission second: 0.4-0.95 m RMS in repeated runs,
+        # idle and loaded (a straight-line clock fit gave 3.3 m on a loaded machine)
         assert v["setpoints"] > 200 and v["rms_m"] < 2.5, v
     proc = _cli("replay", str(flown), "--refly", "--out", str(tmp_path))
     assert proc.returncode == 0 and (tmp_path / "refly.json").exists()
