@@ -324,15 +324,11 @@ def cmd_fly(args: argparse.Namespace) -> int:
     if not args.speedup > 0 or (args.iterations is not None and args.iterations < 1):
         print("error: --speedup and --iterations must be positive", file=sys.stderr)
         return EXIT_USAGE
-    key = None
-    if args.signing_key:
-        from sim.cli import read_key
-
-        try:
-            key = read_key(args.signing_key)
-        except SystemExit as e:
-            print(e, file=sys.stderr)
-            return EXIT_USAGE
+    try:
+        key = _signing_key(args.signing_key)
+    except ValueError as e:
+        print(e, file=sys.stderr)
+        return EXIT_USAGE
     every = [0]
 
     def progress(it: int, total: int, info: dict[str, Any]) -> None:
@@ -391,15 +387,11 @@ def _operator(args: argparse.Namespace, action: str) -> int:
         if answer.strip() != "kill":
             print("not confirmed: nothing sent", file=sys.stderr)
             return EXIT_FAILED
-    key = None
-    if args.signing_key:
-        from sim.cli import read_key
-
-        try:
-            key = read_key(args.signing_key)
-        except SystemExit as e:
-            print(e, file=sys.stderr)
-            return EXIT_USAGE
+    try:
+        key = _signing_key(args.signing_key)
+    except ValueError as e:
+        print(e, file=sys.stderr)
+        return EXIT_USAGE
     result = asyncio.run(command_all(mission, action, timeout_s=args.timeout, signing_key=key))
     for aid, what in result.items():
         print(f"vehicle {aid}: {what}")
@@ -435,10 +427,24 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _signing_key(path: str | None) -> bytes | None:
+    """The 32-byte signing key in the file at ``path`` (None: no signing).
+
+    Raises:
+        ValueError: the file is missing or holds no key (the message says why).
+    """
+    if not path:
+        return None
+    from sim.cli import read_key
+
+    try:
+        return read_key(path)
+    except SystemExit as e:
+        raise ValueError(str(e)) from None
+
+
 def cmd_setup_signing(args: argparse.Namespace) -> int:
     import asyncio
-
-    from sim.cli import read_key
 
     from .mission import MissionError
     from .operator import setup_signing
@@ -448,8 +454,8 @@ def cmd_setup_signing(args: argparse.Namespace) -> int:
     except MissionError as err:
         return _report_mission_error(err)
     try:
-        key = read_key(args.signing_key)
-    except SystemExit as e:
+        key = _signing_key(args.signing_key)
+    except ValueError as e:
         print(e, file=sys.stderr)
         return EXIT_USAGE
     result = asyncio.run(setup_signing(mission, key, timeout_s=args.timeout))

@@ -163,8 +163,7 @@ class _Flight:
         self.sim = FleetServer(FleetConfig(cfgs), layout="udp-server", speedup=self.clock.speedup,
                                signing_key=self.opts.signing_key, faults=self.opts.sim_faults)
         await self.sim.start()
-        self.clock = Clock(self.clock.speedup)  # the mission clock starts with the simulator's
-        self.clock._t0 = self.sim.clock._t0
+        self.clock = Clock(self.clock.speedup, follow=self.sim.clock)  # mission time = simulated time
         return {a.id: f"udpout://127.0.0.1:{port}" for a, port in zip(self.agents, self.sim.ports)}
 
     async def open_links(self, urls: dict[int, str]) -> None:
@@ -545,7 +544,9 @@ class _Flight:
             "agents": len(self.ids), "iterations": len(res["j"]), "seed": engine.seed, "dry_run": self.opts.dry_run,
             **metrics,
             "lloyd_converged_iteration_5pct": None,
-            "wall_s": wall_s, "per_iteration_ms": None,
+            "wall_s": wall_s, "per_iteration_ms": None, "mission_s": round(self.clock.now(), 3),
+            # dry runs: simulated seconds the clock stood still because the machine fell behind
+            "sim_lost_s": round(self.sim.clock.lost_s, 3) if self.sim is not None else None,
             "end_action": self.final_action, "end_action_done": done, "landed_all": self.all_landed(),
             "lost": sorted(self.lost),
             "failsafe": sorted({e["vehicle"] for e in self.events if e["event"] == "vehicle_failsafe"}),

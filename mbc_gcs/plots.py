@@ -7,7 +7,7 @@ its path.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -26,6 +26,14 @@ def _plt():  # type: ignore[no-untyped-def]
     return plt
 
 
+def save_figure(fig: Any, path: Path) -> Path:
+    """Lay out, write and close a figure; returns ``path``."""
+    fig.tight_layout()
+    fig.savefig(path)
+    _plt().close(fig)
+    return path
+
+
 def plot_convergence(result: PlanResult, path: Path) -> Path:
     """J / J_opt against the iteration (log scale), with the Lloyd reference and 5 % / 1 % lines."""
     plt = _plt()
@@ -41,9 +49,7 @@ def plot_convergence(result: PlanResult, path: Path) -> Path:
     ax.set_title(f"{result.mission.display_name}: convergence")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
@@ -86,9 +92,7 @@ def plot_trajectories(result: PlanResult, path: Path) -> Path:
     ax.set_zlabel("z up [m]")
     ax.set_title(f"{result.mission.display_name}: trajectories")
     ax.legend(fontsize=8, loc="upper left")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
@@ -141,9 +145,7 @@ def plot_topview(result: PlanResult, path: Path) -> Path:
     ratio = result.metrics.get("j_ratio")
     ax.set_title(f"{m.display_name}: top view, Voronoi cells (J/J_opt = {ratio:.4f})")
     ax.legend(fontsize=8, loc="upper right")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
@@ -162,9 +164,7 @@ def plot_paths(result: PlanResult, path: Path) -> Path:
     ax.set_ylabel("agents")
     ax.set_title(f"{result.mission.display_name}: path lengths")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 

@@ -406,7 +406,7 @@ def build_report(log: FlightLog, scan: dict[str, Any] | None = None) -> dict[str
 
 def plot_report(log: FlightLog, rep: dict[str, Any], out: Path) -> list[Path]:
     """Trajectories (measured beside commanded), J and J/J_opt, separation, tracking error."""
-    from .plots import _plt
+    from .plots import _plt, save_figure
 
     plt = _plt()
     out.mkdir(parents=True, exist_ok=True)
@@ -431,10 +431,7 @@ def plot_report(log: FlightLog, rep: dict[str, Any], out: Path) -> list[Path]:
     ax[1].set_xlabel("mission time [s]")
     ax[1].set_ylabel("altitude z [m]")
     ax[1].set_title("altitude")
-    fig.tight_layout()
-    files.append(out / "trajectories.png")
-    fig.savefig(files[-1])
-    plt.close(fig)
+    files.append(save_figure(fig, out / "trajectories.png"))
 
     m = rep.get("metrics") or {}
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=100)
@@ -449,10 +446,7 @@ def plot_report(log: FlightLog, rep: dict[str, Any], out: Path) -> list[Path]:
     ax.set_xlabel("mission time [s]")
     ax.legend()
     ax.set_title("coverage cost from telemetry")
-    fig.tight_layout()
-    files.append(out / "j.png")
-    fig.savefig(files[-1])
-    plt.close(fig)
+    files.append(save_figure(fig, out / "j.png"))
 
     fig, ax = plt.subplots(2, 1, figsize=(8, 6.5), dpi=100, sharex=True)
     ax[0].plot(t, rep["separation_m"], "-", lw=1.0)
@@ -467,10 +461,7 @@ def plot_report(log: FlightLog, rep: dict[str, Any], out: Path) -> list[Path]:
             ax[1].plot(t[1:], trk[:, k], lw=0.8, color=colors(k % colors.N), label=f"{aid}")
     ax[1].set_ylabel("tracking error [m]")
     ax[1].set_xlabel("mission time [s]")
-    fig.tight_layout()
-    files.append(out / "separation_tracking.png")
-    fig.savefig(files[-1])
-    plt.close(fig)
+    files.append(save_figure(fig, out / "separation_tracking.png"))
     return files
 
 

@@ -34,20 +34,35 @@ _MTU = 1400
 
 
 class SimClock:
-    """Simulation time = speed-up x wall time since start [s]."""
+    """Simulation time = speed-up x wall time since start [s], less the time lost.
+
+    When the machine cannot keep up (the event loop is late, the physics falls behind), the
+    server calls :meth:`lose`: the simulation slows down instead of jumping ahead, so a loaded
+    machine delays messages by wall milliseconds, not by whole simulated seconds. Whoever shares
+    this clock (a dry-run ground station) follows ``t0``.
+    """
 
     def __init__(self, speedup: float = 1.0) -> None:
         if not speedup > 0:
             raise ValueError("speed-up must be positive")
         self.speedup = speedup
-        self._t0 = time.monotonic()
+        self.t0 = time.monotonic()
+        """Monotonic wall time at simulated time 0 (moves forward when time is lost)."""
+        self.lost_s = 0.0
+        """Simulated seconds lost so far."""
 
     def now(self) -> float:
-        return (time.monotonic() - self._t0) * self.speedup
+        return (time.monotonic() - self.t0) * self.speedup
 
     def wall(self, sim_seconds: float) -> float:
         """Wall seconds for a span of simulation time."""
         return sim_seconds / self.speedup
+
+    def lose(self, sim_seconds: float) -> None:
+        """Take ``sim_seconds`` off the clock (it stands still for that long)."""
+        if sim_seconds > 0:
+            self.t0 += sim_seconds / self.speedup
+            self.lost_s += sim_seconds
 
 
 @dataclass
@@ -95,6 +110,8 @@ class FleetServer:
         remote_ports: px4 layout: where each vehicle sends (default 14540 + i).
         signing_key: 32-byte MAVLink 2 signing key for every vehicle.
         faults: per-vehicle faults, by index.
+        max_lag_s: how far [simulated s] the simulation may fall behind its clock (a late event
+            loop, slow physics) before the clock stands still for the excess (``clock.lost_s``).
     """
 
     def __init__(
@@ -107,12 +124,14 @@ class FleetServer:
         signing_key: bytes | None = None,
         faults: dict[int, Faults] | None = None,
         host: str = "127.0.0.1",
+        max_lag_s: float = 0.05,
     ) -> None:
         if layout not in ("px4", "ardupilot", "udp-server"):
             raise ValueError(f"unknown layout {layout!r}")
         self.cfg = cfg
         self.layout = layout
         self.clock = SimClock(speedup)
+        self.max_lag_s = max_lag_s
         self.fleet = Fleet(cfg, now=0.0)
         self.host = host
         n = len(cfg.vehicles)
@@ -317,13 +336,16 @@ class FleetServer:
             if now < next_sim:
                 await asyncio.sleep(self.clock.wall(next_sim - now))
                 continue
+            behind = now - next_sim
+            if behind > self.max_lag_s:
+                # late (a busy loop, a busy machine) or the physics cannot keep up: the clock
+                # stands still for the excess rather than the vehicles living in the past
+                self.clock.lose(behind - self.max_lag_s)
+                now = self.clock.now()
             self._apply_faults(now)
-            # at most a few control ticks per pass, so sockets are served and nothing piles up
-            # when the clock runs ahead of what the machine can compute
-            upto = min(now, self.fleet.t + 0.1)
             batch: dict[int, list[bytes]] = {}
-            for i, spec in self.fleet.advance(upto):
-                self._send(i, spec, upto, batch)
+            for i, spec in self.fleet.advance(now):
+                self._send(i, spec, now, batch)
             self._flush(batch)
             next_sim = self.fleet._next_tick
             # yield so sockets are served even when running flat out

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import re
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +14,26 @@ from mbc_gcs.mission import Mission, parse_mission
 
 ROOT = Path(__file__).resolve().parent.parent
 MISSIONS = ROOT / "missions"
+
+
+def start_sim_process(count: int, *extra: str) -> tuple[subprocess.Popen[str], list[int]]:
+    """``python -m sim`` in its own process (UDP server layout, ephemeral ports) and the ports it
+    printed. The caller terminates it."""
+    sim = subprocess.Popen([sys.executable, "-m", "sim", "--count", str(count), "--layout", "udp-server", "--base-port", "0", *extra],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    ports: list[int] = []
+    assert sim.stdout is not None
+    try:
+        while len(ports) < count:
+            line = sim.stdout.readline()
+            assert line, f"the simulator stopped: {sim.stderr.read() if sim.stderr else ''}"
+            if m := re.search(r"udp://127\.0\.0\.1:(\d+)", line):
+                ports.append(int(m.group(1)))
+    except BaseException:
+        sim.kill()
+        sim.wait()
+        raise
+    return sim, ports
 
 
 @pytest.fixture(autouse=True)

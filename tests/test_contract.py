@@ -41,8 +41,7 @@ class Harness:
 
     async def __aenter__(self) -> Harness:
         await self.srv.start()
-        self.clock = Clock(SPEEDUP)
-        self.clock._t0 = self.srv.clock._t0
+        self.clock = Clock(SPEEDUP, follow=self.srv.clock)
         url = f"udpout://127.0.0.1:{self.srv.ports[0]}"
         if self.backend == "mavlink":
             def on_message(msg: Any, now: float) -> None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -13,23 +12,15 @@ import time
 from pathlib import Path
 
 import yaml
-from conftest import ROOT
+from conftest import ROOT, start_sim_process
 from pymavlink import mavutil
 
 
 def test_sigkill_vehicles_hold_then_land_and_the_log_is_readable(tmp_path: Path) -> None:
-    sim = subprocess.Popen([sys.executable, "-m", "sim", "--count", "2", "--layout", "udp-server", "--base-port", "0", "--speedup", "2"],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    sim, ports = start_sim_process(2, "--speedup", "2")
     gcs: subprocess.Popen[str] | None = None
     clients: list = []
     try:
-        assert sim.stdout is not None
-        ports: list[int] = []
-        while len(ports) < 2:
-            line = sim.stdout.readline()
-            assert line, "the simulator stopped"
-            if m := re.search(r"udp://127\.0\.0\.1:(\d+)", line):
-                ports.append(int(m.group(1)))
         raw = {
             "fileversion": 1, "name": "killed",
             "origin": {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0},

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import yaml
-from conftest import ROOT
+from conftest import ROOT, start_sim_process
 
 from mbc_gcs.mission import load_mission
 from mbc_gcs.operator import command_all
@@ -82,18 +82,9 @@ def test_setup_signing_provisions_the_vehicles_then_only_signed_commands_count(t
     without the key is ignored (never acknowledged) and with it answered (the vehicles stand on
     the ground, so the answer is DENIED: what counts is that they heard it)."""
     import os
-    import re
 
-    sim = subprocess.Popen([sys.executable, "-m", "sim", "--count", "2", "--layout", "udp-server", "--base-port", "0"],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    sim, ports = start_sim_process(2)
     try:
-        assert sim.stdout is not None
-        ports: list[int] = []
-        while len(ports) < 2:
-            line = sim.stdout.readline()
-            assert line, "the simulator stopped"
-            if m := re.search(r"udp://127\.0\.0\.1:(\d+)", line):
-                ports.append(int(m.group(1)))
         mission = mission_for(tmp_path, ports)
         keyfile = tmp_path / "k.key"
         keyfile.write_text(os.urandom(32).hex())

@@ -60,3 +60,31 @@ async def test_link_drop_failure_loss_and_latency() -> None:
     finally:
         transport.close()
         await srv.stop()
+
+
+async def test_a_blocked_event_loop_stops_the_clock_instead_of_jumping() -> None:
+    """At 25x a 0.2 s wall stall is 5 simulated seconds: the clock stands still for it (the
+    vehicles do not live 5 s in the past), and a ground-station clock that follows it too."""
+    from mbc_gcs.vehicle import Clock
+
+    srv = FleetServer(FleetConfig([VehicleConfig(sysid=1, ekf_delay_s=0.0)]), speedup=25.0)
+    await srv.start()
+    gcs = Clock(25.0, follow=srv.clock)
+    try:
+        await asyncio.sleep(0.2)
+        assert srv.clock.lost_s < 1.0  # an idle loop keeps up
+        lost0, sim0, gcs0 = srv.clock.lost_s, srv.fleet.t, gcs.now()
+        time.sleep(0.2)  # the whole process stalls (a busy machine, a blocking call)
+        await asyncio.sleep(0.05)
+        assert srv.clock.lost_s - lost0 >= 4.0  # most of the 5 s stall was not simulated
+        assert srv.fleet.t - sim0 < 2.5  # 0.05 s wall = 1.25 s, plus the lag allowed
+        assert abs(gcs.now() - srv.clock.now()) < 1e-3  # the follower shares it
+        assert gcs.now() - gcs0 < 2.5
+        t0 = gcs.now()
+        task = asyncio.ensure_future(gcs.sleep(2.5))  # 0.1 s wall, unless the clock stands still
+        await asyncio.sleep(0.02)
+        time.sleep(0.1)
+        await task
+        assert gcs.now() - t0 >= 2.5  # it slept 2.5 mission seconds all the same
+    finally:
+        await srv.stop()
