@@ -353,25 +353,7 @@ class _Flight:
         shown = -math.inf
         while True:
             now = self.clock.now()
-            for k, aid in enumerate(self.ids):
-                m = self.machines[aid]
-                tr = m.update(self.cache.vehicles.get(aid), now)
-                if tr is None:
-                    continue
-                old, new = tr
-                self.event("state", vehicle=aid, old=old.value, new=new.value)
-                if new is VState.LOST:
-                    self.lost.add(aid)
-                    self.streaming.discard(aid)
-                    v = self.cache.vehicles.get(aid)
-                    self.event("vehicle_lost", vehicle=aid, silent_s=round(v.age(now), 1) if v else None)
-                elif new is VState.FAILSAFE and self.active[k] and m.requested == "control":
-                    # the autopilot (or a pilot) took it: it leaves the MBC set and is not fought
-                    self.active[k] = False
-                    self.streaming.discard(aid)
-                    v = self.cache.vehicles.get(aid)
-                    self.event("vehicle_failsafe", vehicle=aid, mode=v.mode if v else None,
-                               system_status=v.system_status if v else None)
+            self.update_states(now)
             if not self.watchdog.healthy(now) and not self.stalled.is_set():
                 self.event("controller_stalled", silent_s=round(now - self.watchdog.last_beat, 1), iteration=self.iteration)
                 self.stalled.set()
@@ -379,6 +361,28 @@ class _Flight:
                 shown = time.monotonic()
                 self.opts.monitor(self.status())
             await self.clock.sleep(0.2)
+
+    def update_states(self, now: float) -> None:
+        """One step of every vehicle's state machine from the telemetry cache, with its events."""
+        for k, aid in enumerate(self.ids):
+            m = self.machines[aid]
+            tr = m.update(self.cache.vehicles.get(aid), now)
+            if tr is None:
+                continue
+            old, new = tr
+            self.event("state", vehicle=aid, old=old.value, new=new.value)
+            if new is VState.LOST:
+                self.lost.add(aid)
+                self.streaming.discard(aid)
+                v = self.cache.vehicles.get(aid)
+                self.event("vehicle_lost", vehicle=aid, silent_s=round(v.age(now), 1) if v else None)
+            elif new is VState.FAILSAFE and self.active[k] and m.requested == "control":
+                # the autopilot (or a pilot) took it: it leaves the MBC set and is not fought
+                self.active[k] = False
+                self.streaming.discard(aid)
+                v = self.cache.vehicles.get(aid)
+                self.event("vehicle_failsafe", vehicle=aid, mode=v.mode if v else None,
+                           system_status=v.system_status if v else None)
 
     def status(self) -> dict[str, Any]:
         """A snapshot for the dashboard: the flight and a row per vehicle (plain data)."""
@@ -534,6 +538,7 @@ class _Flight:
                    for a in self.ids if a in self.vehicles and a not in self.lost)
 
     def summary(self, res: dict[str, Any], done: bool, wall_s: float) -> dict[str, Any]:
+        self.update_states(self.clock.now())  # the last telemetry, not the last supervisor tick
         hist = res["history"]
         engine: Engine = res["engine"]
         jo = j_opt(engine.grid, int(res["active"].sum())).value

@@ -26,6 +26,8 @@ from urllib.parse import urlsplit
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from sim.udp import UdpSocket  # transport only: the simulator's vehicles use the same endpoint
+
 from .setpoints import MessageSpec
 from .tlog import TlogWriter
 
@@ -228,46 +230,34 @@ class Link(ABC):
         await self.close()
 
 
-class _UdpProtocol(asyncio.DatagramProtocol):
-    def __init__(self, link: UdpLink) -> None:
-        self.link = link
-
-    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        self.link._received(data, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        log.debug("%s: %s", self.link.url, exc)
-
-
 class UdpLink(Link):
     """``udpin`` / ``udpout`` endpoints (see the module docstring)."""
 
     def __init__(self, url: str, codec: MavCodec, on_message: OnMessage, tlog: TlogWriter | None = None) -> None:
         super().__init__(url, codec, on_message, tlog)
         self.endpoint = parse_url(url)
-        self._transport: asyncio.DatagramTransport | None = None
+        self._udp: UdpSocket | None = None
         self._by_sysid: dict[int, tuple[str, int]] = {}
         self._peers: dict[tuple[str, int], None] = {}
         self.local_port: int | None = None
 
     async def open(self) -> None:
-        loop = asyncio.get_running_loop()
         ep = self.endpoint
+        udp = UdpSocket(self._received)
         try:
             if ep.scheme == "udpin":
-                transport, _ = await loop.create_datagram_endpoint(lambda: _UdpProtocol(self), local_addr=(ep.host, ep.port))
+                self.local_port = udp.open(ep.host, ep.port)
             else:
-                transport, _ = await loop.create_datagram_endpoint(lambda: _UdpProtocol(self), local_addr=("127.0.0.1" if ep.host.startswith("127.") else "0.0.0.0", 0))
+                self.local_port = udp.open("127.0.0.1" if ep.host.startswith("127.") else "0.0.0.0", 0)
                 self._peers[(ep.host, ep.port)] = None
         except OSError as e:
             raise LinkError(f"{self.url}: {e.strerror or e}") from None
-        self._transport = transport
-        self.local_port = transport.get_extra_info("sockname")[1]
+        self._udp = udp
 
     async def close(self) -> None:
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        if self._udp is not None:
+            self._udp.close()
+            self._udp = None
 
     def _received(self, data: bytes, addr: tuple[str, int]) -> None:
         if self.endpoint.scheme == "udpin":
@@ -276,13 +266,13 @@ class UdpLink(Link):
             self._by_sysid[sysid] = addr
 
     def _write(self, data: bytes, sysid: int | None) -> None:
-        if self._transport is None:
+        if self._udp is None:
             raise LinkError(f"{self.url}: not open")
         if sysid is not None and sysid in self._by_sysid:
-            self._transport.sendto(data, self._by_sysid[sysid])
+            self._udp.sendto(data, self._by_sysid[sysid])
             return
         for addr in self._peers:
-            self._transport.sendto(data, addr)
+            self._udp.sendto(data, addr)
 
 
 class TcpLink(Link):

@@ -23,6 +23,8 @@ import logging
 import math
 from typing import Any
 
+from sim.udp import UdpSocket
+
 from .frames import Geodetic
 from .link import Link, LinkError, MavCodec, create_link, split_frames
 from .telemetry import MAV_AUTOPILOT_PX4, VehicleTelemetry
@@ -65,34 +67,31 @@ class Relay:
         self.tlog = tlog
         self.port: int | None = None
         self._vehicle: Link | None = None
-        self._transport: asyncio.DatagramTransport | None = None
+        self._udp: UdpSocket | None = None
         self._mavsdk_addr: tuple[str, int] | None = None
 
     async def open(self) -> None:
-        relay = self
-
-        class _FromMavsdk(asyncio.DatagramProtocol):
-            def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-                relay._mavsdk_addr = addr
-                if relay.tlog is not None:
-                    for raw in split_frames(data):
-                        relay.tlog.write(raw, outgoing=True)
-                if relay._vehicle is not None:
-                    with contextlib.suppress(LinkError, OSError):
-                        relay._vehicle._write(data, None)
-
         self._vehicle = create_link(self.url, MavCodec(255, 190), lambda msg, now: None, self.tlog)
         self._vehicle.on_raw = self._from_vehicle
         self._vehicle.decode = False  # logged frame by frame; MAVSDK decodes
         await self._vehicle.open()
-        loop = asyncio.get_running_loop()
-        transport, _ = await loop.create_datagram_endpoint(_FromMavsdk, local_addr=("127.0.0.1", 0))
-        self._transport = transport
-        self.port = transport.get_extra_info("sockname")[1]
+        udp = UdpSocket(self._from_mavsdk)
+        self.port = udp.open("127.0.0.1", 0)
+        self._udp = udp
+
+    def _from_mavsdk(self, data: bytes, addr: tuple[str, int]) -> None:
+        self._mavsdk_addr = addr
+        if self.tlog is not None:
+            for raw in split_frames(data):
+                self.tlog.write(raw, outgoing=True)
+        if self._vehicle is not None:
+            with contextlib.suppress(LinkError, OSError):
+                self._vehicle._write(data, None)
 
     def _from_vehicle(self, data: bytes) -> None:
-        if self._transport is not None and self._mavsdk_addr is not None:
-            self._transport.sendto(data, self._mavsdk_addr)
+        if self._udp is not None and self._mavsdk_addr is not None:
+            with contextlib.suppress(OSError):
+                self._udp.sendto(data, self._mavsdk_addr)
 
     def send(self, spec: Any) -> None:
         """Send one message of our own to the vehicle (logged as outgoing)."""
@@ -104,9 +103,9 @@ class Relay:
         return f"udpout://127.0.0.1:{self.port}"
 
     async def close(self) -> None:
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        if self._udp is not None:
+            self._udp.close()
+            self._udp = None
         if self._vehicle is not None:
             await self._vehicle.close()
             self._vehicle = None

@@ -34,10 +34,10 @@ RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUP
 class Clock:
     """Mission time: wall time times a speed-up (1 for real vehicles).
 
-    ``follow``: another clock whose ``t0`` (monotonic wall time at mission time 0) this one
-    shares, read at every call. A dry run follows the simulator's clock, which stands still
-    for the wall time the machine could not keep up with, so the mission slows down with it
-    instead of every message arriving whole mission seconds late.
+    ``follow``: another clock (with ``now()`` in mission seconds) this one reads instead of its
+    own. A dry run follows the simulator's clock, which stands still while the machine cannot
+    keep up, so the mission slows down with it instead of every message arriving whole mission
+    seconds late.
     """
 
     def __init__(self, speedup: float = 1.0, follow: Any = None) -> None:
@@ -45,25 +45,26 @@ class Clock:
         self._t0 = time.monotonic()
         self._follow = follow
 
-    @property
-    def t0(self) -> float:
-        """Monotonic wall time at mission time 0."""
-        return self._follow.t0 if self._follow is not None else self._t0
-
     def now(self) -> float:
-        """Mission seconds since the clock started."""
-        return (time.monotonic() - self.t0) * self.speedup
+        """Mission seconds since the clock started (never decreasing)."""
+        if self._follow is not None:
+            return float(self._follow.now())
+        return (time.monotonic() - self._t0) * self.speedup
 
     def to_mission(self, monotonic_s: float) -> float:
-        """A monotonic timestamp as mission seconds."""
-        return (monotonic_s - self.t0) * self.speedup
+        """A (recent) monotonic timestamp as mission seconds."""
+        if self._follow is not None:
+            return self.now() - (time.monotonic() - monotonic_s) * self.speedup
+        return (monotonic_s - self._t0) * self.speedup
 
     async def sleep(self, seconds: float) -> None:
-        """Sleep for mission seconds (longer in wall time if a followed clock stood still)."""
+        """Sleep for mission seconds (longer in wall time while a followed clock stands still)."""
         until = self.now() + max(0.0, seconds)
         await asyncio.sleep(max(0.0, seconds) / self.speedup)
-        while self._follow is not None and (left := until - self.now()) > 1e-6:
-            await asyncio.sleep(left / self.speedup)
+        # the followed clock stood still: wait out the rest, polling no faster than every 2 ms
+        # (spinning sleepers would keep the simulator from running, and so the clock stopped)
+        while self._follow is not None and (left := until - self.now()) > 1e-4:
+            await asyncio.sleep(max(left / self.speedup, 0.002))
 
 
 class CommandError(Exception):

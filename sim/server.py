@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import random
 import time
 from dataclasses import dataclass, field
@@ -24,6 +25,7 @@ from typing import Any
 
 from .codec import Codec, MessageSpec
 from .fleet import Fleet, FleetConfig
+from .udp import UdpSocket
 
 __all__ = ("Faults", "FleetServer", "SimClock")
 
@@ -36,10 +38,12 @@ _MTU = 1400
 class SimClock:
     """Simulation time = speed-up x wall time since start [s], less the time lost.
 
-    When the machine cannot keep up (the event loop is late, the physics falls behind), the
-    server calls :meth:`lose`: the simulation slows down instead of jumping ahead, so a loaded
-    machine delays messages by wall milliseconds, not by whole simulated seconds. Whoever shares
-    this clock (a dry-run ground station) follows ``t0``.
+    The clock may not run more than a little ahead of the physics: the server keeps ``bound``
+    just past the fleet's state, and a reading beyond it is cut back to it, the excess lost for
+    good. So when the machine cannot keep up (a blocked or busy event loop, slow physics, other
+    programs on the cores) the simulation slows down instead of jumping ahead, and messages are
+    late by wall milliseconds, not by whole simulated seconds. Readings never go back. Whoever
+    shares this clock (a dry-run ground station) reads :meth:`now` too.
     """
 
     def __init__(self, speedup: float = 1.0) -> None:
@@ -48,21 +52,22 @@ class SimClock:
         self.speedup = speedup
         self.t0 = time.monotonic()
         """Monotonic wall time at simulated time 0 (moves forward when time is lost)."""
+        self.bound = math.inf
+        """Simulated time the clock stops at until the physics catches up (the server sets it)."""
         self.lost_s = 0.0
         """Simulated seconds lost so far."""
 
     def now(self) -> float:
-        return (time.monotonic() - self.t0) * self.speedup
+        t = (time.monotonic() - self.t0) * self.speedup
+        if t > self.bound:
+            self.t0 += (t - self.bound) / self.speedup
+            self.lost_s += t - self.bound
+            return self.bound
+        return t
 
     def wall(self, sim_seconds: float) -> float:
         """Wall seconds for a span of simulation time."""
         return sim_seconds / self.speedup
-
-    def lose(self, sim_seconds: float) -> None:
-        """Take ``sim_seconds`` off the clock (it stands still for that long)."""
-        if sim_seconds > 0:
-            self.t0 += sim_seconds / self.speedup
-            self.lost_s += sim_seconds
 
 
 @dataclass
@@ -82,22 +87,6 @@ class Faults:
     _done: set[str] = field(default_factory=set)
 
 
-class _Udp(asyncio.DatagramProtocol):
-    def __init__(self, server: FleetServer, index: int) -> None:
-        self.server = server
-        self.index = index
-        self.transport: asyncio.DatagramTransport | None = None
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self.transport = transport  # type: ignore[assignment]
-
-    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        self.server._received(self.index, data, ("udp", addr))
-
-    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable
-        log.debug("vehicle %d: %s", self.index, exc)
-
-
 class FleetServer:
     """Runs a :class:`~sim.fleet.Fleet` behind sockets.
 
@@ -110,8 +99,8 @@ class FleetServer:
         remote_ports: px4 layout: where each vehicle sends (default 14540 + i).
         signing_key: 32-byte MAVLink 2 signing key for every vehicle.
         faults: per-vehicle faults, by index.
-        max_lag_s: how far [simulated s] the simulation may fall behind its clock (a late event
-            loop, slow physics) before the clock stands still for the excess (``clock.lost_s``).
+        max_lag_s: how far [simulated s] the clock may run ahead of the physics (a late event
+            loop, slow physics) before it stands still for the excess (``clock.lost_s``).
     """
 
     def __init__(
@@ -124,7 +113,7 @@ class FleetServer:
         signing_key: bytes | None = None,
         faults: dict[int, Faults] | None = None,
         host: str = "127.0.0.1",
-        max_lag_s: float = 0.05,
+        max_lag_s: float = 0.1,
     ) -> None:
         if layout not in ("px4", "ardupilot", "udp-server"):
             raise ValueError(f"unknown layout {layout!r}")
@@ -153,7 +142,7 @@ class FleetServer:
             base = 0 if base_port is None else base_port
             self.local_ports = [base + i if base else 0 for i in range(n)]
             self.remote_ports = []
-        self._udp: list[_Udp | None] = [None] * n
+        self._udp: list[UdpSocket | None] = [None] * n
         self._tcp_servers: list[asyncio.base_events.Server] = []
         self._tcp_writers: list[set[asyncio.StreamWriter]] = [set() for _ in range(n)]
         self._peers: list[dict[tuple[str, int], float]] = [dict() for _ in range(n)]
@@ -167,7 +156,6 @@ class FleetServer:
     # -- life cycle --------------------------------------------------------------------------
     async def start(self) -> None:
         """Bind every endpoint and start the clock."""
-        loop = asyncio.get_running_loop()
         self.ports = []
         for i, port in enumerate(self.local_ports):
             if self.layout == "ardupilot":
@@ -175,16 +163,17 @@ class FleetServer:
                 self._tcp_servers.append(srv)
                 self.ports.append(srv.sockets[0].getsockname()[1])
             else:
-                transport, proto = await loop.create_datagram_endpoint(lambda i=i: _Udp(self, i), local_addr=(self.host, port))
-                self._udp[i] = proto
-                self.ports.append(transport.get_extra_info("sockname")[1])
+                udp = UdpSocket(lambda data, addr, i=i: self._received(i, data, ("udp", addr)))
+                self.ports.append(udp.open(self.host, port))
+                self._udp[i] = udp
                 if self.layout == "px4":
                     self._peers[i][(self.host, self.remote_ports[i])] = float("inf")
         self.clock = SimClock(self.clock.speedup)
+        self.clock.bound = self.fleet.t + self.max_lag_s
         self._task = asyncio.create_task(self._run(), name="sim-fleet")
 
     async def stop(self) -> None:
-        """Stop the clock and close every socket."""
+        """Stop the simulation and close every socket (the clock runs on unbounded)."""
         if self._task is not None:
             self._task.cancel()
             try:
@@ -192,9 +181,11 @@ class FleetServer:
             except asyncio.CancelledError:
                 pass
             self._task = None
-        for proto in self._udp:
-            if proto is not None and proto.transport is not None:
-                proto.transport.close()
+        self.clock.bound = math.inf
+        for i, udp in enumerate(self._udp):
+            if udp is not None:
+                udp.close()
+                self._udp[i] = None
         for writers in self._tcp_writers:
             for w in list(writers):
                 w.close()
@@ -293,11 +284,11 @@ class FleetServer:
                     self._transmit(i, data)
 
     def _transmit(self, i: int, data: bytes) -> None:
-        proto = self._udp[i]
-        if proto is not None and proto.transport is not None:
+        udp = self._udp[i]
+        if udp is not None:
             for addr in self._peers[i]:
                 try:
-                    proto.transport.sendto(data, addr)
+                    udp.sendto(data, addr)
                 except OSError:
                     pass
         for w in list(self._tcp_writers[i]):
@@ -331,23 +322,20 @@ class FleetServer:
 
     async def _run(self) -> None:
         next_sim = 0.0
+        self.clock.bound = self.fleet.t + self.max_lag_s
         while True:
             now = self.clock.now()
             if now < next_sim:
                 await asyncio.sleep(self.clock.wall(next_sim - now))
                 continue
-            behind = now - next_sim
-            if behind > self.max_lag_s:
-                # late (a busy loop, a busy machine) or the physics cannot keep up: the clock
-                # stands still for the excess rather than the vehicles living in the past
-                self.clock.lose(behind - self.max_lag_s)
-                now = self.clock.now()
             self._apply_faults(now)
             batch: dict[int, list[bytes]] = {}
             for i, spec in self.fleet.advance(now):
                 self._send(i, spec, now, batch)
             self._flush(batch)
             next_sim = self.fleet._next_tick
+            # the clock waits for the physics: at most max_lag_s ahead of the fleet's state
+            self.clock.bound = self.fleet.t + self.max_lag_s
             # yield so sockets are served even when running flat out
             await asyncio.sleep(0)
 
