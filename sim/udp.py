@@ -36,7 +36,7 @@ class UdpSocket:
         rcvbuf: receive buffer to ask the kernel for [bytes] (0: the system's default).
     """
 
-    def __init__(self, on_datagram: OnDatagram, batch: int = 256, rcvbuf: int = 1 << 20) -> None:
+    def __init__(self, on_datagram: OnDatagram, batch: int = 16, rcvbuf: int = 1 << 20) -> None:
         self.on_datagram = on_datagram
         self.batch = batch
         self.rcvbuf = rcvbuf
