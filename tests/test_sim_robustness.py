@@ -165,3 +165,43 @@ def test_signing_ignores_unsigned_wrong_key_and_replay() -> None:
         finally:
             for c in (good, bad, wrong):
                 c.close()
+
+
+def test_setup_signing_provisions_and_only_a_signed_zero_key_turns_it_off() -> None:
+    """PX4's SETUP_SIGNING rules: an unsigned key provisions a vehicle that has none; then an
+    unsigned all-zero key is ignored, and a signed one (zero timestamp) turns signing off."""
+    key = bytes(range(7, 39))
+
+    def wait_for(cond, timeout: float = 3.0) -> bool:  # type: ignore[no-untyped-def]
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if cond():
+                return True
+            time.sleep(0.02)
+        return cond()
+
+    with sim_in_thread([VehicleConfig(sysid=1, autopilot="px4", ekf_delay_s=0.5)], speedup=2.0) as srv:
+        gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{srv.ports[0]}", source_system=250, source_component=190)
+        try:
+            gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
+            assert gcs.wait_heartbeat(timeout=5) is not None
+            codec = srv.codecs[0]
+            assert not codec.signing
+            stamp = int((time.time() - 1420070400) * 1e5)
+            gcs.mav.setup_signing_send(1, 1, list(key), stamp)  # unsigned, over a trusted link
+            assert wait_for(lambda: codec.signing)
+            gcs.mav.setup_signing_send(1, 1, [0] * 32, 0)  # unsigned: a third party cannot turn it off
+            time.sleep(0.5)
+            assert codec.signing
+            gcs.setup_signing(key, sign_outgoing=True)
+            gcs.mav.setup_signing_send(1, 1, [0] * 32, 0)  # signed with the key: off
+            assert wait_for(lambda: not codec.signing)
+            gcs.disable_signing()
+
+            def unsigned_heartbeat() -> bool:
+                hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+                return hb is not None and not hb.get_signed()
+
+            assert wait_for(unsigned_heartbeat, timeout=5.0)  # the vehicle no longer signs
+        finally:
+            gcs.close()
