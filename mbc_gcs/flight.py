@@ -157,9 +157,12 @@ class _Flight:
             cfgs.append(VehicleConfig(sysid=a.id, autopilot=a.autopilot, home_lat_deg=float(lat), home_lon_deg=float(lon),
                                       home_alt_m=float(alt), ekf_delay_s=2.0 if a.autopilot == "ardupilot" else 1.0,
                                       params={"GF_MAX_HOR_DIST": 5000.0, "FENCE_RADIUS": 5000.0,
-                                              # a sped-up clock turns the event loop's wall-time
-                                              # jitter into long mission-time gaps: allow 100 ms
-                                              "COM_OF_LOSS_T": max(1.0, 0.1 * self.clock.speedup)}))
+                                              # a sped-up clock turns wall-time jitter into long
+                                              # mission-time gaps: allow 100 ms of wall time, 250 ms
+                                              # through MAVSDK (its threads and the relay add gaps
+                                              # of up to 136 ms, measured; 100 ms tripped it in CI)
+                                              "COM_OF_LOSS_T": max(1.0, (0.25 if a.backend == "mavsdk" else 0.1)
+                                                                   * self.clock.speedup)}))
         self.sim = FleetServer(FleetConfig(cfgs), layout="udp-server", speedup=self.clock.speedup,
                                signing_key=self.opts.signing_key, faults=self.opts.sim_faults)
         await self.sim.start()
