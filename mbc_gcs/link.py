@@ -31,7 +31,7 @@ from sim.udp import UdpSocket  # transport only: the simulator's vehicles use th
 from .setpoints import MessageSpec
 from .tlog import TlogWriter
 
-__all__ = ("Link", "LinkError", "MavCodec", "TcpLink", "UdpLink", "create_link", "parse_url")
+__all__ = ("Link", "LinkError", "MavCodec", "TcpLink", "UdpLink", "create_link", "frame_size", "parse_url", "split_frames")
 
 log = logging.getLogger("mbc_gcs").getChild("link")
 
@@ -132,18 +132,30 @@ def parse_url(url: str) -> Endpoint:
     return Endpoint(scheme, host or "0.0.0.0", port)
 
 
+MAVLINK_V1, MAVLINK_V2 = 0xFE, 0xFD
+"""The start-of-frame bytes of MAVLink 1 and 2."""
+
+
+def frame_size(data: bytes, i: int) -> int:
+    """Length of the MAVLink frame starting at ``data[i]``, from its header alone (MAVLink 2:
+    header, payload, CRC and the signature when flagged; MAVLink 1: header, payload, CRC); 0 when
+    ``data[i]`` is no frame start or the header is cut."""
+    b = data[i]
+    if b == MAVLINK_V2 and i + 3 <= len(data):
+        return 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+    if b == MAVLINK_V1 and i + 2 <= len(data):
+        return 8 + data[i + 1]
+    return 0
+
+
 def split_frames(data: bytes) -> list[bytes]:
     """MAVLink frames in ``data`` by their headers alone (no decoding, no CRC check): for logging
     traffic that is only passed through. Bytes that are not a frame start are skipped."""
     out = []
     i, n = 0, len(data)
     while i < n:
-        b = data[i]
-        if b == 0xFD and i + 3 <= n:
-            size = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
-        elif b == 0xFE and i + 2 <= n:
-            size = 8 + data[i + 1]
-        else:
+        size = frame_size(data, i)
+        if not size:
             i += 1
             continue
         if i + size > n:

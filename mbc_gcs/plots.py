@@ -49,8 +49,7 @@ def plot_convergence(result: PlanResult, path: Path) -> Path:
     ax.set_title(f"{result.mission.display_name}: convergence")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    save_figure(fig, path)
-    return path
+    return save_figure(fig, path)
 
 
 def _box_edges(lo: list[float], hi: list[float]) -> list[tuple[list[float], list[float], list[float]]]:
@@ -92,8 +91,7 @@ def plot_trajectories(result: PlanResult, path: Path) -> Path:
     ax.set_zlabel("z up [m]")
     ax.set_title(f"{result.mission.display_name}: trajectories")
     ax.legend(fontsize=8, loc="upper left")
-    save_figure(fig, path)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_topview(result: PlanResult, path: Path) -> Path:
@@ -145,8 +143,7 @@ def plot_topview(result: PlanResult, path: Path) -> Path:
     ratio = result.metrics.get("j_ratio")
     ax.set_title(f"{m.display_name}: top view, Voronoi cells (J/J_opt = {ratio:.4f})")
     ax.legend(fontsize=8, loc="upper right")
-    save_figure(fig, path)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_paths(result: PlanResult, path: Path) -> Path:
@@ -164,8 +161,7 @@ def plot_paths(result: PlanResult, path: Path) -> Path:
     ax.set_ylabel("agents")
     ax.set_title(f"{result.mission.display_name}: path lengths")
     ax.legend(fontsize=8)
-    save_figure(fig, path)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_all(result: PlanResult, out_dir: Path) -> list[Path]:

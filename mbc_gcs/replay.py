@@ -19,12 +19,10 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from .link import MAVLINK_V2, frame_size
 from .mission import Mission, MissionError, load_mission
 
 __all__ = ("FlightLog", "LogError", "list_runs", "load_log", "log_metrics", "scan_tlog", "verify")
-
-_MAGIC_V1, _MAGIC_V2 = 0xFE, 0xFD
-
 
 class LogError(Exception):
     """The directory is not a flight log at all."""
@@ -218,24 +216,16 @@ def iter_tlog(data: bytes) -> Iterator[tuple[float, int, int, bytes]]:
     i, n = 0, len(data)
     last_t: float | None = None
     while i + 8 + 8 <= n:
-        magic = data[i + 8]
-        ok = False
-        if magic == _MAGIC_V2 and i + 18 <= n:
-            ln = data[i + 9]
-            flags = data[i + 10]
-            size = 12 + ln + (13 if flags & 1 else 0)
-            sysid, msgid = data[i + 13], data[i + 15] | data[i + 16] << 8 | data[i + 17] << 16
-            ok = True
-        elif magic == _MAGIC_V1:
-            ln = data[i + 9]
-            size = 8 + ln
-            sysid, msgid = data[i + 11], data[i + 13]
-            ok = True
-        if ok:
+        size = frame_size(data, i + 8)
+        if size and i + 8 + size <= n:
             (us,) = struct.unpack_from(">Q", data, i)
             t = us * 1e-6
-            if i + 8 + size <= n and (last_t is None or abs(t - last_t) < 86400.0):
+            if last_t is None or abs(t - last_t) < 86400.0:
                 last_t = t
+                if data[i + 8] == MAVLINK_V2:
+                    sysid, msgid = data[i + 13], data[i + 15] | data[i + 16] << 8 | data[i + 17] << 16
+                else:
+                    sysid, msgid = data[i + 11], data[i + 13]
                 yield t, sysid, msgid, data[i + 8 : i + 8 + size]
                 i += 8 + size
                 continue
