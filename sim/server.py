@@ -322,7 +322,6 @@ class FleetServer:
 
     async def _run(self) -> None:
         next_sim = 0.0
-        self.clock.bound = self.fleet.t + self.max_lag_s
         while True:
             now = self.clock.now()
             if now < next_sim:
