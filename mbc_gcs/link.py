@@ -2,9 +2,13 @@
 
 URLs:
 
-- ``udpin://HOST:PORT``: listen on HOST:PORT; answer each vehicle at the address it was last
-  heard from (several vehicles may share the socket; they are told apart by sysid).
-- ``udpout://HOST:PORT``: send to HOST:PORT from an ephemeral port.
+- ``udpin://HOST:PORT``: listen on HOST:PORT. With :class:`~mbc_gcs.ingest.Bindings` (the
+  flight, the operator commands) each vehicle is answered at the address it was proven at (its
+  autopilot's heartbeat), several vehicles may share the socket (told apart by sysid), and a
+  sender that never proved to be a vehicle gets nothing. Without (a watcher's port), whoever
+  sends is a peer.
+- ``udpout://HOST:PORT``: send to HOST:PORT from an ephemeral port; only datagrams from there
+  are taken (anyone else writing to the ephemeral port is dropped).
 - ``udp://HOST:PORT``: ``udpout`` when a host is given, ``udpin`` for ``udp://:PORT`` or
   ``udp://0.0.0.0:PORT`` (MAVSDK's convention).
 - ``tcp://HOST:PORT``: connect to a TCP server (ArduPilot SITL serves 5760 + 10 i).
@@ -17,7 +21,9 @@ both ways, can go to a :class:`~mbc_gcs.tlog.TlogWriter`.
 from __future__ import annotations
 
 import asyncio
+import errno
 import logging
+import socket
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -28,6 +34,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from sim.udp import UdpSocket  # transport only: the simulator's vehicles use the same endpoint
 
+from .ingest import Bindings
 from .setpoints import MessageSpec
 from .tlog import TlogWriter
 
@@ -83,7 +90,10 @@ class MavCodec:
             self.bad_packets += 1
             return out
         for m in msgs:
-            if m.get_type() == "BAD_DATA":
+            kind = m.get_type()
+            if kind == "BAD_DATA" or kind.startswith("UNKNOWN_"):
+                # an id the dialect does not define: pymavlink has no CRC extra for it, so neither
+                # its CRC nor (with signing on) its signature was checked: garbage, never a message
                 self.bad_packets += 1
                 continue
             out.append((m, bytes(m.get_msgbuf())))
@@ -103,25 +113,41 @@ class Endpoint:
     """A parsed link URL."""
 
     scheme: str
-    """'udpin', 'udpout' or 'tcp'."""
+    """'udpin', 'udpout', 'tcp' or 'serial'."""
     host: str
+    """The host, or the serial device's path."""
     port: int
+    """The port, or the serial line's baud rate."""
+
+
+DEFAULT_BAUD = 57600
+"""A serial link's baud rate when the URL gives none (SiK telemetry radios' default)."""
+
+BAUD_RATES = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 921600, 1000000,
+              1500000, 2000000, 3000000)
 
 
 def parse_url(url: str) -> Endpoint:
-    """Parse a link URL.
+    """Parse a link URL: ``udp://``, ``udpin://``, ``udpout://``, ``tcp://HOST:PORT`` or
+    ``serial:///dev/ttyUSB0[:BAUD]`` (MAVSDK's form; baud 57600 when not given).
 
     Raises:
         LinkError: with what is wrong.
     """
+    if not isinstance(url, str) or not url.strip():
+        raise LinkError("empty link url")
     parts = urlsplit(url)
     scheme = parts.scheme.lower()
+    if scheme == "serial":
+        return _parse_serial(url, parts.netloc + parts.path)
     if scheme not in ("udp", "udpin", "udpout", "tcp"):
-        raise LinkError(f"{url}: unsupported scheme {parts.scheme!r} (use udp://, udpin://, udpout:// or tcp://)")
+        raise LinkError(f"{url}: unsupported scheme {parts.scheme!r} (use udp://, udpin://, udpout://, tcp:// or serial://)")
+    if parts.path not in ("", "/") or parts.query or parts.fragment:
+        raise LinkError(f"{url}: unexpected text after the port ({parts.path}{parts.query}{parts.fragment})")
     try:
         port = parts.port
     except ValueError:
-        raise LinkError(f"{url}: bad port") from None
+        raise LinkError(f"{url}: bad port (a number 1-65535)") from None
     if port is None:
         raise LinkError(f"{url}: no port")
     host = parts.hostname or ""
@@ -129,7 +155,25 @@ def parse_url(url: str) -> Endpoint:
         scheme = "udpin" if host in ("", "0.0.0.0") else "udpout"
     if scheme in ("udpout", "tcp") and not host:
         raise LinkError(f"{url}: a host is needed to send to")
+    if port == 0 and scheme != "udpin":
+        raise LinkError(f"{url}: port 0 can only be listened on")
     return Endpoint(scheme, host or "0.0.0.0", port)
+
+
+def _parse_serial(url: str, rest: str) -> Endpoint:
+    device, baud = rest, DEFAULT_BAUD
+    head, sep, tail = rest.rpartition(":")
+    if sep and tail.isdigit():
+        device, baud = head, int(tail)
+    elif sep and tail and not head.upper().startswith("COM") and "/" not in tail:
+        raise LinkError(f"{url}: bad baud rate {tail!r}")
+    if not device:
+        raise LinkError(f"{url}: no serial device (serial:///dev/ttyUSB0:57600)")
+    if not (device.startswith("/") or device.upper().startswith("COM")):
+        raise LinkError(f"{url}: the serial device is a path, /dev/ttyUSB0 or /dev/serial/by-id/... (or COMn)")
+    if baud not in BAUD_RATES:
+        raise LinkError(f"{url}: baud rate {baud} is not a standard one ({', '.join(map(str, BAUD_RATES[:9]))}, ...)")
+    return Endpoint("serial", device, baud)
 
 
 MAVLINK_V1, MAVLINK_V2 = 0xFE, 0xFD
@@ -168,11 +212,22 @@ def split_frames(data: bytes) -> list[bytes]:
 class Link(ABC):
     """A MAVLink connection: open it, send specs, receive messages through ``on_message``."""
 
-    def __init__(self, url: str, codec: MavCodec, on_message: OnMessage, tlog: TlogWriter | None = None) -> None:
+    def __init__(self, url: str, codec: MavCodec, on_message: OnMessage, tlog: TlogWriter | None = None,
+                 bindings: Bindings | None = None) -> None:
         self.url = url
         self.codec = codec
         self.on_message = on_message
         self.tlog = tlog
+        self.bindings = bindings
+        """Sticky routing: a frame is taken only from the place its system id is bound to."""
+        self.screen: Callable[[Any, float], str | None] | None = None
+        """A content check after the bindings (None: accept); returns a reason to reject."""
+        self.on_reject: Callable[[Any, bytes, str], None] | None = None
+        """Called with each rejected frame (message, raw bytes, reason)."""
+        self.rejected = 0
+        self.dropped = 0
+        """Frames not sent because the peer could not take them."""
+        self._failed_kinds: set[str] = set()
         self.rx_packets = 0
         self.tx_packets = 0
         self.last_rx: float | None = None
@@ -181,6 +236,8 @@ class Link(ABC):
         """Called with every chunk of bytes received, before parsing (a relay forwards them)."""
         self.decode = True
         """False: received bytes are only logged, frame by frame, not decoded (a relay)."""
+        self.on_raw_admitted: Callable[[bytes], None] | None = None
+        """Called with every frame that passed the bindings and the screen (forwarding)."""
 
     @abstractmethod
     async def open(self) -> None:
@@ -193,6 +250,10 @@ class Link(ABC):
     @abstractmethod
     def _write(self, data: bytes, sysid: int | None) -> None: ...
 
+    @abstractmethod
+    def describe(self) -> str:
+        """What the link listens on or sends to, for the operator (after :meth:`open`)."""
+
     def send(self, spec: MessageSpec, sysid: int | None = None) -> bytes:
         """Encode and send one message (to the vehicle ``sysid``, or to every peer)."""
         data = self.codec.pack(spec)
@@ -202,12 +263,15 @@ class Link(ABC):
             self.tlog.write(data, outgoing=True)
         return data
 
-    def send_raw(self, data: bytes) -> None:
-        """Send bytes that are already MAVLink packets (a replay) to every peer, unlogged."""
-        self._write(data, None)
+    def send_raw(self, data: bytes, sysid: int | None = None, log_it: bool = False) -> None:
+        """Send bytes that are already MAVLink packets (a replay, a watcher's frames) to the
+        vehicle ``sysid`` or every peer; in the tlog only with ``log_it``."""
+        self._write(data, sysid)
         self.tx_packets += 1
+        if log_it and self.tlog is not None:
+            self.tlog.write(data, outgoing=True)
 
-    def _deliver(self, data: bytes, datagram: bool, peer: Any = None) -> list[int]:
+    def _deliver(self, data: bytes, datagram: bool, peer: Any = None) -> None:
         now = time.monotonic()
         if self.on_raw is not None:
             self.on_raw(data)
@@ -218,21 +282,40 @@ class Link(ABC):
             if self.tlog is not None:
                 for raw in frames:
                     self.tlog.write(raw, outgoing=False)
-            return []
+            return
         if datagram:
             self.codec.reset()
-        sysids = []
+        where = (self.url, peer)
+        trusted = self._trusted(peer)
         for msg, raw in self.codec.parse(data):
             self.rx_packets += 1
-            self.last_rx = now
-            if self.tlog is not None:
-                self.tlog.write(raw, outgoing=False)
-            sysids.append(msg.get_srcSystem())
             try:
+                if not trusted:
+                    reason: str | None = "wrong_address"
+                else:
+                    reason = self.bindings.admit(msg, where, now) if self.bindings is not None else None
+                if reason is None and self.screen is not None:
+                    reason = self.screen(msg, now)
+                if reason is not None:
+                    self.rejected += 1
+                    if self.on_reject is not None:
+                        self.on_reject(msg, raw, reason)
+                    continue
+                self.last_rx = now
+                if self.tlog is not None:
+                    self.tlog.write(raw, outgoing=False)
+                if self.on_raw_admitted is not None:
+                    self.on_raw_admitted(raw)
                 self.on_message(msg, now)
-            except Exception:  # a consumer bug must not kill the link
-                log.exception("%s: handler failed on %s", self.url, msg.get_type())
-        return sysids
+            except Exception:  # a consumer bug must not kill the link: logged once per kind
+                kind = msg.get_type()
+                if kind not in self._failed_kinds:
+                    self._failed_kinds.add(kind)
+                    log.exception("%s: handler failed on %s (further failures on it are not logged)", self.url, kind)
+
+    def _trusted(self, peer: Any) -> bool:
+        """Whether bytes from ``peer`` may come from a vehicle at all (a udpout link: only its remote)."""
+        return True
 
     async def __aenter__(self) -> Link:
         await self.open()
@@ -245,13 +328,16 @@ class Link(ABC):
 class UdpLink(Link):
     """``udpin`` / ``udpout`` endpoints (see the module docstring)."""
 
-    def __init__(self, url: str, codec: MavCodec, on_message: OnMessage, tlog: TlogWriter | None = None) -> None:
-        super().__init__(url, codec, on_message, tlog)
+    def __init__(self, url: str, codec: MavCodec, on_message: OnMessage, tlog: TlogWriter | None = None,
+                 bindings: Bindings | None = None) -> None:
+        super().__init__(url, codec, on_message, tlog, bindings)
         self.endpoint = parse_url(url)
         self._udp: UdpSocket | None = None
-        self._by_sysid: dict[int, tuple[str, int]] = {}
         self._peers: dict[tuple[str, int], None] = {}
+        """udpout: the remote; udpin without bindings: every sender."""
         self.local_port: int | None = None
+        self._remote: tuple[str, int] | None = None
+        """udpout: the resolved address sent to; only datagrams from there are taken."""
 
     async def open(self) -> None:
         ep = self.endpoint
@@ -261,10 +347,18 @@ class UdpLink(Link):
                 self.local_port = udp.open(ep.host, ep.port)
             else:
                 self.local_port = udp.open("127.0.0.1" if ep.host.startswith("127.") else "0.0.0.0", 0)
-                self._peers[(ep.host, ep.port)] = None
+                self._remote = (socket.gethostbyname(ep.host), ep.port)
+                self._peers[self._remote] = None
         except OSError as e:
-            raise LinkError(f"{self.url}: {e.strerror or e}") from None
+            udp.close()
+            raise LinkError(f"{self.url}: {e.strerror or e}{_hint(e, ep)}") from None
         self._udp = udp
+
+    def describe(self) -> str:
+        ep = self.endpoint
+        if ep.scheme == "udpin":
+            return f"listens on UDP {ep.host}:{self.local_port}; answers the vehicles heard there"
+        return f"sends to UDP {ep.host}:{ep.port} from local port {self.local_port}"
 
     async def close(self) -> None:
         if self._udp is not None:
@@ -272,26 +366,40 @@ class UdpLink(Link):
             self._udp = None
 
     def _received(self, data: bytes, addr: tuple[str, int]) -> None:
-        if self.endpoint.scheme == "udpin":
+        if self.endpoint.scheme == "udpin" and self.bindings is None:
             self._peers.setdefault(addr, None)
-        for sysid in self._deliver(data, datagram=True):
-            self._by_sysid[sysid] = addr
+        self._deliver(data, datagram=True, peer=addr)
+
+    def _trusted(self, peer: Any) -> bool:
+        return self._remote is None or tuple(peer) == self._remote
+
+    def _destinations(self, sysid: int | None) -> list[tuple[str, int]]:
+        if self.endpoint.scheme == "udpout" or self.bindings is None:
+            return list(self._peers)
+        # udpin with bindings: only where vehicles proved themselves, on this link
+        if sysid is not None:
+            w = self.bindings.where(sysid)
+            if isinstance(w, tuple) and w[0] == self.url:
+                return [w[1]]
+        return [w[1] for w in self.bindings.places() if isinstance(w, tuple) and w[0] == self.url]
 
     def _write(self, data: bytes, sysid: int | None) -> None:
         if self._udp is None:
             raise LinkError(f"{self.url}: not open")
-        if sysid is not None and sysid in self._by_sysid:
-            self._udp.sendto(data, self._by_sysid[sysid])
-            return
-        for addr in self._peers:
+        for addr in self._destinations(sysid):
             self._udp.sendto(data, addr)
+
+
+TCP_MAX_BUFFER = 1 << 20
+"""Bytes queued for a TCP peer beyond which frames are dropped (a peer that stopped reading)."""
 
 
 class TcpLink(Link):
     """A TCP client (``tcp://HOST:PORT``)."""
 
-    def __init__(self, url: str, codec: MavCodec, on_message: OnMessage, tlog: TlogWriter | None = None) -> None:
-        super().__init__(url, codec, on_message, tlog)
+    def __init__(self, url: str, codec: MavCodec, on_message: OnMessage, tlog: TlogWriter | None = None,
+                 bindings: Bindings | None = None) -> None:
+        super().__init__(url, codec, on_message, tlog, bindings)
         self.endpoint = parse_url(url)
         self._writer: asyncio.StreamWriter | None = None
         self._task: asyncio.Task[None] | None = None
@@ -301,9 +409,12 @@ class TcpLink(Link):
         try:
             reader, writer = await asyncio.open_connection(ep.host, ep.port)
         except OSError as e:
-            raise LinkError(f"{self.url}: {e.strerror or e}") from None
+            raise LinkError(f"{self.url}: {e.strerror or e}{_hint(e, ep)}") from None
         self._writer = writer
         self._task = asyncio.create_task(self._read(reader), name=f"link-{self.url}")
+
+    def describe(self) -> str:
+        return f"TCP client of {self.endpoint.host}:{self.endpoint.port}"
 
     async def _read(self, reader: asyncio.StreamReader) -> None:
         try:
@@ -335,10 +446,27 @@ class TcpLink(Link):
     def _write(self, data: bytes, sysid: int | None) -> None:
         if self._writer is None or self._writer.is_closing():
             raise LinkError(f"{self.url}: not connected")
+        if self._writer.transport.get_write_buffer_size() > TCP_MAX_BUFFER:
+            self.dropped += 1  # the peer does not read: never queue without bound
+            return
         self._writer.write(data)
 
 
-def create_link(url: str, codec: MavCodec, on_message: OnMessage, tlog: TlogWriter | None = None) -> Link:
+def _hint(e: OSError, ep: Endpoint) -> str:
+    """What to do about a socket error, for the message."""
+    if e.errno == errno.EADDRINUSE:
+        return (f" (another program holds {ep.host}:{ep.port}: a running flight or simulator, QGroundControl, "
+                f"MAVProxy. Stop it, or give this link another port; beside a flight, use a second port the "
+                f"vehicles serve, as PX4 SITL's 14550, or udpout:// to a port they listen on)")
+    if e.errno == errno.ECONNREFUSED:
+        return " (nothing listens there: is the vehicle or SITL running, and is this its port?)"
+    if e.errno == errno.EADDRNOTAVAIL:
+        return " (that address is not one of this machine's: listen on 0.0.0.0 or 127.0.0.1)"
+    return ""
+
+
+def create_link(url: str, codec: MavCodec, on_message: OnMessage, tlog: TlogWriter | None = None,
+                bindings: Bindings | None = None) -> Link:
     """The link for a URL (not opened yet).
 
     Raises:
@@ -346,5 +474,9 @@ def create_link(url: str, codec: MavCodec, on_message: OnMessage, tlog: TlogWrit
     """
     ep = parse_url(url)
     if ep.scheme == "tcp":
-        return TcpLink(url, codec, on_message, tlog)
-    return UdpLink(url, codec, on_message, tlog)
+        return TcpLink(url, codec, on_message, tlog, bindings)
+    if ep.scheme == "serial":
+        from .serial_link import SerialLink
+
+        return SerialLink(url, codec, on_message, tlog, bindings)
+    return UdpLink(url, codec, on_message, tlog, bindings)

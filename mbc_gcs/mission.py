@@ -114,6 +114,16 @@ class ObstacleSpec(BoxSpec):
     name: str | None = None
 
 
+def _check_url(url: str) -> None:
+    """A link URL the ground station can open (scheme, host, port, serial device form)."""
+    from .link import LinkError, parse_url
+
+    try:
+        parse_url(url)
+    except LinkError as e:
+        raise ValueError(str(e)) from None
+
+
 class AgentSpec(_Model):
     """One agent, listed explicitly."""
 
@@ -129,6 +139,13 @@ class AgentSpec(_Model):
         if self.backend == "mavsdk" and self.autopilot != "px4":
             raise ValueError("backend mavsdk flies PX4 vehicles only (use backend: mavlink for ArduPilot)")
         return self
+
+    @field_validator("url")
+    @classmethod
+    def _url(cls, v: str | None) -> str | None:
+        if v is not None:
+            _check_url(v)
+        return v
 
 
 class GridLayout(_Model):
@@ -157,6 +174,19 @@ class AgentsCount(_Model):
     def _mavsdk_is_px4(self) -> AgentsCount:
         if self.backend == "mavsdk" and self.autopilot != "px4":
             raise ValueError("backend mavsdk flies PX4 vehicles only (use backend: mavlink for ArduPilot)")
+        return self
+
+    @model_validator(mode="after")
+    def _urls(self) -> AgentsCount:
+        for i in range(self.count):
+            try:
+                url = self.url_template.format(port=self.base_port + i, id=i + 1, index=i)
+            except (KeyError, IndexError, ValueError) as e:
+                raise ValueError(f"url_template {self.url_template!r}: use {{port}}, {{id}} or {{index}} ({e})") from None
+            try:
+                _check_url(url)
+            except ValueError as e:
+                raise ValueError(f"agent {i + 1}: {e}") from None
         return self
 
 

@@ -36,6 +36,8 @@ class TlogWriter:
         self._pending = 0
         self._last_us = 0
         self.records = 0
+        self.bytes = 0
+        """Bytes written so far."""
 
     def write(self, packet: bytes, outgoing: bool) -> None:
         """Append one packet (received: link 0; sent: link 3)."""
@@ -47,6 +49,7 @@ class TlogWriter:
         stamp = (us & ~3) | (3 if outgoing else 0)
         self._f.write(_STAMP.pack(stamp) + packet)
         self.records += 1
+        self.bytes += 8 + len(packet)
         self._pending += 1
         if self._pending >= self._flush_every:
             self._f.flush()

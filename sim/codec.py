@@ -184,7 +184,8 @@ class Codec:
             self.rejected += 1
             return out
         for m in msgs:
-            if m.get_type() == "BAD_DATA":
+            kind = m.get_type()
+            if kind == "BAD_DATA" or kind.startswith("UNKNOWN_"):  # unknown ids: no CRC or signature check
                 self.rejected += 1
                 continue
             out.append(m)

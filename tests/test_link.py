@@ -9,7 +9,7 @@ from typing import Any
 import pytest
 from pymavlink import mavutil
 
-from mbc_gcs.link import LinkError, MavCodec, create_link, parse_url
+from mbc_gcs.link import Endpoint, LinkError, MavCodec, create_link, parse_url
 from mbc_gcs.tlog import TlogWriter
 from sim.autopilot import VehicleConfig
 from sim.fleet import FleetConfig
@@ -21,7 +21,13 @@ def test_parse_url() -> None:
     assert parse_url("udp://:14540").scheme == "udpin"
     assert parse_url("udp://127.0.0.1:14540").scheme == "udpout"
     assert parse_url("tcp://127.0.0.1:5760").port == 5760
-    for bad in ("serial:///dev/ttyUSB0", "udp://127.0.0.1", "tcp://:5760", "udpout://host:notaport"):
+    assert parse_url("serial:///dev/ttyUSB0") == Endpoint("serial", "/dev/ttyUSB0", 57600)
+    assert parse_url("serial:///dev/ttyACM0:115200") == Endpoint("serial", "/dev/ttyACM0", 115200)
+    assert parse_url("serial:///dev/serial/by-id/usb-3D_Robotics-if00:921600").host == "/dev/serial/by-id/usb-3D_Robotics-if00"
+    assert parse_url("serial://COM3:57600") == Endpoint("serial", "COM3", 57600)
+    for bad in ("udp://127.0.0.1", "tcp://:5760", "udpout://host:notaport", "udp://127.0.0.1:99999", "tcp://h:0",
+                "serial://", "serial://ttyUSB0", "serial:///dev/ttyUSB0:12345", "serial:///dev/ttyUSB0:fast",
+                "http://127.0.0.1:80", "", "udp://127.0.0.1:14540/x", "udp://127.0.0.1:14540?a=1"):
         with pytest.raises(LinkError):
             parse_url(bad)
 
