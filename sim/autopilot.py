@@ -206,6 +206,9 @@ class Autopilot:
         self._last_sp: tuple[Any, ...] | None = None
         self.home_sent = False
         self.origin_sent = False
+        self.home_ned = (0.0, 0.0, 0.0)
+        """Home in the local frame (the origin is where the vehicle booted, ``cfg.home_*``). PX4
+        and ArduPilot move home to where the vehicle arms; PX4 also to where it lands."""
 
     # -- helpers -----------------------------------------------------------------------------
     @property
@@ -292,6 +295,10 @@ class Autopilot:
         else:
             self._set_mode(AP_RTL, 0, reason)
 
+    def _move_home(self) -> None:
+        p = self.pos_ned
+        self.home_ned = (float(p[0]), float(p[1]), float(p[2]))
+
     def _disarm(self, reason: str) -> None:
         if self.armed:
             self.armed = False
@@ -322,7 +329,7 @@ class Autopilot:
         return (n, e, min(d, 0.0))
 
     def global_to_ned(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
-        """Flat-earth north/east [m] of a point from home."""
+        """Flat-earth north/east [m] of a point from the local origin (where the vehicle booted)."""
         c = self.cfg
         north = math.radians(lat_deg - c.home_lat_deg) * EARTH_RADIUS_M
         east = math.radians(lon_deg - c.home_lon_deg) * EARTH_RADIUS_M * math.cos(math.radians(c.home_lat_deg))
@@ -482,6 +489,7 @@ class Autopilot:
             self.landed_at = None
             p0 = self.pos_ned
             self.hold_ned = (float(p0[0]), float(p0[1]), float(p0[2]))
+            self._move_home()
             self._text(SEV_INFO, "Armed by external command" if self.px4 else "Arming motors")
             return RESULT_ACCEPTED
         if not self.armed:
@@ -607,6 +615,10 @@ class Autopilot:
         mid, us = int(p[0]), float(p[1])
         if mid not in _STREAMABLE:
             return RESULT_UNSUPPORTED
+        if mid == 49 and self.px4:
+            # as PX4 (release/1.16 SITL, measured): accepted, but GPS_GLOBAL_ORIGIN comes only
+            # when asked for with REQUEST_MESSAGE
+            return RESULT_ACCEPTED
         if us < 0:
             self.intervals.pop(mid, None)
         elif us == 0:
@@ -867,6 +879,8 @@ class Autopilot:
             delay = self.params["COM_DISARM_LAND"] if self.px4 else 0.5
             if now - self.landed_at >= delay:
                 self._disarm("Disarmed after landing" if self.px4 else "Disarming motors")
+                if self.px4:
+                    self._move_home()  # PX4 sets home where it lands
         elif not self.on_ground:
             self.landed_at = None
 
@@ -881,11 +895,12 @@ class Autopilot:
             if abs(here[2] - self._rtl_alt) < 0.5:
                 self.rtl_phase = 2
         elif self.rtl_phase == 2:
-            self._write_sp(pos=(0.0, 0.0, self._rtl_alt))
-            if math.hypot(here[0], here[1]) < 0.5:
+            hn, he, _ = self.home_ned
+            self._write_sp(pos=(hn, he, self._rtl_alt))
+            if math.hypot(here[0] - hn, here[1] - he) < 0.5:
                 self.rtl_phase = 3
         else:
-            self._write_sp(pos=(0.0, 0.0, 0.0), descend=True)
+            self._write_sp(pos=self.home_ned, descend=True)
 
     # -- telemetry ---------------------------------------------------------------------------
     def landed_state(self) -> int:
@@ -981,9 +996,11 @@ class Autopilot:
                                    "energy_consumed": int(used * 36), "battery_remaining": int(rem * 100)})
 
     def _home_position(self, now: float) -> MessageSpec:
-        c = self.cfg
-        return ("home_position", {"latitude": int(round(c.home_lat_deg * 1e7)), "longitude": int(round(c.home_lon_deg * 1e7)),
-                                  "altitude": int(round(c.home_alt_m * 1000)), "x": 0.0, "y": 0.0, "z": 0.0, "q": [1.0, 0.0, 0.0, 0.0],
+        n, e, d = self.home_ned
+        lat, lon = self.ned_to_global(n, e)
+        return ("home_position", {"latitude": int(round(lat * 1e7)), "longitude": int(round(lon * 1e7)),
+                                  "altitude": int(round((self.cfg.home_alt_m - d) * 1000)), "x": n, "y": e, "z": d,
+                                  "q": [1.0, 0.0, 0.0, 0.0],
                                   "approach_x": 0.0, "approach_y": 0.0, "approach_z": 0.0, "time_usec": int(now * 1e6)})
 
     def _extended_sys_state(self) -> MessageSpec:

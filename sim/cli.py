@@ -3,6 +3,13 @@
 Any ground station can fly them: the command prints where each vehicle listens. Homes come from
 a mission file (its origin and agents' starts; only those fields are read, so the simulator does
 not depend on the ground station) or from a grid 5 m apart.
+
+With ``--mission`` the default layout serves every agent where its URL points, so ``mbc-gcs fly``
+of the same file connects unchanged: a sending URL (``udp://127.0.0.1:14540``) is listened on,
+a listening URL (``udpin://0.0.0.0:14540``) is sent to, ``tcp://`` is served, and ``serial://``
+agents are served on ``--serial DEVICE`` (the simulator's end of the line). Every vehicle also
+has a second, ground-station port sending to 127.0.0.1:14550 as PX4 SITL's, so
+QGroundControl and ``mbc-gcs land-all`` reach the vehicles beside a flying ground station.
 """
 
 from __future__ import annotations
@@ -18,7 +25,7 @@ from typing import Any, Sequence
 from .autopilot import VehicleConfig
 from .fleet import FleetConfig, enu_home
 from .quad import Wind
-from .server import Faults, FleetServer
+from .server import GCS_PORT, Faults, FleetServer, endpoint_for_url
 
 __all__ = ("build_parser", "homes_from_mission", "main")
 
@@ -32,9 +39,18 @@ def build_parser(prog: str = "python -m sim") -> argparse.ArgumentParser:
     p.add_argument("--mission", metavar="FILE", help="take homes, ids and autopilots from a mission file")
     p.add_argument("--speedup", type=float, default=1.0, help="simulation speed-up over real time (default 1)")
     p.add_argument("--autopilot", choices=["px4", "ardupilot"], help="personality (default: the mission's, or px4)")
-    p.add_argument("--layout", choices=["auto", "px4", "ardupilot", "udp-server"], default="auto",
-                   help="ports: px4 = UDP 14580+i sending to 14540+i; ardupilot = TCP 5760+10i; "
-                        "udp-server = UDP base+i answering whoever sends (default: by autopilot)")
+    p.add_argument("--layout", choices=["auto", "mission", "px4", "ardupilot", "udp-server"], default="auto",
+                   help="ports: mission = where each agent's URL points (the default with --mission); "
+                        "px4 = UDP 14580+i sending to 14540+i; ardupilot = TCP 5760+10i; "
+                        "udp-server = UDP base+i answering whoever sends (default without --mission: by autopilot)")
+    p.add_argument("--serial", metavar="DEVICE[:BAUD]",
+                   help="serve every serial:// agent of the mission on this device (the simulator's end of the line)")
+    p.add_argument("--gcs-port", type=int, metavar="PORT",
+                   help="second link per vehicle sending to 127.0.0.1:PORT, as PX4 SITL's GCS link (default 14550 with "
+                        "--layout mission or px4; 0: none)")
+    p.add_argument("--ekf-delay", type=float, metavar="S",
+                   help="seconds from boot to a position estimate (default: 1 PX4, 8 ArduPilot; real ArduCopter SITL "
+                        "takes about 42)")
     p.add_argument("--base-port", type=int, help="first port of the layout (0: any free port)")
     p.add_argument("--signing-key", metavar="FILE", help="32-byte MAVLink 2 signing key (raw, or 64 hex digits)")
     p.add_argument("--wind", type=float, nargs=3, metavar=("N", "E", "D"), help="mean wind [m/s, NED]")
@@ -59,6 +75,12 @@ def _load_yaml(path: str) -> Any:
 def homes_from_mission(path: str) -> list[tuple[int, str, float, float, float]]:
     """(sysid, autopilot, lat, lon, alt AMSL) per agent of a mission file (ENU starts from its
     origin). Only ``origin`` and ``agents`` are read."""
+    return [h[:5] for h in agents_from_mission(path)]  # type: ignore[misc]
+
+
+def agents_from_mission(path: str) -> list[tuple[int, str, float, float, float, str | None]]:
+    """(sysid, autopilot, lat, lon, alt AMSL, url) per agent of a mission file; the URL as the
+    ground station forms it (``url_template`` with ``{port}`` = base_port + index, ``{id}``)."""
     raw = _load_yaml(path)
     if not isinstance(raw, dict) or "agents" not in raw:
         raise SystemExit(f"error: {path}: no agents in the mission")
@@ -72,7 +94,7 @@ def homes_from_mission(path: str) -> list[tuple[int, str, float, float, float]]:
         for a in agents:
             e, n, u = (float(v) for v in a["start"])
             lat, lon, alt = enu_home(lat0, lon0, alt0, e, n, u)
-            out.append((int(a["id"]), str(a.get("autopilot", "px4")), lat, lon, alt))
+            out.append((int(a["id"]), str(a.get("autopilot", "px4")), lat, lon, alt, a.get("url")))
     else:
         count = int(agents["count"])
         lay = agents["layout"]
@@ -83,9 +105,15 @@ def homes_from_mission(path: str) -> list[tuple[int, str, float, float, float]]:
             return [0.5 * (r[0] + r[1])] if k == 1 else [r[0] + (r[1] - r[0]) * j / (k - 1) for j in range(k)]
 
         xs, ys = spaced(lay["x"], cols), spaced(lay["y"], rows)
+        template = str(agents.get("url_template", "udp://127.0.0.1:{port}"))
+        base = int(agents.get("base_port", 14540))
         for j in range(count):
             lat, lon, alt = enu_home(lat0, lon0, alt0, xs[j % cols], ys[j // cols], float(lay.get("z", 0.0)))
-            out.append((j + 1, str(agents.get("autopilot", "px4")), lat, lon, alt))
+            try:
+                url = template.format(port=base + j, id=j + 1, index=j)
+            except (KeyError, IndexError, ValueError):
+                raise SystemExit(f"error: {path}: agents.url_template {template!r}: use {{port}}, {{id}} or {{index}}") from None
+            out.append((j + 1, str(agents.get("autopilot", "px4")), lat, lon, alt, url))
     return out
 
 
@@ -108,8 +136,12 @@ def read_key(path: str) -> bytes:
 
 def make_server(args: argparse.Namespace) -> FleetServer:
     """The fleet server the arguments describe."""
+    homes: list[tuple[int, str, float, float, float, str | None]]
     if args.mission:
-        homes = homes_from_mission(args.mission)
+        try:
+            homes = agents_from_mission(args.mission)
+        except (KeyError, TypeError, ValueError) as e:
+            raise SystemExit(f"error: {args.mission}: cannot read the agents ({e}); check it with `mbc-gcs validate`") from None
         if args.count:
             homes = homes[: args.count]
     else:
@@ -117,27 +149,45 @@ def make_server(args: argparse.Namespace) -> FleetServer:
         homes = []
         for i in range(n):
             lat, lon, alt = enu_home(*DEFAULT_ORIGIN, 5.0 * (i % 10), 5.0 * (i // 10), 0.0)
-            homes.append((i + 1, args.autopilot or "px4", lat, lon, alt))
+            homes.append((i + 1, args.autopilot or "px4", lat, lon, alt, None))
     if not homes:
         raise SystemExit("error: no vehicles to simulate")
     if not args.speedup > 0:
         raise SystemExit("error: --speedup must be positive")
     vehicles = [
         VehicleConfig(sysid=sid, autopilot=args.autopilot or ap, home_lat_deg=lat, home_lon_deg=lon, home_alt_m=alt,
-                      position_noise_m=args.noise, seed=sid)
-        for sid, ap, lat, lon, alt in homes
+                      position_noise_m=args.noise, seed=sid, ekf_delay_s=args.ekf_delay)
+        for sid, ap, lat, lon, alt, _ in homes
     ]
     wind = Wind(mean_ned=tuple(args.wind) if args.wind else (0.0, 0.0, 0.0), gust_m_s=args.gusts)
     layout = args.layout
     if layout == "auto":
-        layout = "ardupilot" if vehicles[0].autopilot == "ardupilot" else "px4"
+        layout = "mission" if args.mission else "ardupilot" if vehicles[0].autopilot == "ardupilot" else "px4"
+    endpoints = None
+    if layout == "mission":
+        if not args.mission:
+            raise SystemExit("error: --layout mission needs --mission FILE")
+        missing = [sid for sid, *_, url in homes if not url]
+        if missing:
+            raise SystemExit(f"error: agents {missing} have no url in {args.mission}")
+        try:
+            endpoints = [[endpoint_for_url(str(url), args.serial)] for *_, url in homes]
+        except ValueError as e:
+            raise SystemExit(f"error: {e}") from None
+        layout = "endpoints"
+    gcs_port: int | None | str = "default"
+    if args.gcs_port is not None:
+        gcs_port = args.gcs_port or None
+    elif layout == "endpoints":
+        gcs_port = GCS_PORT
     key = read_key(args.signing_key) if args.signing_key else None
     faults = {i: Faults(packet_loss=args.packet_loss) for i in range(len(vehicles))} if args.packet_loss else None
     try:
         cfg = FleetConfig(vehicles, wind=wind)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    return FleetServer(cfg, layout=layout, speedup=args.speedup, base_port=args.base_port, signing_key=key, faults=faults)
+    return FleetServer(cfg, layout=layout, speedup=args.speedup, base_port=args.base_port, signing_key=key, faults=faults,
+                       endpoints=endpoints, gcs_port=gcs_port)
 
 
 async def run(args: argparse.Namespace) -> int:
@@ -145,7 +195,11 @@ async def run(args: argparse.Namespace) -> int:
     try:
         await srv.start()
     except OSError as e:
-        print(f"error: cannot bind the simulator's ports: {e.strerror or e}", file=sys.stderr)
+        hint = ""
+        if e.errno == 98:  # EADDRINUSE
+            hint = (" (another program holds it: a running simulator, a flight listening there, QGroundControl on "
+                    "14550. Stop it, or pick other ports: --base-port, --gcs-port 0)")
+        print(f"error: cannot open the simulator's endpoints: {e.strerror or e}{hint}", file=sys.stderr)
         return 1
     print(f"simulating {len(srv.cfg.vehicles)} vehicle(s) at {args.speedup:g}x", flush=True)
     print(srv.ports_text(), flush=True)

@@ -8,6 +8,14 @@ Layouts:
 - ``ardupilot``: like ArduPilot SITL, vehicle i serves MAVLink on TCP 5760 + 10 i (SERIAL0).
 - ``udp-server``: vehicle i binds UDP base + i and talks to whoever sends to it (ports 0 = any
   free port, for tests).
+- ``endpoints``: each vehicle where it is told (:class:`EndpointSpec`; :func:`endpoint_for_url`
+  turns a ground station's URL into the place the vehicle must be), UDP, TCP or a serial device
+  (several vehicles may share one, told apart by system id).
+
+The px4 layout also has PX4 SITL's second link per vehicle (18570 + i sending to 14550, where
+QGroundControl listens), which answers whoever talks to it: a second ground station (``mbc-gcs
+land-all``) can reach the vehicles there beside a flying one. Any layout can have it
+(``gcs_port``).
 
 The clock runs at ``speedup`` times real time. Faults per vehicle: packet loss (both ways),
 latency, a link drop or a vehicle failure at a simulation time, GPS loss, low battery.
@@ -87,12 +95,95 @@ class Faults:
     _done: set[str] = field(default_factory=set)
 
 
+@dataclass(frozen=True)
+class EndpointSpec:
+    """Where a simulated vehicle talks, seen from the vehicle.
+
+    ``kind``: ``udp`` (bind ``host:port``, 0 = any free port; answer whoever sends, and send to
+    ``remote`` too when given), ``tcp`` (serve ``host:port``) or ``serial`` (``host`` is the
+    device, ``port`` the baud rate). Vehicles with equal specs share one endpoint (several
+    vehicles behind one radio, or on one UDP port), told apart by system id.
+    """
+
+    kind: str
+    host: str
+    port: int
+    remote: tuple[str, int] | None = None
+    role: str = "offboard"
+    """'offboard' (the ground station's link) or 'gcs' (a second port, as PX4 SITL's 14550)."""
+
+
+def endpoint_for_url(url: str, serial_device: str | None = None) -> EndpointSpec:
+    """Where a vehicle must be for a ground station using ``url`` to reach it: a sending URL
+    (``udp://HOST:PORT``, ``udpout://``) is listened on; a listening URL (``udpin://``,
+    ``udp://:PORT``) is sent to; ``tcp://`` is served; ``serial://`` is served on
+    ``serial_device`` (the simulator's end of the line: the ground station holds the other).
+
+    Raises:
+        ValueError: the URL cannot be served (with what is wrong).
+    """
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url)
+    scheme = parts.scheme.lower()
+    if scheme == "serial":
+        if not serial_device:
+            raise ValueError(f"{url}: a serial agent needs the simulator's own end of the line (--serial DEVICE)")
+        dev, _, baud = serial_device.rpartition(":") if serial_device.rpartition(":")[2].isdigit() else (serial_device, "", "")
+        return EndpointSpec("serial", dev, int(baud) if baud else 57600)
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if port is None:
+        raise ValueError(f"{url}: no usable port")
+    host = parts.hostname or ""
+    if scheme == "udp":
+        scheme = "udpin" if host in ("", "0.0.0.0") else "udpout"
+    if scheme == "udpout":
+        return EndpointSpec("udp", "127.0.0.1" if host in ("localhost",) else host, port)
+    if scheme == "udpin":
+        dest = "127.0.0.1" if host in ("", "0.0.0.0") else host
+        return EndpointSpec("udp", "127.0.0.1", 0, remote=(dest, port))
+    if scheme == "tcp":
+        return EndpointSpec("tcp", "127.0.0.1" if host in ("localhost",) else host, port)
+    raise ValueError(f"{url}: unsupported scheme {parts.scheme!r}")
+
+
+class _Endpoint:
+    """A bound endpoint and the vehicles (indices) on it."""
+
+    def __init__(self, spec: EndpointSpec) -> None:
+        self.spec = spec
+        self.vehicles: list[int] = []
+        self.udp: UdpSocket | None = None
+        self.peers: dict[tuple[str, int], float] = {}
+        self.server: asyncio.base_events.Server | None = None
+        self.writers: set[asyncio.StreamWriter] = set()
+        self.serial: Any = None
+        self.port: int | None = None
+
+    def describe(self) -> str:
+        s = self.spec
+        if s.kind == "serial":
+            return f"serial {s.host} at {s.port} baud"
+        if s.kind == "tcp":
+            return f"tcp 127.0.0.1:{self.port}"
+        if s.remote is not None:
+            return f"udp {s.host}:{self.port} -> {s.remote[0]}:{s.remote[1]}"
+        return f"udp {s.host}:{self.port}"
+
+
+GCS_PORT = 14550
+"""Where PX4 SITL's second (GCS) link sends: QGroundControl's port."""
+
+
 class FleetServer:
     """Runs a :class:`~sim.fleet.Fleet` behind sockets.
 
     Args:
         cfg: the fleet.
-        layout: 'px4', 'ardupilot' or 'udp-server'.
+        layout: 'px4', 'ardupilot', 'udp-server', or 'endpoints' (``endpoints`` says where).
         speedup: simulation speed-up.
         base_port: first port (layout defaults: px4 14540 remote / 14580 local, ardupilot 5760,
             udp-server 0 = ephemeral).
@@ -101,6 +192,11 @@ class FleetServer:
         faults: per-vehicle faults, by index.
         max_lag_s: how far [simulated s] the clock may run ahead of the physics (a late event
             loop, slow physics) before it stands still for the excess (``clock.lost_s``).
+        endpoints: per vehicle, where it talks (layout 'endpoints').
+        gcs_port: also give every vehicle a second link that sends to 127.0.0.1:``gcs_port`` and
+            answers whoever talks to it there, as PX4 SITL's GCS link (18570 + i -> 14550); so
+            QGroundControl or ``mbc-gcs land-all`` work beside a flying ground station. The px4
+            layout has it by default (14550); None: none.
     """
 
     def __init__(
@@ -114,8 +210,10 @@ class FleetServer:
         faults: dict[int, Faults] | None = None,
         host: str = "127.0.0.1",
         max_lag_s: float = 0.1,
+        endpoints: list[list[EndpointSpec]] | None = None,
+        gcs_port: int | None | str = "default",
     ) -> None:
-        if layout not in ("px4", "ardupilot", "udp-server"):
+        if layout not in ("px4", "ardupilot", "udp-server", "endpoints"):
             raise ValueError(f"unknown layout {layout!r}")
         self.cfg = cfg
         self.layout = layout
@@ -129,48 +227,89 @@ class FleetServer:
         stamp = int((time.time() - 1420070400) * 1e5)
         self.codecs = [Codec(v.sysid, 1, signing_key, initial_timestamp=stamp) for v in cfg.vehicles]
         self.faults = faults or {}
+        if gcs_port == "default":
+            gcs_port = GCS_PORT if layout == "px4" and base_port is None else None
+        specs: list[list[EndpointSpec]]
         if layout == "px4":
             remote = base_port or 14540
             local = 14580 if base_port is None else (base_port + 40 if base_port else 0)
-            self.local_ports = [local + i if local else 0 for i in range(n)]
-            self.remote_ports = remote_ports or [remote + i for i in range(n)]
+            rports = remote_ports or [remote + i for i in range(n)]
+            specs = [[EndpointSpec("udp", host, local + i if local else 0, remote=(host, rports[i]))] for i in range(n)]
         elif layout == "ardupilot":
             base = 5760 if base_port is None else base_port
-            self.local_ports = [base + 10 * i if base else 0 for i in range(n)]
-            self.remote_ports = []
-        else:
+            specs = [[EndpointSpec("tcp", host, base + 10 * i if base else 0)] for i in range(n)]
+        elif layout == "udp-server":
             base = 0 if base_port is None else base_port
-            self.local_ports = [base + i if base else 0 for i in range(n)]
-            self.remote_ports = []
-        self._udp: list[UdpSocket | None] = [None] * n
-        self._tcp_servers: list[asyncio.base_events.Server] = []
-        self._tcp_writers: list[set[asyncio.StreamWriter]] = [set() for _ in range(n)]
-        self._peers: list[dict[tuple[str, int], float]] = [dict() for _ in range(n)]
+            specs = [[EndpointSpec("udp", host, base + i if base else 0)] for i in range(n)]
+        else:
+            if endpoints is None or len(endpoints) != n:
+                raise ValueError("layout 'endpoints' needs one list of endpoints per vehicle")
+            specs = [list(e) for e in endpoints]
+        if isinstance(gcs_port, int):
+            gcs_local = 18570 if layout == "px4" and base_port is None else 0
+            for i in range(n):
+                specs[i].append(EndpointSpec("udp", host, gcs_local + i if gcs_local else 0, remote=(host, gcs_port), role="gcs"))
+        self._eps: list[_Endpoint] = []
+        self._by_vehicle: list[list[_Endpoint]] = [[] for _ in range(n)]
+        shared: dict[EndpointSpec, _Endpoint] = {}
+        for i, vs in enumerate(specs):
+            for spec in vs:
+                # a UDP port bound 0 or with a fixed remote is the vehicle's own; others are shared
+                key = spec if spec.port != 0 and spec.remote is None else None
+                ep = shared.get(key) if key is not None else None
+                if ep is None:
+                    ep = _Endpoint(spec)
+                    self._eps.append(ep)
+                    if key is not None:
+                        shared[key] = ep
+                ep.vehicles.append(i)
+                self._by_vehicle[i].append(ep)
         self._task: asyncio.Task[None] | None = None
         self._rng = random.Random(cfg.seed)
         self.sent = [0] * n
         self.received = [0] * n
         self.ports: list[int] = []
-        """The bound ports, one per vehicle (known after :meth:`start`)."""
+        """Each vehicle's first endpoint's bound port, or baud rate (known after :meth:`start`)."""
 
     # -- life cycle --------------------------------------------------------------------------
     async def start(self) -> None:
-        """Bind every endpoint and start the clock."""
-        self.ports = []
-        for i, port in enumerate(self.local_ports):
-            if self.layout == "ardupilot":
-                srv = await asyncio.start_server(lambda r, w, i=i: self._tcp_client(i, r, w), self.host, port)
-                self._tcp_servers.append(srv)
-                self.ports.append(srv.sockets[0].getsockname()[1])
-            else:
-                udp = UdpSocket(lambda data, addr, i=i: self._received(i, data, ("udp", addr)))
-                self.ports.append(udp.open(self.host, port))
-                self._udp[i] = udp
-                if self.layout == "px4":
-                    self._peers[i][(self.host, self.remote_ports[i])] = float("inf")
+        """Bind every endpoint and start the clock.
+
+        Raises:
+            OSError: an endpoint cannot be bound or opened (what and where in the message).
+        """
+        try:
+            for ep in self._eps:
+                await self._open(ep)
+        except OSError as e:
+            await self.stop()
+            raise
+        self.ports = [eps[0].port or 0 for eps in self._by_vehicle]
         self.clock = SimClock(self.clock.speedup)
         self.clock.bound = self.fleet.t + self.max_lag_s
         self._task = asyncio.create_task(self._run(), name="sim-fleet")
+
+    async def _open(self, ep: _Endpoint) -> None:
+        s = ep.spec
+        try:
+            if s.kind == "tcp":
+                ep.server = await asyncio.start_server(lambda r, w, ep=ep: self._tcp_client(ep, r, w), s.host, s.port)
+                ep.port = ep.server.sockets[0].getsockname()[1]
+            elif s.kind == "serial":
+                from .serialport import SerialPort
+
+                ep.serial = SerialPort(s.host, s.port, lambda data, ep=ep: self._received(ep, data, ("stream", None)))
+                ep.serial.open()
+                ep.port = s.port
+            else:
+                udp = UdpSocket(lambda data, addr, ep=ep: self._received(ep, data, ("udp", addr)))
+                ep.port = udp.open(s.host, s.port)
+                ep.udp = udp
+                if s.remote is not None:
+                    ep.peers[s.remote] = float("inf")
+        except OSError as e:
+            where = s.host if s.kind == "serial" else f"{s.kind} {s.host}:{s.port}"
+            raise OSError(e.errno, f"{where}: {e.strerror or e}") from None
 
     async def stop(self) -> None:
         """Stop the simulation and close every socket (the clock runs on unbounded)."""
@@ -182,17 +321,19 @@ class FleetServer:
                 pass
             self._task = None
         self.clock.bound = math.inf
-        for i, udp in enumerate(self._udp):
-            if udp is not None:
-                udp.close()
-                self._udp[i] = None
-        for writers in self._tcp_writers:
-            for w in list(writers):
+        for ep in self._eps:
+            if ep.udp is not None:
+                ep.udp.close()
+                ep.udp = None
+            if ep.serial is not None:
+                ep.serial.close()
+                ep.serial = None
+            for w in list(ep.writers):
                 w.close()
-        for srv in self._tcp_servers:
-            srv.close()
-            await srv.wait_closed()
-        self._tcp_servers = []
+            if ep.server is not None:
+                ep.server.close()
+                await ep.server.wait_closed()
+                ep.server = None
 
     async def __aenter__(self) -> FleetServer:
         await self.start()
@@ -210,14 +351,17 @@ class FleetServer:
             return False
         return True
 
-    def _received(self, i: int, data: bytes, peer: tuple[str, Any]) -> None:
+    def _received(self, ep: _Endpoint, data: bytes, peer: tuple[str, Any]) -> None:
         now = self.clock.now()
+        if peer[0] == "udp":
+            ep.peers[peer[1]] = max(ep.peers.get(peer[1], now), now)
+        for i in ep.vehicles:
+            self._received_by(i, data, peer, now)
+
+    def _received_by(self, i: int, data: bytes, peer: tuple[str, Any], now: float) -> None:
         f = self.faults.get(i)
         if not self._link_up(i, now) or (f and f.packet_loss and self._rng.random() < f.packet_loss):
             return
-        if peer[0] == "udp":
-            self._peers[i].setdefault(peer[1], now)
-            self._peers[i][peer[1]] = max(self._peers[i][peer[1]], now)
         self.received[i] += 1
         for msg in self.codecs[i].decode(data, datagram=peer[0] == "udp"):
             if msg.get_srcSystem() == self.cfg.vehicles[i].sysid:
@@ -284,31 +428,33 @@ class FleetServer:
                     self._transmit(i, data)
 
     def _transmit(self, i: int, data: bytes) -> None:
-        udp = self._udp[i]
-        if udp is not None:
-            for addr in self._peers[i]:
-                try:
-                    udp.sendto(data, addr)
-                except OSError:
-                    pass
-        for w in list(self._tcp_writers[i]):
-            if w.is_closing():
-                self._tcp_writers[i].discard(w)
-            else:
-                w.write(data)
+        for ep in self._by_vehicle[i]:
+            if ep.udp is not None:
+                for addr in ep.peers:
+                    try:
+                        ep.udp.sendto(data, addr)
+                    except OSError:
+                        pass
+            if ep.serial is not None:
+                ep.serial.write(data)
+            for w in list(ep.writers):
+                if w.is_closing():
+                    ep.writers.discard(w)
+                else:
+                    w.write(data)
 
-    async def _tcp_client(self, i: int, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        self._tcp_writers[i].add(writer)
+    async def _tcp_client(self, ep: _Endpoint, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        ep.writers.add(writer)
         try:
             while True:
                 data = await reader.read(4096)
                 if not data:
                     break
-                self._received(i, data, ("tcp", None))
+                self._received(ep, data, ("tcp", None))
         except (ConnectionError, asyncio.CancelledError):
             pass
         finally:
-            self._tcp_writers[i].discard(writer)
+            ep.writers.discard(writer)
             writer.close()
 
     def _apply_faults(self, now: float) -> None:
@@ -339,16 +485,22 @@ class FleetServer:
             await asyncio.sleep(0)
 
     def ports_text(self) -> str:
-        """Where each vehicle listens, one line each."""
+        """Where each vehicle talks and how a ground station connects, one line each."""
         lines = []
         for i, v in enumerate(self.cfg.vehicles):
-            if self.layout == "px4":
-                lines.append(f"vehicle {i} sysid {v.sysid} ({v.autopilot}): udp 127.0.0.1:{self.ports[i]} -> "
-                             f"127.0.0.1:{self.remote_ports[i]}  (connect: udpin://0.0.0.0:{self.remote_ports[i]})")
-            elif self.layout == "ardupilot":
-                lines.append(f"vehicle {i} sysid {v.sysid} ({v.autopilot}): tcp 127.0.0.1:{self.ports[i]}  "
-                             f"(connect: tcp://127.0.0.1:{self.ports[i]})")
-            else:
-                lines.append(f"vehicle {i} sysid {v.sysid} ({v.autopilot}): udp 127.0.0.1:{self.ports[i]}  "
-                             f"(connect: udp://127.0.0.1:{self.ports[i]})")
+            parts = []
+            for ep in self._by_vehicle[i]:
+                parts.append(f"{'gcs ' if ep.spec.role == 'gcs' else ''}{ep.describe()}  (connect: {self._connect_url(ep)})")
+            lines.append(f"vehicle {i} sysid {v.sysid} ({v.autopilot}): " + "; ".join(parts))
         return "\n".join(lines)
+
+    @staticmethod
+    def _connect_url(ep: _Endpoint) -> str:
+        s = ep.spec
+        if s.kind == "serial":
+            return "the other end of the line, serial://DEVICE:" + str(s.port)
+        if s.kind == "tcp":
+            return f"tcp://127.0.0.1:{ep.port}"
+        if s.remote is not None:
+            return f"udpin://0.0.0.0:{s.remote[1]}"
+        return f"udp://127.0.0.1:{ep.port}"

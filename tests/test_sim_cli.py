@@ -26,7 +26,7 @@ def test_python_m_sim_prints_ports_and_stops() -> None:
 
 def test_mbc_gcs_sim_ardupilot_tcp_from_a_mission() -> None:
     p = run("-m", "mbc_gcs", "sim", "--mission", str(MISSIONS / "4agents.yaml"), "--autopilot", "ardupilot",
-            "--base-port", "0", "--duration", "1", "--speedup", "4")
+            "--layout", "ardupilot", "--base-port", "0", "--duration", "1", "--speedup", "4")
     assert p.returncode == 0, p.stderr
     assert p.stdout.count("tcp://127.0.0.1:") == 4
 
