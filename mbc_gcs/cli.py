@@ -21,6 +21,10 @@ log = logging.getLogger("mbc_gcs")
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_USAGE = 2
+EXIT_OPERATOR_STOP = 3
+"""fly: the operator stopped the flight (Ctrl-C, SIGTERM, land-all / kill from another terminal,
+a pilot switching every vehicle to LAND or RTL); the vehicles were landed (or held) and
+summary.json says who (stopped_by, stop_detail)."""
 EXIT_INTERRUPTED = 130
 
 
@@ -70,6 +74,9 @@ def _parser() -> argparse.ArgumentParser:
         help="fly a mission (real vehicles, or simulated ones with --dry-run)",
         description="Fly the mission: preflight checks, take-off, the closed MBC loop over MAVLink, "
         "the end action. Ctrl-C lands every vehicle. The log goes to logs/<UTC time>-<mission>/.",
+        epilog="Exit codes: 0 the mission completed and every vehicle did its end action; 1 failed (preflight, "
+        "take-off, every vehicle lost, a violation); 2 bad mission or arguments; 3 stopped by the operator "
+        "(Ctrl-C, SIGTERM, land-all / kill, every vehicle switched to LAND or RTL by a pilot).",
     )
     fly.add_argument("mission", help="mission file (YAML)")
     fly.add_argument("--dry-run", action="store_true", help="fly simulated vehicles started in this process")
@@ -82,12 +89,20 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (32 bytes, or 64 hex digits)")
     fly.add_argument("--on-stop", choices=("land", "rtl", "hold"),
                      help="what every vehicle does on Ctrl-C / SIGTERM, after braking (default: the mission's stop_action, land)")
+    fly.add_argument("--preflight-timeout", type=float, default=120.0, metavar="S",
+                     help="wait this long for booting vehicles (heartbeat, GPS, origin, position estimate); default 120 s")
+    fly.add_argument("--forward", action="append", default=[], metavar="URL",
+                     help="forward every vehicle's traffic to URL, live (QGroundControl: udpout://127.0.0.1:14550); "
+                          "what the watcher sends goes to the vehicles; repeatable")
+    fly.add_argument("--forward-readonly", action="store_true", help="drop what --forward watchers send")
 
     la = sub.add_parser("land-all", help="land every vehicle of a mission now (from another terminal)",
                         description="Connect to every agent of the mission and command a landing in place.")
     la.add_argument("mission", help="mission file (YAML)")
     la.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each vehicle's heartbeat")
     la.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key, for vehicles that require signed commands")
+    la.add_argument("--via", metavar="URL", help="reach every vehicle through this URL instead of the mission's (beside a "
+                    "flight that holds the mission's ports: the vehicles' second port, udpin://0.0.0.0:14550)")
     kill = sub.add_parser("kill", help="force-disarm every vehicle of a mission (they fall): asks first",
                           description="Force-disarm every agent of the mission (COMPONENT_ARM_DISARM with 21196): "
                           "the motors stop at once and flying vehicles fall. Asks for confirmation.")
@@ -95,6 +110,7 @@ def _parser() -> argparse.ArgumentParser:
     kill.add_argument("--yes", action="store_true", help="do not ask")
     kill.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each vehicle's heartbeat")
     kill.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key, for vehicles that require signed commands")
+    kill.add_argument("--via", metavar="URL", help="reach every vehicle through this URL instead of the mission's")
 
     ss = sub.add_parser("setup-signing", help="provision a MAVLink 2 signing key on every vehicle (SETUP_SIGNING)",
                         description="Send SETUP_SIGNING with the key to every agent of the mission, then check that each "
@@ -321,9 +337,17 @@ def cmd_fly(args: argparse.Namespace) -> int:
         mission = _load(args.mission)
     except MissionError as err:
         return _report_mission_error(err)
-    if not args.speedup > 0 or (args.iterations is not None and args.iterations < 1):
-        print("error: --speedup and --iterations must be positive", file=sys.stderr)
+    if not args.speedup > 0 or (args.iterations is not None and args.iterations < 1) or not args.preflight_timeout > 0:
+        print("error: --speedup, --iterations and --preflight-timeout must be positive", file=sys.stderr)
         return EXIT_USAGE
+    from .link import LinkError, parse_url
+
+    for url in args.forward:
+        try:
+            parse_url(url)
+        except LinkError as e:
+            print(f"error: --forward {e}", file=sys.stderr)
+            return EXIT_USAGE
     try:
         key = _signing_key(args.signing_key)
     except ValueError as e:
@@ -342,9 +366,17 @@ def cmd_fly(args: argparse.Namespace) -> int:
         from .dashboard import Dashboard
 
         dash = Dashboard()
+
+    def say(line: str) -> None:
+        if dash is not None:
+            dash.console.print(line)
+        else:
+            print(line, file=sys.stderr, flush=True)
+
     opts = FlightOptions(dry_run=args.dry_run, speedup=args.speedup, logs=Path(args.logs), min_agents=args.min_agents,
                          iterations=args.iterations, signing_key=key, progress=None if tui else progress,
-                         stop_action=args.on_stop,
+                         stop_action=args.on_stop, preflight_timeout_s=args.preflight_timeout, say=say,
+                         forward=list(args.forward), forward_readonly=args.forward_readonly,
                          monitor=dash.update if dash is not None else None)
     try:
         if dash is not None:
@@ -353,9 +385,10 @@ def cmd_fly(args: argparse.Namespace) -> int:
         else:
             summary, logdir = asyncio.run(fly(mission, opts))
     except FlightError as e:
-        for line in e.args[0] if e.args and isinstance(e.args[0], list) else [str(e)]:
+        lines = e.args[0] if e.args and isinstance(e.args[0], list) else [str(e)]
+        for line in lines:
             print(f"error: {line}", file=sys.stderr)
-        return EXIT_FAILED
+        return EXIT_OPERATOR_STOP if lines and str(lines[0]).startswith("stopped by") else EXIT_FAILED
     from rich.console import Console
 
     con = Console()
@@ -364,8 +397,17 @@ def cmd_fly(args: argparse.Namespace) -> int:
             "separation_violations", "obstacle_violations", "geofence_violations", "end_action", "end_action_done", "landed_all", "wall_s")
     for k in keys:
         con.print(f"{k}: {_fmt(summary.get(k))}")
+    # telemetry that came before a vehicle's first heartbeat is dropped as a matter of course: not shown
+    shown = {who: {why: n for why, n in c.items() if why != "before_heartbeat"} for who, c in (summary.get("rejected") or {}).items()}
+    if any(shown.values()):
+        con.print("rejected: " + "; ".join(f"{who}: " + ", ".join(f"{why} {n}" for why, n in c.items())
+                                            for who, c in shown.items() if c))
+    if summary.get("stopped_by"):
+        con.print(f"stopped by: {summary['stopped_by']}" + (f" ({summary['stop_detail']})" if summary.get("stop_detail") else ""))
     con.print(f"log: {logdir}")
     ok = summary.get("end_action_done") and not (summary["separation_violations"] or summary["obstacle_violations"] or summary["geofence_violations"])
+    if summary.get("stopped_by") and ok:
+        return EXIT_OPERATOR_STOP
     return EXIT_OK if ok else EXIT_FAILED
 
 
@@ -392,7 +434,15 @@ def _operator(args: argparse.Namespace, action: str) -> int:
     except ValueError as e:
         print(e, file=sys.stderr)
         return EXIT_USAGE
-    result = asyncio.run(command_all(mission, action, timeout_s=args.timeout, signing_key=key))
+    if args.via:
+        from .link import LinkError, parse_url
+
+        try:
+            parse_url(args.via)
+        except LinkError as e:
+            print(f"error: --via {e}", file=sys.stderr)
+            return EXIT_USAGE
+    result = asyncio.run(command_all(mission, action, timeout_s=args.timeout, signing_key=key, via=args.via))
     for aid, what in result.items():
         print(f"vehicle {aid}: {what}")
     done = "killed" if action == "kill" else "landing"

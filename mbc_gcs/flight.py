@@ -21,6 +21,7 @@ import logging
 import math
 import shutil
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -31,6 +32,7 @@ from scipy.spatial.distance import pdist
 
 from .engine import Engine
 from .frames import Geodetic, enu_to_geodetic, mission_to_vehicle_ned, vehicle_ned_to_mission
+from .ingest import Bindings, PositionGate, check_message
 from .link import Link, LinkError, MavCodec, create_link
 from .metrics import j_opt
 from .mission import Mission
@@ -57,6 +59,12 @@ STREAMS_HZ = {32: 20.0, 33: 5.0, 30: 5.0, 85: 1.0, 242: 1.0, 245: 2.0, 1: 1.0, 4
 GLOBAL_POSITION_INT 5, ATTITUDE 5, POSITION_TARGET_LOCAL_NED 1, HOME_POSITION 1,
 EXTENDED_SYS_STATE 2, SYS_STATUS 1, GPS_GLOBAL_ORIGIN 1 (PX4 sends several of these at 50 Hz
 by default; a fleet does not need it)."""
+
+
+REJECTED_TLOG_MAX_BYTES = 50_000_000
+"""rejected.tlog (what came in and was dropped) stops growing here: a flood cannot fill the disk."""
+
+LANDING_MODES = frozenset({"LAND", "RTL", "SMART_RTL"})
 
 
 class FlightError(Exception):
@@ -87,6 +95,14 @@ class FlightOptions:
     stop_action: str | None = None
     """On Ctrl-C / SIGTERM / a stalled controller: land, rtl or hold (default: the mission's
     ``stop_action``)."""
+    preflight_timeout_s: float = 120.0
+    """How long booting vehicles are waited for (heartbeat, GPS, origin, position) [s, wall]."""
+    say: Any = None
+    """Called with lines for the operator (links, what each vehicle waits for); default: log."""
+    forward: list[str] = field(default_factory=list)
+    """URLs every vehicle packet is forwarded to (QGroundControl, MAVProxy, a logger)."""
+    forward_readonly: bool = False
+    """Drop what the watchers send instead of passing it to the vehicles."""
 
 
 class _Flight:
@@ -98,7 +114,31 @@ class _Flight:
         self.agents = mission.agent_list()
         self.ids = [a.id for a in self.agents]
         self.cache = TelemetryCache(gcs_sysid=255)
+        self.bindings = Bindings(accept=frozenset(self.ids), gcs_sysid=255,
+                                 on_event=lambda kind, info: self.event(f"link_{kind}", **info))
+        fence = mission.geofence_box()
+        starts = np.array([a.start for a in self.agents], dtype=float)
+        # a vehicle's local origin is near its start; nothing flies farther than the fence allows
+        reach = float(np.linalg.norm(np.asarray(fence.max) - np.asarray(fence.min))) + float(np.abs(starts).max(initial=0.0))
+        self.gate = PositionGate(envelope_m=reach + 1000.0)
+        self.rejected: dict[str, Counter[str]] = {}
+        """Frames dropped, per vehicle (or 'other' for ids outside the mission) and reason."""
+        self._rejected_tlog: TlogWriter | None = None
+        self._origins_seen: dict[int, int] = {}
+        self.forwarder: Any = None
+        self.codec: MavCodec | None = None
+        self.stop_detail: str | None = None
+        """How the operator stopped the flight (with ``stopped_by``)."""
+        self.abort: str | None = None
+        """Why the flight ended early without an operator (every vehicle lost, failed safe)."""
+        self.left_control: dict[int, str] = {}
+        """Vehicles that left the control mode during the MBC phase, and who took them."""
+        self.waiting: dict[int, str] = {}
+        self.wait_deadline: float | None = None
+        self.watcher_commands: dict[int, tuple[float, str]] = {}
+        """Per vehicle: (mission time, watcher URL) of the last mode / land command a watcher sent it."""
         self.links: dict[str, Link] = {}
+        self.link_of: dict[int, Link] = {}
         self.vehicles: dict[int, Any] = {}
         """The vehicle interface per agent: MavlinkVehicle or mavsdk_backend.MavsdkVehicle."""
         self.targets_ned: dict[int, tuple[float, float, float]] = {}
@@ -133,6 +173,7 @@ class _Flight:
         self.min_sep_m: float | None = None
         self.commanded: dict[int, np.ndarray] = {}
         self.active = np.zeros(len(self.ids), dtype=bool)
+        self.last_active = np.ones(len(self.ids), dtype=bool)
         self.history: list[np.ndarray] = []
         self.js: list[float] = []
         self.engine: Engine | None = None
@@ -169,18 +210,31 @@ class _Flight:
         self.clock = Clock(self.clock.speedup, follow=self.sim.clock)  # mission time = simulated time
         return {a.id: f"udpout://127.0.0.1:{port}" for a, port in zip(self.agents, self.sim.ports)}
 
+    def say(self, line: str) -> None:
+        if self.opts.say is not None:
+            self.opts.say(line)
+        else:
+            log.info("%s", line)
+
     async def open_links(self, urls: dict[int, str]) -> None:
-        codec = MavCodec(255, 190, self.opts.signing_key)
+        codec = self.codec = MavCodec(255, 190, self.opts.signing_key)
         backends = {a.id: a.backend for a in self.agents}
         for aid, url in urls.items():
             if backends.get(aid) == "mavsdk":
                 await self._open_mavsdk(aid, url)
                 continue
             if url not in self.links:
-                link = create_link(url, codec, self._on_message, self.tlog)
+                link = create_link(url, codec, self._on_message, self.tlog, self.bindings)
+                link.screen = self._screen
+                link.on_reject = self._on_reject
+                link.on_raw_admitted = self._forward_out
                 await link.open()
                 self.links[url] = link
+                users = [a for a, u in urls.items() if u == url]
+                self.say(f"link {url}: {link.describe()} (vehicle{'s' if len(users) > 1 else ''} "
+                         f"{', '.join(map(str, users))})")
             tel = self.cache.vehicles.get(aid)
+            self.link_of[aid] = self.links[url]
             self.vehicles[aid] = MavlinkVehicle(aid, self.links[url], tel, self.clock,  # type: ignore[arg-type]
                                                 command_timeout_s=0.15 if self.opts.dry_run else 0.5)
 
@@ -195,6 +249,52 @@ class _Flight:
         await self.hub.add(url)
         tel = self.cache.vehicles.setdefault(aid, VehicleTelemetry(aid))
         self.vehicles[aid] = MavsdkVehicle(aid, self.hub, tel, self.clock, url)
+
+    def _screen(self, msg: Any, now: float) -> str | None:
+        """The content check of every frame the bindings admitted."""
+        reason = check_message(msg)
+        if reason is None and msg.get_type() == "LOCAL_POSITION_NED":
+            reason = self.gate.check(msg.get_srcSystem(), (msg.x, msg.y, msg.z), self.clock.to_mission(now))
+        return reason
+
+    def _on_reject(self, msg: Any, raw: bytes, reason: str) -> None:
+        sysid = msg.get_srcSystem()
+        self.rejected.setdefault(str(sysid) if sysid in self.machines else "other", Counter())[reason] += 1
+        if self._rejected_tlog is None:
+            self._rejected_tlog = TlogWriter(self.dir / "rejected.tlog")
+        if self._rejected_tlog.bytes < REJECTED_TLOG_MAX_BYTES:
+            self._rejected_tlog.write(raw, outgoing=False)
+
+    def rejected_summary(self) -> dict[str, dict[str, int]]:
+        """What was dropped: per vehicle and reason; 'other' for ids outside the mission;
+        'link' for bytes that were no MAVLink frame (garbage, bad CRC, bad signature)."""
+        out = {k: dict(sorted(c.items())) for k, c in sorted(self.rejected.items())}
+        bad = self.codec.bad_packets if self.codec is not None else 0
+        if bad:
+            out["link"] = {"bad_frames": bad}
+        return out
+
+    async def open_forwarding(self) -> None:
+        """The watchers of ``--forward`` (QGroundControl, MAVProxy, a logger)."""
+        if not self.opts.forward:
+            return
+        from .forward import Forwarder
+
+        fw = Forwarder(self.opts.forward, self._watcher_to_vehicle, set(self.ids), self.opts.forward_readonly, 255,
+                       on_command=lambda sysid, url: self.watcher_commands.__setitem__(sysid, (self.clock.now(), url)))
+        self.forwarder = fw
+        for line in await fw.open():
+            self.say(line)
+
+    def _watcher_to_vehicle(self, raw: bytes, sysid: int | None) -> None:
+        links = {id(lk): lk for aid, lk in self.link_of.items() if sysid is None or aid == sysid}
+        for link in links.values():
+            with contextlib.suppress(LinkError, OSError):
+                link.send_raw(raw, sysid, log_it=True)
+
+    def _forward_out(self, raw: bytes) -> None:
+        if self.forwarder is not None:
+            self.forwarder.from_vehicle(raw)
 
     def _on_message(self, msg: Any, now: float) -> None:
         v = self.cache.feed(msg, self.clock.to_mission(now))
@@ -238,15 +338,6 @@ class _Flight:
                 t_next = now
             await self.clock.sleep(t_next - now)
 
-    async def discover(self) -> list[int]:
-        deadline = self.clock.now() + max(30.0, 10.0 * self.clock.speedup)
-        while self.clock.now() < deadline:
-            ready = [aid for aid in self.ids if (v := self.cache.vehicles.get(aid)) is not None and v.heartbeat_t is not None]
-            if len(ready) == len(self.ids):
-                break
-            await self.clock.sleep(0.2)
-        return [aid for aid in self.ids if (v := self.cache.vehicles.get(aid)) is not None and v.heartbeat_t is not None]
-
     def enu(self, aid: int) -> np.ndarray | None:
         v = self.cache.vehicles.get(aid)
         if v is None or v.pos_ned is None or v.origin is None:
@@ -259,49 +350,108 @@ class _Flight:
         n = mission_to_vehicle_ned(self.origin, v.origin, enu)
         return (float(n[0]), float(n[1]), float(n[2]))
 
-    async def preflight(self, found: list[int]) -> list[int]:
-        for aid in found:
-            await self.vehicles[aid].request_streams(STREAMS_HZ, wait=False)
-        deadline = self.clock.now() + max(30.0, 10.0 * self.clock.speedup)
-        problems: dict[int, str] = {}
+    def waiting_for(self, aid: int) -> str | None:
+        """What vehicle ``aid`` still lacks before it can fly (None: ready)."""
+        v = self.cache.vehicles.get(aid)
+        if v is None or v.heartbeat_t is None:
+            return "heartbeat"
+        if v.gps_fix is not None and v.gps_fix < 3:
+            return f"GPS fix (fix type {v.gps_fix}, {v.satellites or 0} satellites)"
+        if v.origin is None:
+            return "home / local origin"
+        if v.pos_ned is None:
+            return "position estimate (LOCAL_POSITION_NED)"
+        if v.battery_pct is None:
+            return "battery state"
+        if v.battery_pct < 30:
+            return f"battery ({v.battery_pct:.0f} %, 30 % needed)"
         fence = self.m.geofence_box()
-        asked = self.clock.now()
-        while self.clock.now() < deadline:
-            if self.clock.now() - asked > 2.0:  # lost requests: ask the silent ones again
-                asked = self.clock.now()
-                for aid in found:
-                    v = self.cache.vehicles.get(aid)
-                    if v is not None and (v.pos_ned is None or v.origin is None or v.landed_state is None):
-                        await self.vehicles[aid].request_streams(STREAMS_HZ, wait=False)
+        p = self.enu(aid)
+        # the floor gets a metre of slack: a vehicle on the ground reads z about 0
+        lo = [fence.min[0], fence.min[1], fence.min[2] - 1.0]
+        if p is None or not all(lo[k] <= p[k] <= fence.max[k] for k in range(3)):
+            return f"a position inside the geofence (at {None if p is None else np.round(p, 1).tolist()})"
+        return None
+
+    async def preflight(self) -> list[int]:
+        """Wait up to ``preflight_timeout_s`` (wall) for every vehicle to be ready: a line per
+        vehicle says what it waits for, again whenever that changes. Returns the ready ones.
+
+        Raises:
+            FlightError: fewer than ``min_agents`` (default: all) are ready in time.
+        """
+        t0 = time.monotonic()
+        deadline = t0 + self.opts.preflight_timeout_s
+        self.wait_deadline = deadline
+        asked: dict[int, float] = {}
+        origin_asks: dict[int, int] = {}
+        shown: dict[int, str | None] = {}
+        problems: dict[int, str] = {}
+        last_note = t0
+        while True:
+            now = self.clock.now()
             problems = {}
             for aid in self.ids:
+                why = self.waiting_for(aid)
                 v = self.cache.vehicles.get(aid)
-                if v is None or v.heartbeat_t is None:
-                    problems[aid] = "no heartbeat"
-                elif v.pos_ned is None:
-                    problems[aid] = "no position"
-                elif v.origin is None:
-                    problems[aid] = "no home / local origin"
-                elif v.battery_pct is not None and v.battery_pct < 30:
-                    problems[aid] = f"battery {v.battery_pct:.0f} %"
-                else:
-                    p = self.enu(aid)
-                    # the floor gets a metre of slack: a vehicle on the ground reads z about 0
-                    lo = [fence.min[0], fence.min[1], fence.min[2] - 1.0]
-                    if p is None or not all(lo[k] <= p[k] <= fence.max[k] for k in range(3)):
-                        problems[aid] = f"outside the geofence at {None if p is None else np.round(p, 1).tolist()}"
-            if not problems:
+                if v is not None and v.heartbeat_t is not None and aid in self.vehicles:
+                    # ask for the streams at once, then again every 2 s while something is missing
+                    missing = v.pos_ned is None or v.origin is None or v.landed_state is None or v.battery_pct is None
+                    if aid not in asked or (missing and now - asked[aid] > 2.0):
+                        asked[aid] = now
+                        await self.vehicles[aid].request_streams(STREAMS_HZ, wait=False)
+                        # the estimator's own origin: PX4 sends GPS_GLOBAL_ORIGIN only when asked
+                        if v.origin_source != "gps_global_origin" and origin_asks.get(aid, 0) < 5:
+                            origin_asks[aid] = origin_asks.get(aid, 0) + 1
+                            ask = getattr(self.vehicles[aid], "request_message", None)
+                            if ask is not None:
+                                ask(49)
+                if why is not None:
+                    problems[aid] = why
+                if shown.get(aid, "") != why:
+                    shown[aid] = why
+                    waited = time.monotonic() - t0
+                    self.say(f"vehicle {aid}: ready" if why is None else f"vehicle {aid}: waiting for {why} ({waited:.0f} s)")
+                    if why is None:
+                        p = self.enu(aid)
+                        v = self.cache.vehicles[aid]
+                        self.event("ready", vehicle=aid, waited_s=round(waited, 1),
+                                   pos_enu=None if p is None else [round(float(c), 3) for c in p],
+                                   origin_source=v.origin_source)
+            self.waiting = dict(problems)
+            if self.stop.is_set():
+                raise FlightError([f"stopped by {self.stopped_by} before take-off"])
+            if not problems or time.monotonic() >= deadline:
                 break
-            await self.clock.sleep(0.5)
+            if time.monotonic() - last_note >= 10.0:
+                last_note = time.monotonic()
+                left = deadline - last_note
+                self.say(f"waiting for {len(problems)} of {len(self.ids)} vehicles ({left:.0f} s left): "
+                         + "; ".join(f"{aid}: {why}" for aid, why in sorted(problems.items())))
+            await self.clock.sleep(0.2)
+        self.waiting = {}
+        self.wait_deadline = None
         ok = [aid for aid in self.ids if aid not in problems]
         need = self.opts.min_agents or len(self.ids)
         if problems:
-            lines = [f"vehicle {aid}: {why}" for aid, why in sorted(problems.items())]
+            lines = [f"vehicle {aid}: {self._never_ready(aid, why)}" for aid, why in sorted(problems.items())]
             if len(ok) < need:
-                raise FlightError(["preflight checks failed:"] + lines)
+                raise FlightError([f"preflight checks failed after {self.opts.preflight_timeout_s:g} s:"] + lines)
             for line in lines:
                 self.event("excluded", detail=line)
         return ok
+
+    def _never_ready(self, aid: int, why: str) -> str:
+        """The reason a vehicle is not flown, with what to check for a missing heartbeat."""
+        if why != "heartbeat":
+            return f"not ready: no {why}" if not why.startswith("a position") else f"outside the geofence {why[why.index('('):]}"
+        url = next((a.url for a in self.agents if a.id == aid), None)
+        link = self.links.get(url or "")
+        tried = link.describe() if link is not None else (url or "no url")
+        heard = sorted(self.bindings.bound)
+        return (f"no heartbeat (link {url}: {tried}; heard from vehicles {heard or 'none'}). Check that the vehicle "
+                f"is on and its system id is {aid}, that the URL is its port (a sending URL needs the vehicle to listen "
+                f"there; a listening URL needs the vehicle to send there), and the firewall")
 
     async def takeoff(self, ok: list[int]) -> list[int]:
         dim2 = self.m.controller.dimension == 2
@@ -384,8 +534,39 @@ class _Flight:
                 self.active[k] = False
                 self.streaming.discard(aid)
                 v = self.cache.vehicles.get(aid)
-                self.event("vehicle_failsafe", vehicle=aid, mode=v.mode if v else None,
-                           system_status=v.system_status if v else None)
+                by = self._who_took(aid, now)
+                self.left_control[aid] = by
+                if by == "autopilot":
+                    self.event("vehicle_failsafe", vehicle=aid, mode=v.mode if v else None,
+                               system_status=v.system_status if v else None)
+                else:
+                    self.event("vehicle_taken_by_operator", vehicle=aid, mode=v.mode if v else None, by=by)
+        for aid in self.ids:
+            v = self.cache.vehicles.get(aid)
+            if v is not None and len(v.origin_changes) != self._origins_seen.get(aid, 0):
+                # positions are never mixed across an origin change: the gate starts afresh
+                self._origins_seen[aid] = len(v.origin_changes)
+                t, old, new_o, moved = v.origin_changes[-1]
+                self.gate.forget(aid)
+                self.event("origin_changed", vehicle=aid, moved_m=round(moved, 2), source=v.origin_source,
+                           lat_deg=round(new_o.lat_deg, 7), lon_deg=round(new_o.lon_deg, 7), alt_m=round(new_o.alt_m, 2))
+
+    def _who_took(self, aid: int, now: float) -> str:
+        """Who switched a vehicle out of the control mode: a watcher (its command came through
+        our forwarding), an operator (a landing mode the autopilot gave no failsafe reason for:
+        land-all, QGC on its own link, the RC), or the autopilot (a failsafe)."""
+        v = self.cache.vehicles.get(aid)
+        cmd = self.watcher_commands.get(aid)
+        if cmd is not None and now - cmd[0] < 5.0:
+            return f"watcher {cmd[1]}"
+        if v is None:
+            return "autopilot"
+        critical = v.system_status in (5, 6)
+        failsafe_text = any(now - t < 5.0 and ("failsafe" in text.lower() or "battery" in text.lower())
+                            for t, _, text in v.texts)
+        if v.mode in LANDING_MODES and not critical and not failsafe_text:
+            return "operator"
+        return "autopilot"
 
     def status(self) -> dict[str, Any]:
         """A snapshot for the dashboard: the flight and a row per vehicle (plain data)."""
@@ -406,11 +587,15 @@ class _Flight:
                 "tracking_m": None if not np.isfinite(err) else round(float(err), 2),
                 "battery_pct": v.battery_pct if v else None,
                 "link_age_s": None if v is None or v.last_heard_t is None else round(v.age(now), 2),
+                "rejected": sum(self.rejected.get(str(aid), {}).values()),
+                "waiting": self.waiting.get(aid),
             })
         jr = None if self.j_now is None or not self.j_opt_n else self.j_now / self.j_opt_n
         return {"mission": self.m.display_name, "phase": self.phase, "t": round(now, 1), "iteration": self.iteration,
                 "total": self.total, "j": self.j_now, "j_ratio": jr, "min_separation_m": self.min_sep_m,
-                "active": int(self.active.sum()), "vehicles": rows, "events": self.events[-5:]}
+                "active": int(self.active.sum()), "vehicles": rows, "events": self.events[-5:],
+                "rejected_other": sum(self.rejected.get("other", {}).values()),
+                "wait_left_s": None if self.wait_deadline is None else max(0.0, round(self.wait_deadline - time.monotonic(), 1))}
 
     # -- the loop ----------------------------------------------------------------------------
     async def mbc(self, flying: list[int]) -> dict[str, Any]:
@@ -444,8 +629,27 @@ class _Flight:
                 if p is not None:
                     pos[k] = p
             last = pos
+            finite = np.isfinite(pos).all(axis=1)
+            if (active & ~finite).any():  # never reached (the screen drops them); never given to the engine
+                active &= finite
             if not active.any():
-                raise FlightError(["every vehicle was lost"])
+                flown = [aid for aid in flying if aid not in self.lost]
+                if flown and all(self.left_control.get(aid, "autopilot") != "autopilot" for aid in flown):
+                    self.stopped_by = "operator"
+                    by: dict[str, list[int]] = {}
+                    for aid in flown:
+                        by.setdefault(self.left_control[aid], []).append(aid)
+                    self.stop_detail = "; ".join(
+                        f"vehicles {', '.join(map(str, ids))} switched to a landing mode "
+                        + ("by a ground station or pilot outside this one (land-all, QGroundControl, the RC)"
+                           if who == "operator" else f"by {who}")
+                        for who, ids in by.items())
+                    self.event("operator_stop", iteration=it, signal=None, detail=self.stop_detail)
+                else:
+                    self.abort = "every vehicle was lost or failed safe"
+                    self.event("aborted", iteration=it, reason=self.abort)
+                break
+            self.last_active = active.copy()
             r = engine.step(pos, active)
             for k, aid in enumerate(self.ids):
                 if active[k]:
@@ -483,8 +687,9 @@ class _Flight:
         if not self.jsonl.closed:
             self.jsonl.write(json.dumps({"kind": "final", "t": round(self.clock.now(), 3), "measured_enu": final.tolist(),
                                          "active": [self.ids[k] for k in np.flatnonzero(self.active)]}) + "\n")
+        # the metrics are over the vehicles that flew the last iteration (all may have left since: an operator stop)
         return {"history": np.array(self.history + [final]), "j": list(self.js), "engine": self.engine,
-                "active": self.active.copy()}
+                "active": self.active.copy() if self.active.any() else self.last_active.copy()}
 
     async def land_all(self, reason: str, action: str = "land") -> bool:
         """End the flight: ``land`` in place, ``rtl`` (return and land) or ``hold``.
@@ -505,6 +710,11 @@ class _Flight:
 
         async def one(aid: int) -> None:
             veh = self.vehicles[aid]
+            v = self.cache.vehicles.get(aid)
+            if action != "hold" and v is not None and (v.mode in LANDING_MODES or (v.landed and not v.armed)):
+                # already landing (a pilot, land-all, its failsafe) or down: supervised, not overridden
+                self.streaming.discard(aid)
+                return
             try:
                 for attempt in range(5):
                     try:
@@ -540,29 +750,40 @@ class _Flight:
         return all((v := self.cache.vehicles.get(a)) is not None and v.landed and not v.armed
                    for a in self.ids if a in self.vehicles and a not in self.lost)
 
-    def summary(self, res: dict[str, Any], done: bool, wall_s: float) -> dict[str, Any]:
+    def summary(self, res: dict[str, Any] | None, done: bool, wall_s: float) -> dict[str, Any]:
+        """summary.json: the metrics from telemetry (when the MBC loop ran), how it ended, and
+        what was rejected on the links."""
         self.update_states(self.clock.now())  # the last telemetry, not the last supervisor tick
-        hist = res["history"]
-        engine: Engine = res["engine"]
-        jo = j_opt(engine.grid, int(res["active"].sum())).value
-        jf, j_alt, _ = final_j(engine, hist[-1], res["active"])
-        metrics = history_metrics(self.m, hist, list(res["j"]) + [jf + j_alt], jo)
-        return {
+        out: dict[str, Any] = {
             "mission": self.m.display_name, "variant": self.m.controller.variant, "dimension": self.m.controller.dimension,
-            "agents": len(self.ids), "iterations": len(res["j"]), "seed": engine.seed, "dry_run": self.opts.dry_run,
-            **metrics,
-            "lloyd_converged_iteration_5pct": None,
+            "agents": len(self.ids), "iterations": len(res["j"]) if res else 0, "dry_run": self.opts.dry_run,
+        }
+        if res is not None:
+            hist = res["history"]
+            engine: Engine = res["engine"]
+            jo = j_opt(engine.grid, int(res["active"].sum())).value
+            jf, j_alt, _ = final_j(engine, hist[-1], res["active"])
+            out["seed"] = engine.seed
+            out.update(history_metrics(self.m, hist, list(res["j"]) + [jf + j_alt], jo))
+            out["lloyd_converged_iteration_5pct"] = None
+        out.update({
             "wall_s": wall_s, "per_iteration_ms": None, "mission_s": round(self.clock.now(), 3),
             # dry runs: simulated seconds the clock stood still because the machine fell behind
             "sim_lost_s": round(self.sim.clock.lost_s, 3) if self.sim is not None else None,
             "end_action": self.final_action, "end_action_done": done, "landed_all": self.all_landed(),
+            "stopped_by": self.stopped_by, "stop_detail": self.stop_detail, "aborted": self.abort,
             "lost": sorted(self.lost),
             "failsafe": sorted({e["vehicle"] for e in self.events if e["event"] == "vehicle_failsafe"}),
+            "taken_by_operator": sorted({e["vehicle"] for e in self.events if e["event"] == "vehicle_taken_by_operator"}),
             "lagging": sorted({e["vehicle"] for e in self.events if e["event"] == "lagging"}),
             "controller_stalled": self.stalled.is_set(),
+            "rejected": self.rejected_summary(),
             "final_states": {str(aid): self.machines[aid].state.value for aid in self.ids},
+            "final_positions_enu": {str(aid): None if (p := self.enu(aid)) is None else [round(float(c), 3) for c in p]
+                                    for aid in self.ids},
             "events": self.events, "source": "telemetry",
-        }
+        })
+        return out
 
     async def close(self) -> None:
         for t in self._tasks:
@@ -575,11 +796,15 @@ class _Flight:
                 await veh.close()
         for link in self.links.values():
             await link.close()
+        if self.forwarder is not None:
+            await self.forwarder.close()
         if self.hub is not None:
             await self.hub.close()
         if self.sim is not None:
             await self.sim.stop()
         self.tlog.close()
+        if self._rejected_tlog is not None:
+            self._rejected_tlog.close()
         self.jsonl.close()
 
 
@@ -613,51 +838,73 @@ async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], Pa
     (f.dir / "mission.sha256").write_text(f"{mission.sha256}\n")
     landed = False
     res: dict[str, Any] | None = None
+    failure: FlightError | None = None
+    took_off = False
     try:
-        urls = await f.start_sim() if opts.dry_run else {a.id: a.url or "" for a in f.agents}
-        missing = [aid for aid, u in urls.items() if not u]
-        if missing:
-            raise FlightError([f"agent {aid}: no connection url in the mission" for aid in missing])
         try:
-            await f.open_links(urls)
-        except LinkError as e:
-            raise FlightError([str(e)]) from None
-        f._tasks.append(asyncio.create_task(f.heartbeat(), name="gcs-heartbeat"))
-        f._tasks.append(asyncio.create_task(f.stream(), name="setpoint-stream"))
-        f._tasks.append(asyncio.create_task(f.supervise(), name="supervisor"))
-        f.phase = "discovery"
-        found = await f.discover()
-        f.phase = "preflight"
-        ok = await f.preflight(found)
-        f.phase = "takeoff"
-        flying = await f.takeoff(ok)
-        f.event("mbc_start", vehicles=flying)
-        loop_task = asyncio.create_task(f.mbc(flying), name="mbc-controller")
-        stall = asyncio.create_task(f.stalled.wait(), name="watchdog")
-        try:
-            await asyncio.wait({loop_task, stall}, return_when=asyncio.FIRST_COMPLETED)
-            if loop_task.done():
-                res = loop_task.result()
-            else:  # the controller stopped beating: cancel it, keep what it recorded
-                loop_task.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await loop_task
-                res = f.result()
-        finally:
-            stall.cancel()
-            if not loop_task.done():
-                loop_task.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await loop_task
-            if f.stop.is_set() or f.stalled.is_set() or res is None:
-                why = "operator stop" if f.stop.is_set() else "controller stalled" if f.stalled.is_set() else "error"
-                landed = await f.land_all(why, opts.stop_action or mission.stop_action)
+            urls = await f.start_sim() if opts.dry_run else {a.id: a.url or "" for a in f.agents}
+            missing = [aid for aid, u in urls.items() if not u]
+            if missing:
+                raise FlightError([f"agent {aid}: no connection url in the mission" for aid in missing])
+            try:
+                await f.open_links(urls)
+                await f.open_forwarding()
+            except LinkError as e:
+                raise FlightError([str(e)]) from None
+            f._tasks.append(asyncio.create_task(f.heartbeat(), name="gcs-heartbeat"))
+            f._tasks.append(asyncio.create_task(f.stream(), name="setpoint-stream"))
+            f._tasks.append(asyncio.create_task(f.supervise(), name="supervisor"))
+            f.phase = "preflight"
+            ok = await f.preflight()
+            f.phase = "takeoff"
+            took_off = True
+            flying = await f.takeoff(ok)
+        except FlightError as e:
+            failure = e
+        if failure is None:
+            f.event("mbc_start", vehicles=flying)
+            loop_task = asyncio.create_task(f.mbc(flying), name="mbc-controller")
+            stall = asyncio.create_task(f.stalled.wait(), name="watchdog")
+            try:
+                await asyncio.wait({loop_task, stall}, return_when=asyncio.FIRST_COMPLETED)
+                if loop_task.done():
+                    res = loop_task.result()
+                else:  # the controller stopped beating: cancel it, keep what it recorded
+                    loop_task.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await loop_task
+                    res = f.result()
+            finally:
+                stall.cancel()
+                if not loop_task.done():
+                    loop_task.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await loop_task
+                if res is None and f.engine is not None:
+                    res = f.result()
+        if failure is None or took_off:
+            # every end lands the vehicles: a partial take-off leaves none in the air
+            if failure is not None:
+                why = "take-off failed"
+            elif f.stop.is_set() or f.stopped_by == "operator":
+                why = "operator stop"
+            elif f.stalled.is_set():
+                why = "controller stalled"
+            elif f.abort or res is None:
+                why = "error"
             else:
-                landed = await f.land_all("end of mission", mission.end_action)
+                why = ""
+            action = mission.end_action if not why else opts.stop_action or mission.stop_action
+            landed = await f.land_all(why or "end of mission", action)
             f.phase = "done"
         summary = f.summary(res, landed, time.monotonic() - t0)
-        summary["stopped_by"] = f.stopped_by
+        if failure is not None:
+            summary["aborted"] = " ".join(failure.args[0]) if failure.args and isinstance(failure.args[0], list) else str(failure)
         (f.dir / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+        if failure is not None:
+            raise failure
+        if f.abort:
+            raise FlightError([f.abort, f"log: {f.dir}"])
         return summary, f.dir
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):

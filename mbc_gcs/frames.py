@@ -25,6 +25,7 @@ __all__ = (
     "geodetic_to_enu",
     "enu_to_geodetic",
     "mission_to_vehicle_ned",
+    "origin_from_home",
     "ned_to_enu",
     "vehicle_ned_to_mission",
 )
@@ -126,3 +127,16 @@ def vehicle_ned_to_mission(mission_origin: Geodetic, vehicle_origin: Geodetic, n
     """A vehicle's LOCAL_POSITION_NED [m] as mission ENU [m]."""
     lat, lon, alt = enu_to_geodetic(vehicle_origin, ned_to_enu(ned))
     return geodetic_to_enu(mission_origin, lat, lon, alt)
+
+
+def origin_from_home(home: Geodetic, home_ned: FloatArray) -> Geodetic:
+    """The local NED origin from home's global position and its local position together (as
+    HOME_POSITION gives both): the point from which home lies at ``home_ned``."""
+    ned = np.asarray(home_ned, dtype=float)
+    lat, lon, alt = enu_to_geodetic(home, ned_to_enu(-ned))
+    origin = Geodetic(float(lat), float(lon), float(alt))
+    for _ in range(2):  # refine: the offset is expressed in the origin's tangent plane, not home's
+        err = ned - enu_to_ned(geodetic_to_enu(origin, home.lat_deg, home.lon_deg, home.alt_m))
+        lat, lon, alt = enu_to_geodetic(origin, ned_to_enu(-err))
+        origin = Geodetic(float(lat), float(lon), float(alt))
+    return origin

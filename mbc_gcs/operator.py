@@ -7,8 +7,11 @@ falls); the command line asks for confirmation unless ``--yes``. Each vehicle's 
 reported.
 
 The links are opened alongside the flying ground station: that works where the vehicle answers
-whoever talks to it (udpout URLs, ArduPilot's TCP port with several clients, a MAVLink router);
-where the flying process holds a listening port (udpin), run this through a router.
+whoever talks to it (udpout URLs, ArduPilot's TCP port with several clients, a MAVLink router).
+Where the flying process holds a listening port (udpin), use the vehicles' second port with
+``--via``: PX4 SITL (and ``mbc-gcs sim``) send to 14550 as well, so ``--via udpin://0.0.0.0:14550``
+reaches every vehicle there, told apart by system id. Vehicles are taken only from where their
+autopilot's heartbeat came (sticky routing, :mod:`mbc_gcs.ingest`).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import contextlib
 import time
 from typing import Any
 
+from .ingest import Bindings
 from .link import Link, LinkError, MavCodec, create_link
 from .mission import Mission
 from .telemetry import TelemetryCache
@@ -26,8 +30,10 @@ from .vehicle import Clock, CommandError, MavlinkVehicle
 __all__ = ("command_all", "setup_signing")
 
 
-async def command_all(mission: Mission, action: str, timeout_s: float = 10.0, signing_key: bytes | None = None) -> dict[int, str]:
-    """Land (``action='land'``) or kill (``'kill'``) every agent of a mission.
+async def command_all(mission: Mission, action: str, timeout_s: float = 10.0, signing_key: bytes | None = None,
+                      via: str | None = None) -> dict[int, str]:
+    """Land (``action='land'``) or kill (``'kill'``) every agent of a mission (through ``via``
+    instead of each agent's URL when given).
 
     Returns:
         For each agent id, what happened ('landing', 'killed', 'no heartbeat', the refusal).
@@ -37,6 +43,7 @@ async def command_all(mission: Mission, action: str, timeout_s: float = 10.0, si
     clock = Clock(1.0)
     cache = TelemetryCache(gcs_sysid=255)
     codec = MavCodec(255, 190, signing_key)
+    bindings = Bindings(accept=frozenset(a.id for a in mission.agent_list()))
     links: dict[str, Link] = {}
     vehicles: dict[int, MavlinkVehicle] = {}
 
@@ -49,25 +56,28 @@ async def command_all(mission: Mission, action: str, timeout_s: float = 10.0, si
     out: dict[int, str] = {}
     try:
         for a in mission.agent_list():
-            if not a.url:
+            url = via or a.url
+            if not url:
                 out[a.id] = "no connection url"
                 continue
-            if a.url not in links:
-                link = create_link(a.url, codec, on_message)
+            if url not in links:
+                link = create_link(url, codec, on_message, bindings=bindings)
                 try:
                     await link.open()
                 except LinkError as e:
                     out[a.id] = str(e)
                     continue
-                links[a.url] = link
-            vehicles[a.id] = MavlinkVehicle(a.id, links[a.url], None, clock)  # type: ignore[arg-type]
+                links[url] = link
+            vehicles[a.id] = MavlinkVehicle(a.id, links[url], None, clock)  # type: ignore[arg-type]
         hb = ("heartbeat", {"type": 6, "autopilot": 8, "base_mode": 0, "custom_mode": 0, "system_status": 4})
         for link in links.values():
-            link.send(hb)
+            with contextlib.suppress(LinkError, OSError):
+                link.send(hb)
         deadline = clock.now() + timeout_s
         while clock.now() < deadline and not all(cache.vehicles.get(i) is not None for i in vehicles):
             for link in links.values():
-                link.send(hb)
+                with contextlib.suppress(LinkError, OSError):
+                    link.send(hb)
             await asyncio.sleep(0.2)
 
         async def one(aid: int) -> None:

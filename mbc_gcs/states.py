@@ -16,7 +16,8 @@ landing        descending in LAND / RTL because the ground station asked for it
 landed         back on the ground and disarmed after a flight
 failsafe       in the air in a mode the ground station did not ask for (the autopilot's failsafe,
                a pilot), or reporting a critical / emergency system status
-lost           silent longer than ``lost_after_s``; sticky: it is not re-added silently
+lost           silent longer than ``lost_after_s``, or no valid position for that long after it had
+               one; sticky: it is not re-added silently
 =============  ===============================================================================
 
 :class:`LagDetector` reports vehicles that do not follow their set-points: after an iteration
@@ -99,6 +100,8 @@ class VehicleStateMachine:
             return VState.UNKNOWN
         if tel.age(now) > self.lost_after_s:
             return VState.LOST
+        if tel.pos_t is not None and now - tel.pos_t > self.lost_after_s:
+            return VState.LOST  # no valid fresh position: as good as silent
         if not tel.armed:
             if self.flown:
                 return VState.LANDED

@@ -13,13 +13,16 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
-from .frames import Geodetic
+from .frames import Geodetic, geodetic_to_enu, origin_from_home
 
 __all__ = ("TelemetryCache", "VehicleTelemetry", "mode_name")
 
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 MAV_AUTOPILOT_PX4 = 12
 MAV_TYPE_GCS = 6
+ORIGIN_TOLERANCE_M = 1.0
+"""Two origins closer than this are the same (a derived origin carries HOME_POSITION's 1e-7 deg
+and millimetre rounding)."""
 
 _PX4_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
 _PX4_AUTO = {1: "READY", 2: "TAKEOFF", 3: "HOLD", 4: "MISSION", 5: "RTL", 6: "LAND"}
@@ -80,8 +83,16 @@ class VehicleTelemetry:
     health: int | None = None
     """SYS_STATUS.onboard_control_sensors_health bits."""
     home: Geodetic | None = None
+    home_ned: tuple[float, float, float] | None = None
+    """Home in the local frame (HOME_POSITION x, y, z)."""
     origin: Geodetic | None = None
-    """The local NED origin (GPS_GLOBAL_ORIGIN); PX4 vehicles: taken from home when absent."""
+    """The local NED origin: the estimator's (GPS_GLOBAL_ORIGIN), or until that comes derived from
+    HOME_POSITION's global and local coordinates together (home minus home's x, y, z), never
+    from home alone: PX4 moves home where it arms and lands, its local origin stays."""
+    origin_source: str | None = None
+    """'gps_global_origin' or 'home_position'."""
+    origin_changes: list[tuple[float, Geodetic | None, Geodetic, float]] = field(default_factory=list)
+    """Changes of the origin by more than ``ORIGIN_TOLERANCE_M``: (time, old, new, moved [m])."""
     landed_state: int | None = None
     """EXTENDED_SYS_STATE.landed_state when sent (1 on ground, 2 in air, 3 take-off, 4 landing)."""
     texts: deque[tuple[float, int, str]] = field(default_factory=lambda: deque(maxlen=50))
@@ -198,12 +209,29 @@ def _gps(v: VehicleTelemetry, m: Any, now: float) -> None:
 
 def _home(v: VehicleTelemetry, m: Any, now: float) -> None:
     v.home = Geodetic(m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
-    if v.origin is None and v.autopilot == MAV_AUTOPILOT_PX4:
-        v.origin = v.home
+    v.home_ned = (float(m.x), float(m.y), float(m.z))
+    if v.origin_source != "gps_global_origin":
+        _set_origin(v, origin_from_home(v.home, v.home_ned), "home_position", now)
 
 
 def _origin(v: VehicleTelemetry, m: Any, now: float) -> None:
-    v.origin = Geodetic(m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
+    _set_origin(v, Geodetic(m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3), "gps_global_origin", now)
+
+
+def _set_origin(v: VehicleTelemetry, new: Geodetic, source: str, now: float) -> None:
+    """A new origin: a change beyond the tolerance is recorded, and the position (in the old
+    frame) is dropped, so positions are never mixed across frames."""
+    old = v.origin
+    v.origin_source = source
+    if old is None:
+        v.origin = new
+        return
+    moved = float(((geodetic_to_enu(old, new.lat_deg, new.lon_deg, new.alt_m)) ** 2).sum() ** 0.5)
+    if moved <= ORIGIN_TOLERANCE_M:
+        return  # the same origin (rounding); keep the first, so positions do not jitter
+    v.origin = new
+    v.origin_changes.append((now, old, new, moved))
+    v.pos_ned = None  # pos_t stays: a vehicle with no position in the new frame for long is lost
 
 
 def _ext_state(v: VehicleTelemetry, m: Any, now: float) -> None:

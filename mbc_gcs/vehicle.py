@@ -184,6 +184,12 @@ class MavlinkVehicle:
                                             "param2": 1e6 / hz, "param3": 0.0, "param4": 0.0, "param5": 0.0,
                                             "param6": 0.0, "param7": 0.0}))
 
+    def request_message(self, message_id: int) -> None:
+        """REQUEST_MESSAGE once, without waiting (the message itself shows up in the telemetry)."""
+        self.send(("command_long", {"target_system": self.sysid, "target_component": 1, "command": CMD_REQUEST_MESSAGE,
+                                    "confirmation": 0, "param1": float(message_id), "param2": 0.0, "param3": 0.0,
+                                    "param4": 0.0, "param5": 0.0, "param6": 0.0, "param7": 0.0}))
+
     # -- dialects ----------------------------------------------------------------------------
     @property
     def is_px4(self) -> bool:
