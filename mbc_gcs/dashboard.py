@@ -43,16 +43,23 @@ def render(status: dict[str, Any]) -> Group:
         f"J {_num(status.get('j'))} m^2  J/J_opt {_num(status.get('j_ratio'), '{:.3f}')}  ",
         f"min separation {_num(status.get('min_separation_m'))} m  active {status.get('active', 0)}",
     )
+    if status.get("wait_left_s") is not None:
+        head.append(f"\npreflight: waiting for the vehicles, {status['wait_left_s']:.0f} s left", style="bold yellow")
+    if status.get("rejected_other"):
+        head.append(f"  rejected from unknown senders: {status['rejected_other']}", style="red")
     table = Table(expand=False, header_style="bold", pad_edge=False)
     for col, just in (("id", "right"), ("backend", "left"), ("state", "left"), ("mode", "left"), ("armed", "center"),
                       ("position ENU [m]", "right"), ("target ENU [m]", "right"), ("tracking [m]", "right"),
-                      ("battery", "right"), ("link age [s]", "right")):
+                      ("battery", "right"), ("link age [s]", "right"), ("rejected", "right")):
         table.add_column(col, justify=just)  # type: ignore[arg-type]
     for row in status.get("vehicles", []):
         state = row.get("state") or "-"
         style = _STATE_STYLE.get(state, "")
         trk = _num(row.get("tracking_m"), "{:.2f}") + (" LAG" if row.get("lagging") else "")
         age = row.get("link_age_s")
+        rej = row.get("rejected") or 0
+        if row.get("waiting"):
+            state = f"{state}: waiting for {row['waiting']}"
         table.add_row(
             str(row.get("id")), row.get("backend") or "-", Text(state, style=style), row.get("mode") or "-",
             {True: "yes", False: "no"}.get(row.get("armed"), "-"),  # type: ignore[arg-type]
@@ -60,6 +67,7 @@ def render(status: dict[str, Any]) -> Group:
             Text(trk, style="bold yellow" if row.get("lagging") else ""),
             _num(row.get("battery_pct"), "{:.0f} %"),
             Text(_num(age, "{:.1f}"), style="red" if age is not None and age > 1.0 else ""),
+            Text(str(rej), style="red" if rej else "dim"),
         )
     events = [f"{e.get('t', 0):8.1f}  {e.get('event')}  " + " ".join(f"{k}={v}" for k, v in e.items() if k not in ("t", "event"))
               for e in status.get("events", []) if e.get("event") != "state"]

@@ -41,6 +41,18 @@ def test_render_shows_every_column_and_vehicle() -> None:
     assert re.search(r"│\s*1 │ mavlink │ offboard", out)
 
 
+def test_render_shows_the_preflight_wait_and_rejected_frames() -> None:
+    status = {"phase": "preflight", "wait_left_s": 87.0, "rejected_other": 1200,
+              "vehicles": [{"id": 1, "state": "discovered", "waiting": "position estimate (LOCAL_POSITION_NED)", "rejected": 42},
+                           {"id": 2, "state": "healthy", "rejected": 0}]}
+    con = Console(record=True, width=220, color_system=None)
+    con.print(render(status))
+    out = con.export_text()
+    assert "waiting for the vehicles, 87 s left" in out and "rejected from unknown senders: 1200" in out
+    assert "discovered: waiting for position estimate" in out and "rejected" in out
+    assert re.search(r"│\s*42\s*│", out)
+
+
 def test_render_with_nothing_known_yet() -> None:
     con = Console(record=True, width=200, color_system=None)
     con.print(render({"vehicles": [{"id": 3, "state": "unknown"}]}))
