@@ -98,6 +98,8 @@ class VehicleTelemetry:
     texts: deque[tuple[float, int, str]] = field(default_factory=lambda: deque(maxlen=50))
     acks: dict[int, tuple[int, float]] = field(default_factory=dict)
     """Last COMMAND_ACK per command id: (result, time)."""
+    params: dict[str, float] = field(default_factory=dict)
+    """PARAM_VALUE answers heard (name -> value)."""
     mode_changes: list[tuple[float, str]] = field(default_factory=list)
     arm_changes: list[tuple[float, bool]] = field(default_factory=list)
 
@@ -243,6 +245,12 @@ def _text(v: VehicleTelemetry, m: Any, now: float) -> None:
     v.texts.append((now, int(m.severity), text.rstrip("\x00")))
 
 
+def _param(v: VehicleTelemetry, m: Any, now: float) -> None:
+    name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode(errors="replace")
+    if math.isfinite(m.param_value) and len(v.params) < 2000:
+        v.params[name.rstrip("\x00")] = float(m.param_value)
+
+
 def _ack(v: VehicleTelemetry, m: Any, now: float) -> None:
     v.acks[int(m.command)] = (int(m.result), now)
 
@@ -260,4 +268,5 @@ _HANDLERS = {
     "EXTENDED_SYS_STATE": _ext_state,
     "STATUSTEXT": _text,
     "COMMAND_ACK": _ack,
+    "PARAM_VALUE": _param,
 }

@@ -100,8 +100,9 @@ PX4_PARAMS: dict[str, float] = {
 }
 
 AP_PARAMS: dict[str, float] = {
-    "SYSID_THISMAV": 1.0,
-    "SYSID_MYGCS": 255.0,
+    # ArduPilot 4.7 names (4.6 and older: SYSID_THISMAV, SYSID_MYGCS; the personality emulates 4.7)
+    "MAV_SYSID": 1.0,
+    "MAV_GCS_SYSID": 255.0,
     "FS_GCS_ENABLE": 1.0,  # 1 RTL
     "FS_GCS_TIMEOUT": 5.0,
     "DISARM_DELAY": 10.0,
@@ -173,7 +174,7 @@ class Autopilot:
         self.boot = now
         self.rng = np.random.default_rng(cfg.seed + 7919 * cfg.sysid)
         self.params: dict[str, float] = dict(PX4_PARAMS if self.px4 else AP_PARAMS)
-        self.params["MAV_SYS_ID" if self.px4 else "SYSID_THISMAV"] = float(cfg.sysid)
+        self.params["MAV_SYS_ID" if self.px4 else "MAV_SYSID"] = float(cfg.sysid)
         self.params.update(cfg.params)
         self.ekf_ready_at = now + (cfg.ekf_delay_s if cfg.ekf_delay_s is not None else (1.0 if self.px4 else 8.0))
         self.armed = False
@@ -393,9 +394,9 @@ class Autopilot:
     def _on_heartbeat(self, msg: Any, now: float) -> list[MessageSpec]:
         if msg.type == MAV_TYPE_GCS:
             if not self.px4:
-                mygcs = int(self.params.get("SYSID_MYGCS", 255))
+                mygcs = int(self.params.get("MAV_GCS_SYSID", 255))
                 if msg.get_srcSystem() != mygcs and mygcs != 0:
-                    return []  # ArduPilot counts only its own GCS (SYSID_MYGCS) for the failsafe
+                    return []  # ArduPilot counts only its own GCS (MAV_GCS_SYSID) for the failsafe
             self.gcs_heartbeat_at = now
             if self.gcs_lost:
                 self.gcs_lost = False
@@ -1016,7 +1017,7 @@ class Autopilot:
                                               "yaw": 0.0, "yaw_rate": 0.0})
 
     def _autopilot_version(self) -> MessageSpec:
-        version = (1 << 24) | (15 << 16) | (0 << 8) | 255 if self.px4 else (4 << 24) | (6 << 16) | 255
+        version = (1 << 24) | (15 << 16) | (0 << 8) | 255 if self.px4 else (4 << 24) | (7 << 16) | 0
         return ("autopilot_version", {"capabilities": CAPABILITIES, "flight_sw_version": version, "middleware_sw_version": 0,
                                       "os_sw_version": 0, "board_version": 0, "flight_custom_version": [0] * 8,
                                       "middleware_custom_version": [0] * 8, "os_custom_version": [0] * 8, "vendor_id": 0,

@@ -193,3 +193,25 @@ async def test_sigterm_with_stop_action_hold_brakes_and_holds(tmp_path: Path) ->
     assert set(summary["final_states"].values()) == {"airborne"}
     end = next(e for e in summary["events"] if e["event"] == "end_action")
     assert end["reason"] == "operator stop"
+
+
+def test_an_ardupilot_vehicle_whose_gcs_id_is_not_ours_is_reported(tmp_path: Path) -> None:
+    from mbc_gcs.flight import _Flight
+    from mbc_gcs.telemetry import VehicleTelemetry
+
+    async def go() -> list[dict[str, object]]:
+        f = _Flight(load_mission(_mission(tmp_path, 10)), FlightOptions(logs=tmp_path / "logs", say=said.append))
+        try:
+            f.cache.vehicles[1] = VehicleTelemetry(1, params={"MAV_GCS_SYSID": 200.0})  # ArduPilot 4.7's name
+            f.cache.vehicles[2] = VehicleTelemetry(2, params={"SYSID_MYGCS": 255.0})  # the older name, ours
+            for aid in (1, 2, 1):
+                f._check_gcs_sysid(aid)
+            return f.events
+        finally:
+            await f.close()
+
+    said: list[str] = []
+    events = asyncio.run(go())
+    assert [e["vehicle"] for e in events if e["event"] == "gcs_sysid_mismatch"] == [1]
+    assert said == ["vehicle 1: warning: MAV_GCS_SYSID is 200, not this ground station's id 255: its GCS failsafe "
+                    "does not count our heartbeat (set MAV_GCS_SYSID to 255)"]
