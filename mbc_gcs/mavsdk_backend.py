@@ -69,6 +69,7 @@ class Relay:
         self._vehicle: Link | None = None
         self._udp: UdpSocket | None = None
         self._mavsdk_addr: tuple[str, int] | None = None
+        self.dropped = 0
 
     async def open(self) -> None:
         self._vehicle = create_link(self.url, MavCodec(255, 190), lambda msg, now: None, self.tlog)
@@ -80,7 +81,11 @@ class Relay:
         self._udp = udp
 
     def _from_mavsdk(self, data: bytes, addr: tuple[str, int]) -> None:
-        self._mavsdk_addr = addr
+        if self._mavsdk_addr is None:
+            self._mavsdk_addr = addr  # MAVSDK's socket, the first to write here; sticky
+        elif addr != self._mavsdk_addr:
+            self.dropped += 1  # another local program writing to the relay: never passed on
+            return
         if self.tlog is not None:
             for raw in split_frames(data):
                 self.tlog.write(raw, outgoing=True)
