@@ -10,6 +10,8 @@ ones), and each ground station in turn in its own process, connected to every ve
   supervisor, and the set-point stream at ``timing.setpoint_rate_hz`` = 10 Hz.
 * ``mbc-mavsdk``: the same flight code with every agent on ``backend: mavsdk`` (MAVSDK's
   Offboard and Telemetry plugins through the logging relays of ``mbc_gcs.mavsdk_backend``).
+* ``mbc-nochecks``: ``mbc`` with the links' sticky routing and field checks switched off (their
+  cost, measured beside).
 * ``mavsdk``: one ``mavsdk.asyncio.Mavsdk`` with a connection per vehicle, an ``Offboard``
   plugin per system, ``set_position_ned`` called for every vehicle every 100 ms. (MAVSDK's
   Offboard plugin also re-sends the last set-point at 20 Hz by itself, so its vehicles receive
@@ -110,7 +112,7 @@ def _mission(ports: list[int], backend: str = "mavlink") -> Any:
                           "timing": {"setpoint_rate_hz": 1.0 / PERIOD_S}})
 
 
-def gcs_mbc(ports: list[int], seconds: float, out_q: Any, backend: str = "mavlink") -> None:
+def gcs_mbc(ports: list[int], seconds: float, out_q: Any, backend: str = "mavlink", checks: bool = True) -> None:
     from mbc_gcs.flight import FlightOptions, _Flight
     from mbc_gcs.mavsdk_backend import MavsdkVehicle
     from mbc_gcs.vehicle import MavlinkVehicle
@@ -133,9 +135,17 @@ def gcs_mbc(ports: list[int], seconds: float, out_q: Any, backend: str = "mavlin
             urls = {a.id: a.url or "" for a in f.agents}
             t0 = time.perf_counter()
             await f.open_links(urls)
+            if not checks:  # the same flight without sticky routing and the field checks: their cost
+                for link in f.links.values():
+                    link.bindings = None
+                    link.screen = None
             f._tasks.append(asyncio.create_task(f.heartbeat()))
             f._tasks.append(asyncio.create_task(f.supervise()))
-            found = await f.discover()
+            end = time.monotonic() + 30.0
+            while time.monotonic() < end and not all((v := f.cache.vehicles.get(a)) is not None and v.heartbeat_t is not None
+                                                     for a in f.ids):
+                await asyncio.sleep(0.1)
+            found = [a for a in f.ids if (v := f.cache.vehicles.get(a)) is not None and v.heartbeat_t is not None]
             discovery = time.perf_counter() - t0
             for aid in found:
                 f.targets_ned[aid] = (0.0, 0.0, -5.0)
@@ -147,7 +157,8 @@ def gcs_mbc(ports: list[int], seconds: float, out_q: Any, backend: str = "mavlin
             w1, c1 = time.monotonic(), time.process_time()
             rss = _rss_mb()
             await f.close()
-        return {"backend": "mbc" if backend == "mavlink" else "mbc-mavsdk", "connected": len(found), "discovery_s": discovery, "window": [w0, w1],
+        name = ("mbc" if checks else "mbc-nochecks") if backend == "mavlink" else "mbc-mavsdk"
+        return {"backend": name, "connected": len(found), "discovery_s": discovery, "window": [w0, w1],
                 "cpu_s": c1 - c0, "rss_base_mb": base, "rss_mb": rss, "sent": list(sent.values())}
 
     out_q.put(asyncio.run(main()))
@@ -254,26 +265,26 @@ def main() -> None:
     ap.add_argument("--name", default="streaming", help="results file name (bench/results/NAME.json)")
     args = ap.parse_args()
     ctx = mp.get_context("spawn")
-    ports_q, cmd_q, out_q = ctx.Queue(), ctx.Queue(), ctx.Queue()
-    sim = ctx.Process(target=sim_process, args=(args.vehicles, ports_q, cmd_q, out_q), daemon=True)
-    sim.start()
-    ports = ports_q.get(timeout=60)
-    results = []
+    rows = []
     for backend in args.backends.split(","):
+        # a fresh simulator per ground station: the simulator keeps answering every address that
+        # ever talked to it, so a shared one would load each later run with the earlier ones' peers
+        ports_q, cmd_q, out_q = ctx.Queue(), ctx.Queue(), ctx.Queue()
+        sim = ctx.Process(target=sim_process, args=(args.vehicles, ports_q, cmd_q, out_q), daemon=True)
+        sim.start()
+        ports = ports_q.get(timeout=60)
         q = ctx.Queue()
-        target, extra = {"mbc": (gcs_mbc, ()), "mbc-mavsdk": (gcs_mbc, ("mavsdk",)), "mavsdk": (gcs_mavsdk, ())}[backend]
+        target, extra = {"mbc": (gcs_mbc, ()), "mbc-nochecks": (gcs_mbc, ("mavlink", False)),
+                         "mbc-mavsdk": (gcs_mbc, ("mavsdk",)), "mavsdk": (gcs_mavsdk, ())}[backend]
         p = ctx.Process(target=target, args=(ports, args.seconds, q, *extra), daemon=True)
         p.start()
-        results.append(q.get(timeout=args.seconds + 180))
+        res = q.get(timeout=args.seconds + 180)
         p.join(30)
-        print(f"{backend}: done", flush=True)
-        time.sleep(3.0)  # the vehicles notice the ground station left
-    cmd_q.put("stop")
-    sim_out = out_q.get(timeout=120)
-    sim.join(30)
-    rows = [analyse(r, sim_out["arrivals"], args.vehicles) for r in results]
-    for r in rows:
-        print(r, flush=True)
+        cmd_q.put("stop")
+        sim_out = out_q.get(timeout=120)
+        sim.join(30)
+        rows.append(analyse(res, sim_out["arrivals"], args.vehicles))
+        print(f"{backend}: {rows[-1]}", flush=True)
     print(write(args.name, {"period_s": PERIOD_S, "vehicle_streams_hz": STREAMS_HZ, "runs": rows}))
 
 

@@ -32,7 +32,7 @@ from scipy.spatial.distance import pdist
 
 from .engine import Engine
 from .frames import Geodetic, enu_to_geodetic, mission_to_vehicle_ned, vehicle_ned_to_mission
-from .ingest import Bindings, PositionGate, check_message
+from .ingest import CHECKS, Bindings, PositionGate
 from .link import Link, LinkError, MavCodec, create_link
 from .metrics import j_opt
 from .mission import Mission
@@ -65,6 +65,9 @@ REJECTED_TLOG_MAX_BYTES = 50_000_000
 """rejected.tlog (what came in and was dropped) stops growing here: a flood cannot fill the disk."""
 
 LANDING_MODES = frozenset({"LAND", "RTL", "SMART_RTL"})
+
+GCS_SYSID_PARAMS = ("MAV_GCS_SYSID", "SYSID_MYGCS")
+"""ArduPilot's ground-station id: 4.7 and later, and the name before (only one exists on a vehicle)."""
 
 
 class FlightError(Exception):
@@ -135,6 +138,7 @@ class _Flight:
         """Vehicles that left the control mode during the MBC phase, and who took them."""
         self.waiting: dict[int, str] = {}
         self.wait_deadline: float | None = None
+        self._warned_gcs: set[int] = set()
         self.watcher_commands: dict[int, tuple[float, str]] = {}
         """Per vehicle: (mission time, watcher URL) of the last mode / land command a watcher sent it."""
         self.links: dict[str, Link] = {}
@@ -252,10 +256,13 @@ class _Flight:
 
     def _screen(self, msg: Any, now: float) -> str | None:
         """The content check of every frame the bindings admitted."""
-        reason = check_message(msg)
-        if reason is None and msg.get_type() == "LOCAL_POSITION_NED":
-            reason = self.gate.check(msg.get_srcSystem(), (msg.x, msg.y, msg.z), self.clock.to_mission(now))
-        return reason
+        kind = msg.get_type()
+        if kind == "LOCAL_POSITION_NED":  # the gate checks the position; the velocity here
+            if not math.isfinite(msg.vx + msg.vy + msg.vz):
+                return "non_finite"
+            return self.gate.check(msg.get_srcSystem(), (msg.x, msg.y, msg.z), self.clock.to_mission(now))
+        fn = CHECKS.get(kind)
+        return None if fn is None else fn(msg)
 
     def _on_reject(self, msg: Any, raw: bytes, reason: str) -> None:
         sysid = msg.get_srcSystem()
@@ -400,6 +407,10 @@ class _Flight:
                     if aid not in asked or (missing and now - asked[aid] > 2.0):
                         asked[aid] = now
                         await self.vehicles[aid].request_streams(STREAMS_HZ, wait=False)
+                        if v.autopilot == 3 and hasattr(self.vehicles[aid], "send"):  # ArduPilot: whose GCS is it?
+                            for name in GCS_SYSID_PARAMS:
+                                self.vehicles[aid].send(("param_request_read", {"target_system": aid, "target_component": 1,
+                                                                                "param_id": name.encode(), "param_index": -1}))
                         # the estimator's own origin: PX4 sends GPS_GLOBAL_ORIGIN only when asked
                         if v.origin_source != "gps_global_origin" and origin_asks.get(aid, 0) < 5:
                             origin_asks[aid] = origin_asks.get(aid, 0) + 1
@@ -415,6 +426,7 @@ class _Flight:
                     if why is None:
                         p = self.enu(aid)
                         v = self.cache.vehicles[aid]
+                        self._check_gcs_sysid(aid)
                         self.event("ready", vehicle=aid, waited_s=round(waited, 1),
                                    pos_enu=None if p is None else [round(float(c), 3) for c in p],
                                    origin_source=v.origin_source)
@@ -431,6 +443,8 @@ class _Flight:
             await self.clock.sleep(0.2)
         self.waiting = {}
         self.wait_deadline = None
+        for aid in self.ids:
+            self._check_gcs_sysid(aid)
         ok = [aid for aid in self.ids if aid not in problems]
         need = self.opts.min_agents or len(self.ids)
         if problems:
@@ -441,10 +455,23 @@ class _Flight:
                 self.event("excluded", detail=line)
         return ok
 
+    def _check_gcs_sysid(self, aid: int) -> None:
+        """An ArduPilot vehicle whose ground-station id is not ours ignores our heartbeat for its GCS failsafe."""
+        v = self.cache.vehicles.get(aid)
+        if v is None:
+            return
+        for name in GCS_SYSID_PARAMS:
+            val = v.params.get(name)
+            if val is not None and int(val) not in (0, self.codec.sysid if self.codec else 255) and aid not in self._warned_gcs:
+                self._warned_gcs.add(aid)
+                self.say(f"vehicle {aid}: warning: {name} is {int(val)}, not this ground station's id 255: its GCS "
+                         f"failsafe does not count our heartbeat (set {name} to 255)")
+                self.event("gcs_sysid_mismatch", vehicle=aid, param=name, value=int(val))
+
     def _never_ready(self, aid: int, why: str) -> str:
         """The reason a vehicle is not flown, with what to check for a missing heartbeat."""
         if why != "heartbeat":
-            return f"not ready: no {why}" if not why.startswith("a position") else f"outside the geofence {why[why.index('('):]}"
+            return f"not ready (still waiting for {why})" if not why.startswith("a position") else f"outside the geofence {why[why.index('('):]}"
         url = next((a.url for a in self.agents if a.id == aid), None)
         link = self.links.get(url or "")
         tried = link.describe() if link is not None else (url or "no url")

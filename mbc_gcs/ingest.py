@@ -23,7 +23,7 @@ from typing import Any, Callable, Hashable
 
 from pymavlink.dialects.v20 import common as mavlink
 
-__all__ = ("Bindings", "PositionGate", "check_message", "is_autopilot_heartbeat")
+__all__ = ("CHECKS", "Bindings", "PositionGate", "check_message", "is_autopilot_heartbeat")
 
 MAV_TYPE_GCS = 6
 MAV_AUTOPILOT_INVALID = 8
@@ -113,8 +113,7 @@ def _show(where: Hashable) -> str:
 
 _RANGES: dict[str, dict[str, tuple[float, float]]] = {
     "GLOBAL_POSITION_INT": {"lat": (-90e7, 90e7), "lon": (-180e7, 180e7), "alt": (-1e6, 1e8),
-                            "relative_alt": (-1e7, 1e8), "hdg": (0, 36000) , "vx": (-20000, 20000),
-                            "vy": (-20000, 20000), "vz": (-20000, 20000)},
+                            "relative_alt": (-1e7, 1e8)},
     "HOME_POSITION": {"latitude": (-90e7, 90e7), "longitude": (-180e7, 180e7), "altitude": (-1e6, 1e8)},
     "GPS_GLOBAL_ORIGIN": {"latitude": (-90e7, 90e7), "longitude": (-180e7, 180e7), "altitude": (-1e6, 1e8)},
     "ATTITUDE": {"roll": (-3.1416, 3.1416), "pitch": (-3.1416, 3.1416), "yaw": (-6.2832, 6.2832)},
@@ -143,22 +142,38 @@ CHECKED = frozenset(_RANGES) | frozenset(_ENUM_FIELDS) | frozenset(_FINITE)
 """The message types :func:`check_message` looks into (the ones that change state)."""
 
 
+def _checker(kind: str) -> Callable[[Any], str | None]:
+    """One message type's check, built once (this runs for every frame: a few hundred ns)."""
+    finite = _FINITE.get(kind, ())
+    ranges = tuple(_RANGES.get(kind, {}).items())
+    enums = tuple((name, {k for k, e in _ENUMS.get(enum, {}).items() if not e.name.endswith("_ENUM_END")})
+                  for name, enum in _ENUM_FIELDS.get(kind, {}).items())
+    isfinite = math.isfinite
+
+    def check(msg: Any) -> str | None:
+        # a sum of float32 fields is finite exactly when each one is (no overflow in float64)
+        if finite and not isfinite(sum(getattr(msg, n) for n in finite)):
+            return "non_finite"
+        for name, (lo, hi) in ranges:
+            v = getattr(msg, name)
+            if not lo <= v <= hi:  # False for NaN too
+                return "non_finite" if v != v else "out_of_range"
+        for name, allowed in enums:
+            if getattr(msg, name) not in allowed:
+                return "undefined_enum"
+        return None
+
+    return check
+
+
+CHECKS: dict[str, Callable[[Any], str | None]] = {kind: _checker(kind) for kind in CHECKED}
+"""The check of each message type that has one (:func:`check_message` looks it up)."""
+
+
 def check_message(msg: Any) -> str | None:
     """None if the fields the ground station reads are finite, in range and defined; else the reason."""
-    kind = msg.get_type()
-    for name in _FINITE.get(kind, ()):
-        if not math.isfinite(getattr(msg, name)):
-            return "non_finite"
-    for name, (lo, hi) in _RANGES.get(kind, {}).items():
-        v = getattr(msg, name)
-        if not math.isfinite(v):
-            return "non_finite"
-        if not lo <= v <= hi:
-            return "out_of_range"
-    for name, enum in _ENUM_FIELDS.get(kind, {}).items():
-        if not _defined(enum, getattr(msg, name)):
-            return "undefined_enum"
-    return None
+    fn = CHECKS.get(msg.get_type())
+    return None if fn is None else fn(msg)
 
 
 @dataclass
@@ -180,20 +195,24 @@ class PositionGate:
 
     def check(self, sysid: int, xyz: tuple[float, float, float], now: float) -> str | None:
         """None if accepted (and remembered), else the reason."""
-        if not all(math.isfinite(c) for c in xyz):
+        x, y, z = xyz
+        if not math.isfinite(x + y + z):
             return "non_finite"
-        if max(abs(c) for c in xyz) > self.envelope_m:
+        env = self.envelope_m
+        if not (-env <= x <= env and -env <= y <= env and -env <= z <= env):
             return "out_of_range"
         prev = self.last.get(sysid)
         if prev is not None:
-            dt = max(0.0, now - prev[0])
-            jump = math.dist(xyz, prev[1:])
-            if jump > self.max_speed_m_s * dt + self.slack_m:
+            dt = now - prev[0] if now > prev[0] else 0.0
+            dx, dy, dz = x - prev[1], y - prev[2], z - prev[3]
+            reach = self.max_speed_m_s * dt + self.slack_m
+            if dx * dx + dy * dy + dz * dz > reach * reach:
                 since = self.rejecting_since.setdefault(sysid, now)
                 if now - since < self.reanchor_s:
                     return "implausible_jump"
-        self.rejecting_since.pop(sysid, None)
-        self.last[sysid] = (now, *xyz)
+        if self.rejecting_since:
+            self.rejecting_since.pop(sysid, None)
+        self.last[sysid] = (now, x, y, z)
         return None
 
     def forget(self, sysid: int) -> None:

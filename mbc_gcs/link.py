@@ -233,7 +233,8 @@ class Link(ABC):
         self.last_rx: float | None = None
         """Monotonic time of the last message received."""
         self.on_raw: Callable[[bytes], None] | None = None
-        """Called with every chunk of bytes received, before parsing (a relay forwards them)."""
+        """With ``decode`` False: called with every chunk of bytes received from a trusted peer (a
+        relay forwards them)."""
         self.decode = True
         """False: received bytes are only logged, frame by frame, not decoded (a relay)."""
         self.on_raw_admitted: Callable[[bytes], None] | None = None
@@ -273,9 +274,13 @@ class Link(ABC):
 
     def _deliver(self, data: bytes, datagram: bool, peer: Any = None) -> None:
         now = time.monotonic()
-        if self.on_raw is not None:
-            self.on_raw(data)
+        trusted = self._trusted(peer)
         if not self.decode:
+            if not trusted:  # passed through undecoded (a relay): a stranger's bytes go nowhere
+                self.rejected += 1
+                return
+            if self.on_raw is not None:
+                self.on_raw(data)
             frames = split_frames(data)
             self.rx_packets += len(frames)
             self.last_rx = now
@@ -286,24 +291,25 @@ class Link(ABC):
         if datagram:
             self.codec.reset()
         where = (self.url, peer)
-        trusted = self._trusted(peer)
+        tlog = self.tlog
+        bindings, screen = self.bindings, self.screen
         for msg, raw in self.codec.parse(data):
             self.rx_packets += 1
             try:
                 if not trusted:
                     reason: str | None = "wrong_address"
                 else:
-                    reason = self.bindings.admit(msg, where, now) if self.bindings is not None else None
-                if reason is None and self.screen is not None:
-                    reason = self.screen(msg, now)
+                    reason = bindings.admit(msg, where, now) if bindings is not None else None
+                    if reason is None and screen is not None:
+                        reason = screen(msg, now)
                 if reason is not None:
                     self.rejected += 1
                     if self.on_reject is not None:
                         self.on_reject(msg, raw, reason)
                     continue
                 self.last_rx = now
-                if self.tlog is not None:
-                    self.tlog.write(raw, outgoing=False)
+                if tlog is not None:
+                    tlog.write(raw, outgoing=False, flush=False)  # flushed once for the whole chunk
                 if self.on_raw_admitted is not None:
                     self.on_raw_admitted(raw)
                 self.on_message(msg, now)
@@ -312,6 +318,8 @@ class Link(ABC):
                 if kind not in self._failed_kinds:
                     self._failed_kinds.add(kind)
                     log.exception("%s: handler failed on %s (further failures on it are not logged)", self.url, kind)
+        if tlog is not None:
+            tlog.flush()
 
     def _trusted(self, peer: Any) -> bool:
         """Whether bytes from ``peer`` may come from a vehicle at all (a udpout link: only its remote)."""

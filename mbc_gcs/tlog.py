@@ -39,8 +39,9 @@ class TlogWriter:
         self.bytes = 0
         """Bytes written so far."""
 
-    def write(self, packet: bytes, outgoing: bool) -> None:
-        """Append one packet (received: link 0; sent: link 3)."""
+    def write(self, packet: bytes, outgoing: bool, flush: bool = True) -> None:
+        """Append one packet (received: link 0; sent: link 3). ``flush=False``: the caller flushes
+        (:meth:`flush`) after a batch, e.g. once per datagram."""
         if self._f is None:
             return
         us = int(self._clock() * 1e6)
@@ -51,7 +52,13 @@ class TlogWriter:
         self.records += 1
         self.bytes += 8 + len(packet)
         self._pending += 1
-        if self._pending >= self._flush_every:
+        if flush and self._pending >= self._flush_every:
+            self._f.flush()
+            self._pending = 0
+
+    def flush(self) -> None:
+        """Flush what was written without flushing."""
+        if self._f is not None and self._pending:
             self._f.flush()
             self._pending = 0
 
