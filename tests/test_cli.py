@@ -116,3 +116,26 @@ def test_help_reads_well() -> None:
         assert cmd in proc.stdout
     proc = run_cli("plan", "--help")
     assert "--out" in proc.stdout and "--seed" in proc.stdout
+
+
+def test_fly_without_vehicles_says_what_it_tried_and_what_to_check(tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # free once closed: nothing answers there
+    raw = yaml.safe_load((MISSIONS / "4agents.yaml").read_text())
+    raw["agents"]["base_port"] = port
+    raw["agents"]["count"] = 1
+    m = tmp_path / "m.yaml"
+    m.write_text(yaml.safe_dump(raw))
+    p = run_cli("fly", str(m), "--no-tui", "--preflight-timeout", "2", "--logs", str(tmp_path / "logs"))
+    assert p.returncode == 1 and "Traceback" not in p.stderr
+    assert f"link udp://127.0.0.1:{port}: sends to UDP 127.0.0.1:{port} from local port" in p.stderr
+    assert "vehicle 1: waiting for heartbeat (0 s)" in p.stderr
+    assert "error: preflight checks failed after 2 s:" in p.stderr
+    assert (f"error: vehicle 1: no heartbeat (link udp://127.0.0.1:{port}: sends to UDP 127.0.0.1:{port}" in p.stderr
+            and "heard from vehicles none). Check that the vehicle is on and its system id is 1" in p.stderr)
+    (run,) = list((tmp_path / "logs").iterdir())
+    summary = json.loads((run / "summary.json").read_text())  # a log has a summary whatever the end
+    assert summary["aborted"].startswith("preflight checks failed") and summary["iterations"] == 0

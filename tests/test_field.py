@@ -145,9 +145,12 @@ async def test_a_watcher_on_forward_sees_every_vehicle_and_its_land_takes_one_ou
                 watcher.sendto(enc.command_long_encode(2, 1, 21, 0, 0, 0, 0, 0, 0, 0, 0).pack(enc), gcs_addr[0])
             landed_sent.set()
 
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gone:
+        gone.bind(("127.0.0.1", 0))
+        dead = gone.getsockname()[1]  # a watcher that is not there: it costs the flight nothing
     try:
         summary, run = await fly(m, FlightOptions(dry_run=True, speedup=10, logs=tmp_path / "logs", progress=progress,
-                                                  forward=[f"udpout://127.0.0.1:{port}"]))
+                                                  forward=[f"udpout://127.0.0.1:{port}", f"udpout://127.0.0.1:{dead}"]))
     finally:
         loop.remove_reader(watcher.fileno())
         watcher.close()
@@ -158,6 +161,7 @@ async def test_a_watcher_on_forward_sees_every_vehicle_and_its_land_takes_one_ou
     ev = next(e for e in summary["events"] if e["event"] == "vehicle_taken_by_operator")
     assert ev["vehicle"] == 2 and ev["by"].startswith("watcher udpout://127.0.0.1:")
     assert summary["taken_by_operator"] == [2] and summary["failsafe"] == [] and summary["stopped_by"] is None
+    assert summary["lost"] == [] and summary["lagging"] == []
     recs = [r for line in (run / "iterations.jsonl").read_text().splitlines() if "iteration" in (r := json.loads(line))]
     assert recs[-1]["active"] == [1, 3, 4]
     assert summary["final_states"]["2"] == "landed" and summary["landed_all"]

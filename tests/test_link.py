@@ -108,10 +108,10 @@ async def test_unreachable_tcp_and_busy_udp_give_link_errors() -> None:
     await probe.open()
     try:
         busy = create_link(f"udpin://127.0.0.1:{probe.local_port}", MavCodec(), inbox)
-        with pytest.raises(LinkError):
+        with pytest.raises(LinkError, match="Address already in use.*another program holds .*Stop it, or give this link another port"):
             await busy.open()
         dead = create_link(f"tcp://127.0.0.1:{probe.local_port}", MavCodec(), inbox)  # nobody listens on TCP there
-        with pytest.raises(LinkError):
+        with pytest.raises(LinkError, match="nothing listens there"):
             await dead.open()
     finally:
         await probe.close()
@@ -149,3 +149,32 @@ def test_split_frames_matches_the_decoder() -> None:
     assert split_frames(data) == [frames[0], signed, frames[1]]
     assert split_frames(data + frames[0][:5]) == [frames[0], signed, frames[1]]  # a cut frame is left out
     assert [raw for _, raw in MavCodec(255, 190).parse(frames[0] + frames[1])] == frames
+
+
+async def test_a_failing_handler_is_logged_once_per_kind_and_the_link_goes_on(caplog: pytest.LogCaptureFixture) -> None:
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    calls: list[str] = []
+
+    def handler(msg: Any, now: float) -> None:
+        calls.append(msg.get_type())
+        if msg.get_type() == "HEARTBEAT":
+            raise RuntimeError("a consumer bug")
+
+    link = create_link("udpin://127.0.0.1:0", MavCodec(), handler)
+    await link.open()
+    enc = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    import socket
+
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for _ in range(5):
+            tx.sendto(enc.heartbeat_encode(2, 12, 0, 0, 3).pack(enc), ("127.0.0.1", link.local_port))
+            tx.sendto(enc.ping_encode(1, 2, 0, 0).pack(enc), ("127.0.0.1", link.local_port))
+        await wait_for(lambda: len(calls) == 10)
+    finally:
+        tx.close()
+        await link.close()
+    assert calls.count("HEARTBEAT") == 5 and calls.count("PING") == 5  # every message still delivered
+    failures = [r for r in caplog.records if "handler failed on HEARTBEAT" in r.getMessage()]
+    assert len(failures) == 1
