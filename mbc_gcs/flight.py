@@ -272,13 +272,18 @@ class _Flight:
         if self._rejected_tlog.bytes < REJECTED_TLOG_MAX_BYTES:
             self._rejected_tlog.write(raw, outgoing=False)
 
-    def rejected_summary(self) -> dict[str, dict[str, int]]:
+    def rejected_summary(self) -> dict[str, dict[str, Any]]:
         """What was dropped: per vehicle and reason; 'other' for ids outside the mission;
-        'link' for bytes that were no MAVLink frame (garbage, bad CRC, bad signature)."""
+        'link' for bytes that were no MAVLink frame (garbage, bad CRC, bad signature) and frames of
+        message ids the common dialect does not define."""
         out = {k: dict(sorted(c.items())) for k, c in sorted(self.rejected.items())}
-        bad = self.codec.bad_packets if self.codec is not None else 0
-        if bad:
-            out["link"] = {"bad_frames": bad}
+        codec = self.codec
+        if codec is not None and (codec.bad_packets or codec.unknown_ids):
+            link: dict[str, Any] = {"bad_frames": codec.bad_packets}
+            if codec.unknown_ids:
+                link["unknown_message_ids"] = sum(codec.unknown_ids.values())
+                link["unknown_ids_seen"] = sorted(codec.unknown_ids)[:50]
+            out["link"] = link
         return out
 
     async def open_forwarding(self) -> None:
@@ -490,6 +495,10 @@ class _Flight:
                 try:
                     if veh.is_ardupilot:
                         await veh.set_mode("GUIDED")
+                    elif veh.tel.mode == "OFFBOARD":
+                        # PX4 returns to OFFBOARD after an offboard flight's landing, and disarmed in
+                        # OFFBOARD without set-points it refuses to arm: a second flight starts in HOLD
+                        await veh.set_mode("HOLD")
                     await veh.arm()
                     await veh.takeoff(alt)
                     break
@@ -808,6 +817,9 @@ class _Flight:
             "final_states": {str(aid): self.machines[aid].state.value for aid in self.ids},
             "final_positions_enu": {str(aid): None if (p := self.enu(aid)) is None else [round(float(c), 3) for c in p]
                                     for aid in self.ids},
+            "origins": {str(aid): None if (v := self.cache.vehicles.get(aid)) is None or v.origin is None else
+                        {"source": v.origin_source, "lat_deg": round(v.origin.lat_deg, 7), "lon_deg": round(v.origin.lon_deg, 7),
+                         "alt_m": round(v.origin.alt_m, 2)} for aid in self.ids},
             "events": self.events, "source": "telemetry",
         })
         return out

@@ -65,6 +65,8 @@ class MavCodec:
         self.sysid = sysid
         self.compid = compid
         self.bad_packets = 0
+        self.unknown_ids: dict[int, int] = {}
+        """Frames with message ids the common dialect does not define, by id (dropped)."""
         if signing_key is not None:
             if len(signing_key) != 32:
                 raise ValueError("a MAVLink 2 signing key has 32 bytes")
@@ -91,10 +93,14 @@ class MavCodec:
             return out
         for m in msgs:
             kind = m.get_type()
-            if kind == "BAD_DATA" or kind.startswith("UNKNOWN_"):
-                # an id the dialect does not define: pymavlink has no CRC extra for it, so neither
-                # its CRC nor (with signing on) its signature was checked: garbage, never a message
+            if kind == "BAD_DATA":
                 self.bad_packets += 1
+                continue
+            if kind.startswith("UNKNOWN_"):
+                # an id the dialect does not define (another dialect's message, or garbage): pymavlink
+                # has no CRC extra for it, so neither its CRC nor (with signing on) its signature was
+                # checked; it is never a message to us
+                self.unknown_ids[m.get_msgId()] = self.unknown_ids.get(m.get_msgId(), 0) + 1
                 continue
             out.append((m, bytes(m.get_msgbuf())))
         return out

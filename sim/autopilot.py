@@ -208,6 +208,8 @@ class Autopilot:
         self.home_sent = False
         self.origin_sent = False
         self.home_ned = (0.0, 0.0, 0.0)
+        self.user_offboard = False
+        """PX4: the last mode a ground station selected was OFFBOARD (it returns there after landing)."""
         """Home in the local frame (the origin is where the vehicle booted, ``cfg.home_*``). PX4
         and ArduPilot move home to where the vehicle arms; PX4 also to where it lands."""
 
@@ -483,6 +485,10 @@ class Autopilot:
                 if self.battery_remaining() < 0.2:
                     self._text(SEV_CRITICAL, "Arming denied: low battery" if self.px4 else "PreArm: Battery low")
                     return RESULT_DENIED if self.px4 else RESULT_FAILED
+                if self.px4 and self.main == PX4_OFFBOARD and now - self.target_time >= 0.5:
+                    # disarmed in OFFBOARD without set-points: "No offboard signal", not armable
+                    self._text(SEV_CRITICAL, "Arming denied: Resolve system health failures first")
+                    return RESULT_TEMP_REJECTED
             self.armed = True
             self.armed_at = now
             self.motors[self.i] = True
@@ -570,8 +576,11 @@ class Autopilot:
                 if sub == PX4_SUB_TAKEOFF:
                     return reply(self._takeoff([math.nan] * 7, now))
                 self._set_mode(main, sub)
+                if sub == PX4_SUB_LOITER:
+                    self.user_offboard = False
                 return reply(RESULT_ACCEPTED)
             if main in (PX4_POSCTL, PX4_MANUAL):
+                self.user_offboard = False
                 self._set_mode(main, 0)
                 return reply(RESULT_ACCEPTED)
             return reply(RESULT_UNSUPPORTED)
@@ -592,6 +601,7 @@ class Autopilot:
 
     def _enter_offboard(self, now: float) -> None:
         self._set_mode(PX4_OFFBOARD, 0)
+        self.user_offboard = True
         self.offboard_lost = False
         if self.armed and self.on_ground and not self.taken_off:
             # PX4 flies off the ground in offboard when the set-point climbs
@@ -882,6 +892,10 @@ class Autopilot:
                 self._disarm("Disarmed after landing" if self.px4 else "Disarming motors")
                 if self.px4:
                     self._move_home()  # PX4 sets home where it lands
+                    if self.user_offboard:
+                        # and returns to the last mode a user selected that allows arming: OFFBOARD
+                        # after an offboard flight (release/1.16 SITL, measured)
+                        self._set_mode(PX4_OFFBOARD, 0)
         elif not self.on_ground:
             self.landed_at = None
 
