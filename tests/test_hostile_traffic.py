@@ -106,22 +106,21 @@ class Injector(threading.Thread):
                         self.sent += 1
                     except OSError:
                         pass
-            r, _, _ = select.select([self.sock], [], [], 0.05)
-            if r:
-                try:
-                    self.received.append(self.sock.recv(65535))
-                except OSError:
-                    pass
+            self._receive(0.05)
+
+    def _receive(self, wait_s: float) -> None:
+        """Keep whatever arrives within ``wait_s`` (nothing should)."""
+        r, _, _ = select.select([self.sock], [], [], wait_s)
+        if r:
+            try:
+                self.received.append(self.sock.recv(65535))
+            except OSError:
+                pass
 
     def drain(self, wait_s: float = 1.0) -> None:
         end = time.monotonic() + wait_s
         while time.monotonic() < end:
-            r, _, _ = select.select([self.sock], [], [], 0.05)
-            if r:
-                try:
-                    self.received.append(self.sock.recv(65535))
-                except OSError:
-                    pass
+            self._receive(0.05)
 
 
 def fly_cli(mission: Path, logs: Path, speedup: float, injector: Injector | None, *extra: str) -> tuple[int, str, dict[str, Any]]:
