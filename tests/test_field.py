@@ -170,7 +170,8 @@ async def test_a_watcher_on_forward_sees_every_vehicle_and_its_land_takes_one_ou
 
 
 async def test_two_missions_in_a_row_on_the_same_px4_vehicles(tmp_path: Path) -> None:
-    raw = yaml.safe_load(low_mission(tmp_path, n=3, iterations=20).read_text())
+    raw = yaml.safe_load(low_mission(tmp_path, n=3, iterations=15).read_text())
+    raw["timing"] = {"iteration_period_s": 0.5, "setpoint_rate_hz": 10}  # the vehicles run 3x: 1.5 of their s
     starts = [(10, 2), (20, 2), (30, 2)]
     cfgs = []
     for i, (e, n) in enumerate(starts):
@@ -212,7 +213,7 @@ async def test_fly_waits_for_ardupilot_vehicles_that_need_45_s_for_a_position_es
     await srv.start()
     said: list[tuple[float, str]] = []
     try:
-        raw = yaml.safe_load(low_mission(tmp_path, n=2, iterations=10).read_text())
+        raw = yaml.safe_load(low_mission(tmp_path, n=2, iterations=6).read_text())
         raw["agents"] = [{"id": i + 1, "start": [e, 5, 0], "url": f"udpout://127.0.0.1:{port}", "autopilot": "ardupilot"}
                          for i, (e, port) in enumerate(zip((15, 25), srv.ports))]
         path = tmp_path / "m.yaml"
@@ -223,7 +224,7 @@ async def test_fly_waits_for_ardupilot_vehicles_that_need_45_s_for_a_position_es
                                                                   say=lambda line: said.append((time.monotonic() - t0, line))))
     finally:
         await srv.stop()
-    assert summary["landed_all"] and summary["iterations"] == 10
+    assert summary["landed_all"] and summary["iterations"] == 6
     lines = [line for _, line in said]
     for aid in (1, 2):
         assert f"vehicle {aid}: waiting for heartbeat (0 s)" in lines

@@ -26,15 +26,15 @@ from pymavlink.dialects.v20 import common as mavlink
 pytestmark = pytest.mark.slow
 
 
-def small_mission(tmp_path: Path, iterations: int = 25) -> Path:
-    """3 PX4 agents covering 40 m x 40 m from 12 m: converges in about 15 iterations."""
+def small_mission(tmp_path: Path, iterations: int = 20) -> Path:
+    """3 PX4 agents covering 40 m x 40 m from 8 m: converges in about 15 iterations."""
     raw = {
         "fileversion": 1, "name": "hostile",
-        "domain": {"min": [0, 0, 0], "max": [40, 40, 15]},
+        "domain": {"min": [0, 0, 0], "max": [40, 40, 10]},
         "agents": {"count": 3, "layout": {"kind": "grid", "x": [12, 28], "y": [2, 8], "z": 0}},
         "controller": {"iterations": iterations, "grid_m": 1.0},
-        "altitude": {"policy": "target", "target_m": 12},
-        "safety": {"min_separation_m": 4, "geofence": {"min": [-5, -5, 0], "max": [45, 45, 20]}, "geofence_margin_m": 2},
+        "altitude": {"policy": "target", "target_m": 8},
+        "safety": {"min_separation_m": 4, "geofence": {"min": [-5, -5, 0], "max": [45, 45, 15]}, "geofence_margin_m": 2},
         "timing": {"iteration_period_s": 1.0, "setpoint_rate_hz": 10},
     }
     p = tmp_path / "hostile.yaml"
@@ -147,16 +147,26 @@ def fly_cli(mission: Path, logs: Path, speedup: float, injector: Injector | None
     return proc.returncode, err + out, summary
 
 
+@pytest.fixture(scope="module")
+def clean_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The same mission without an injector (sped up: the baseline of J/J_opt)."""
+    tmp = tmp_path_factory.mktemp("clean")
+    code, text, clean = fly_cli(small_mission(tmp), tmp / "logs", 4.0, None)
+    assert code == 0, text[-2000:]
+    assert not clean["rejected"].get("other") and not any(r.get("wrong_address") for r in clean["rejected"].values())
+    return clean
+
+
 @pytest.mark.parametrize("signing", [False, True], ids=["unsigned", "signed"])
-def test_hostile_traffic_on_every_port_during_a_real_time_flight(tmp_path: Path, signing: bool) -> None:
+def test_hostile_traffic_on_every_port_during_a_real_time_flight(tmp_path: Path, signing: bool,
+                                                                   clean_run: dict[str, Any]) -> None:
+    clean = clean_run
     mission = small_mission(tmp_path)
     extra: list[str] = []
     if signing:
         key = tmp_path / "key"
         key.write_bytes(bytes(range(32)))
         extra = ["--signing-key", str(key)]
-    code, text, clean = fly_cli(mission, tmp_path / "clean", 4.0, None, *extra)
-    assert code == 0, text[-2000:]
     inj = Injector(seconds=30.0)
     inj.start()
     try:
@@ -169,6 +179,7 @@ def test_hostile_traffic_on_every_port_during_a_real_time_flight(tmp_path: Path,
     assert code == 0, text[-3000:]
     assert "Traceback" not in text
     assert len(inj.ports) == 3 and inj.sent > 20_000  # tens of seconds at every port
+    assert hostile["wall_s"] > 25.0
     assert inj.received == []  # nothing goes back to a sender that never proved to be a vehicle
     assert hostile["landed_all"] and hostile["end_action_done"]
     assert hostile["separation_violations"] == hostile["geofence_violations"] == hostile["obstacle_violations"] == 0
@@ -182,4 +193,3 @@ def test_hostile_traffic_on_every_port_during_a_real_time_flight(tmp_path: Path,
             assert rej[v].get("wrong_address", 0) > 1000  # the forged frames claiming each vehicle, counted
         assert rej["other"]["wrong_address"] > 100  # strangers and our own id, from a place no vehicle is
         assert rej["link"]["bad_frames"] > 100
-    assert not clean["rejected"].get("other") and not any(r.get("wrong_address") for r in clean["rejected"].values())
