@@ -565,12 +565,13 @@ class _Flight:
                 self.streaming.discard(aid)
                 v = self.cache.vehicles.get(aid)
                 self.event("vehicle_lost", vehicle=aid, silent_s=round(v.age(now), 1) if v else None)
-            elif new is VState.FAILSAFE and self.active[k] and m.requested == "control":
-                # the autopilot (or a pilot) took it: it leaves the MBC set and is not fought
+            elif new in (VState.FAILSAFE, VState.LANDED) and self.active[k] and m.requested == "control":
+                # the autopilot (or a pilot) took it, or it was disarmed (kill): it leaves the MBC
+                # set and is not fought
                 self.active[k] = False
                 self.streaming.discard(aid)
                 v = self.cache.vehicles.get(aid)
-                by = self._who_took(aid, now)
+                by = self._who_took(aid, now) if new is VState.FAILSAFE else "operator (disarmed: kill)"
                 self.left_control[aid] = by
                 if by == "autopilot":
                     self.event("vehicle_failsafe", vehicle=aid, mode=v.mode if v else None,
@@ -675,11 +676,12 @@ class _Flight:
                     by: dict[str, list[int]] = {}
                     for aid in flown:
                         by.setdefault(self.left_control[aid], []).append(aid)
+                    how = {"operator": "switched to a landing mode by a ground station or pilot outside this one "
+                                       "(land-all, QGroundControl, the RC)",
+                           "operator (disarmed: kill)": "disarmed from outside this ground station (kill)"}
                     self.stop_detail = "; ".join(
-                        f"vehicles {', '.join(map(str, ids))} switched to a landing mode "
-                        + ("by a ground station or pilot outside this one (land-all, QGroundControl, the RC)"
-                           if who == "operator" else f"by {who}")
-                        for who, ids in by.items())
+                        f"vehicle{'s' if len(ids) > 1 else ''} {', '.join(map(str, ids))} "
+                        + how.get(who, f"switched to a landing mode by {who}") for who, ids in by.items())
                     self.event("operator_stop", iteration=it, signal=None, detail=self.stop_detail)
                 else:
                     self.abort = "every vehicle was lost or failed safe"

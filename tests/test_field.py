@@ -232,3 +232,32 @@ async def test_fly_waits_for_ardupilot_vehicles_that_need_45_s_for_a_position_es
         ready = next(t for t, line in said if line == f"vehicle {aid}: ready")
         assert 40.0 < ready < 50.0  # it waited the 43 s the estimator needed, and no longer
     assert any(line.startswith("waiting for 2 of 2 vehicles") for line in lines)  # progress while waiting
+
+
+async def test_kill_from_another_terminal_is_an_operator_stop(tmp_path: Path) -> None:
+    import re
+
+    from mbc_gcs.operator import command_all
+
+    path = low_mission(tmp_path, n=2, iterations=200)
+    ports: list[int] = []
+    result: dict[str, Any] = {}
+
+    def say(line: str) -> None:
+        if m := re.match(r"link udpout://127\.0\.0\.1:(\d+):", line):
+            ports.append(int(m.group(1)))  # where the dry run's vehicles are, as the flight says
+
+    def progress(it: int, total: int, info: dict[str, Any]) -> None:
+        if it == 10 and "task" not in result:
+            raw = yaml.safe_load(path.read_text())
+            raw["agents"] = [{"id": i + 1, "start": [10 + 20 * i, 2, 0], "url": f"udpout://127.0.0.1:{p}"} for i, p in enumerate(ports)]
+            other = tmp_path / "other-terminal.yaml"
+            other.write_text(yaml.safe_dump(raw))
+            result["task"] = asyncio.get_running_loop().create_task(command_all(load_mission(other), "kill", timeout_s=5.0))
+
+    summary, _ = await fly(load_mission(path), FlightOptions(dry_run=True, speedup=10, logs=tmp_path / "logs",
+                                                             progress=progress, say=say))
+    assert await result["task"] == {1: "killed", 2: "killed"}
+    assert summary["stopped_by"] == "operator" and "kill" in summary["stop_detail"], summary["stop_detail"]
+    assert summary["taken_by_operator"] == [1, 2] and summary["failsafe"] == [] and summary["aborted"] is None
+    assert summary["landed_all"] and summary["iterations"] < 30
