@@ -3,7 +3,7 @@
 fewer iterations. Records per mission: exit code, wall time, whether it connected (every vehicle
 ready), completed (every iteration flown) and landed.
 
-    python bench/missions_live.py [--iterations 3] [--only 4agents,volume]
+    python bench/missions_live.py [--iterations 3] [--only 4agents,volume] [--name NAME]
 
 Writes bench/results/missions-live.json. About 30 s per mission (the take-off and the landing).
 """
@@ -53,6 +53,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--iterations", type=int, default=3)
     ap.add_argument("--only", help="comma-separated mission names (default: all in missions/)")
+    ap.add_argument("--name", default="missions-live", help="results file name (bench/results/NAME.json)")
     args = ap.parse_args()
     files = sorted((ROOT / "missions").glob("*.yaml"))
     if args.only:
@@ -63,7 +64,7 @@ def main() -> None:
         row = fly_one(f, args.iterations)
         print(row, flush=True)
         rows.append(row)
-    print(write("missions-live", {"iterations": args.iterations, "runs": rows,
+    print(write(args.name, {"iterations": args.iterations, "runs": rows,
                                   "all_ok": all(r.get("exit_code") == 0 and r.get("completed") and r.get("landed_all")
                                                 for r in rows)}))
 

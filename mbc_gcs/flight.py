@@ -184,6 +184,7 @@ class _Flight:
         self.final_action: str | None = None
         self.hub: Any = None
         """The MAVSDK instance, when an agent uses ``backend: mavsdk``."""
+        self._prepared: asyncio.Future[tuple[Engine, float]] | None = None
 
     def event(self, kind: str, **info: Any) -> None:
         e = {"t": round(self.clock.now(), 3), "event": kind, **info}
@@ -637,12 +638,12 @@ class _Flight:
     # -- the loop ----------------------------------------------------------------------------
     async def mbc(self, flying: list[int]) -> dict[str, Any]:
         """The closed loop. Keeps its history on ``self`` so a cancelled loop still has a record."""
-        engine = self.engine = Engine(self.m)
+        self.active[:] = [aid in flying for aid in self.ids]
+        engine, self.j_opt_n = await self.prepare(int(self.active.sum()))
+        self.engine = engine
         n = len(self.ids)
         iters = self.total
         period = self.m.timing.iteration_period_s
-        self.active[:] = [aid in flying for aid in self.ids]
-        self.j_opt_n = j_opt(engine.grid, int(self.active.sum())).value
         for aid in flying:
             self.machines[aid].request("control")
         last = np.array([self.agents[k].start for k in range(n)], dtype=float)
@@ -716,6 +717,22 @@ class _Flight:
             with contextlib.suppress(asyncio.TimeoutError):
                 await asyncio.wait_for(self.stop.wait(), max(0.0, t_next - self.clock.now()) / self.clock.speedup)
         return self.result()
+
+    async def prepare(self, n_active: int) -> tuple[Engine, float]:
+        """The engine and J_opt for ``n_active`` vehicles, computed in a worker thread: J_opt
+        takes seconds on a fresh cache (a volume mission: 3D restarted Lloyd), and on the event
+        loop that would stop the set-point stream and trip every vehicle's offboard-loss
+        failsafe (seen: all nine of volume.yaml in HOLD). Started at bring-up, awaited here."""
+        if self._prepared is None:
+            self._prepared = asyncio.ensure_future(self._compute(len(self.ids)))
+        engine, jo = await self._prepared
+        if n_active != len(self.ids):
+            jo = (await asyncio.to_thread(j_opt, engine.grid, n_active)).value
+        return engine, jo
+
+    async def _compute(self, n: int) -> tuple[Engine, float]:
+        engine = await asyncio.to_thread(Engine, self.m)
+        return engine, (await asyncio.to_thread(j_opt, engine.grid, n)).value
 
     def result(self) -> dict[str, Any]:
         """The loop's record so far, closed with the positions measured now."""
@@ -827,6 +844,12 @@ class _Flight:
         return out
 
     async def close(self) -> None:
+        if self._prepared is not None:
+            if self._prepared.done():
+                if not self._prepared.cancelled():
+                    self._prepared.exception()  # retrieved, so never reported as unretrieved
+            else:
+                self._prepared.cancel()  # the thread finishes on its own; nothing waits for its result
         for t in self._tasks:
             t.cancel()
         for t in self._tasks:
@@ -892,6 +915,7 @@ async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], Pa
                 await f.open_forwarding()
             except LinkError as e:
                 raise FlightError([str(e)]) from None
+            f._prepared = asyncio.ensure_future(f._compute(len(f.ids)))  # beside the bring-up
             f._tasks.append(asyncio.create_task(f.heartbeat(), name="gcs-heartbeat"))
             f._tasks.append(asyncio.create_task(f.stream(), name="setpoint-stream"))
             f._tasks.append(asyncio.create_task(f.supervise(), name="supervisor"))

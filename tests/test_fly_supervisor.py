@@ -215,3 +215,36 @@ def test_an_ardupilot_vehicle_whose_gcs_id_is_not_ours_is_reported(tmp_path: Pat
     assert [e["vehicle"] for e in events if e["event"] == "gcs_sysid_mismatch"] == [1]
     assert said == ["vehicle 1: warning: MAV_GCS_SYSID is 200, not this ground station's id 255: its GCS failsafe "
                     "does not count our heartbeat (set MAV_GCS_SYSID to 255)"]
+
+
+async def test_the_engine_and_j_opt_are_prepared_off_the_event_loop(tmp_path: Path, monkeypatch) -> None:
+    """J_opt of a volume mission takes seconds on a fresh cache: the set-point stream must go on
+    meanwhile (on the loop it stopped, and real-time vehicles all failed safe in HOLD)."""
+    import time
+
+    from mbc_gcs.flight import _Flight
+
+    monkeypatch.setenv("MBC_GCS_CACHE", str(tmp_path / "fresh-cache"))
+    sends: list[float] = []
+
+    class Veh:
+        def send_position_ned(self, n: float, e: float, d: float) -> None:
+            sends.append(time.monotonic())
+
+    f = _Flight(load_mission(MISSIONS / "volume.yaml"), FlightOptions(logs=tmp_path / "logs"))
+    try:
+        f.vehicles = {1: Veh()}
+        f.targets_ned[1] = (0.0, 0.0, -5.0)
+        f.streaming.add(1)
+        stream = asyncio.create_task(f.stream())
+        t0 = time.monotonic()
+        engine, jo = await f.prepare(9)
+        took = time.monotonic() - t0
+        stream.cancel()
+        await asyncio.gather(stream, return_exceptions=True)
+    finally:
+        await f.close()
+    assert jo > 0 and engine.grid is not None
+    assert took > 0.5  # it did real work (a fresh cache)
+    gaps = [b - a for a, b in zip(sends, sends[1:])]
+    assert len(sends) >= 8 * took and max(gaps) < 0.35, (took, max(gaps))  # 10 Hz went on
