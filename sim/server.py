@@ -129,8 +129,11 @@ def endpoint_for_url(url: str, serial_device: str | None = None) -> EndpointSpec
     if scheme == "serial":
         if not serial_device:
             raise ValueError(f"{url}: a serial agent needs the simulator's own end of the line (--serial DEVICE)")
-        dev, _, baud = serial_device.rpartition(":") if serial_device.rpartition(":")[2].isdigit() else (serial_device, "", "")
-        return EndpointSpec("serial", dev, int(baud) if baud else 57600)
+        dev, sep, baud = serial_device.rpartition(":")
+        if not (sep and baud.isdigit()):  # no baud rate given: the URL's, else the SiK radios' 57600
+            url_baud = (parts.netloc + parts.path).rpartition(":")[2]
+            dev, baud = serial_device, url_baud if url_baud.isdigit() else "57600"
+        return EndpointSpec("serial", dev, int(baud))
     try:
         port = parts.port
     except ValueError:
