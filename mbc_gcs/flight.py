@@ -278,12 +278,15 @@ class _Flight:
         'link' for bytes that were no MAVLink frame (garbage, bad CRC, bad signature) and frames of
         message ids the common dialect does not define."""
         out = {k: dict(sorted(c.items())) for k, c in sorted(self.rejected.items())}
-        codec = self.codec
-        if codec is not None and (codec.bad_packets or codec.unknown_ids):
-            link: dict[str, Any] = {"bad_frames": codec.bad_packets}
-            if codec.unknown_ids:
-                link["unknown_message_ids"] = sum(codec.unknown_ids.values())
-                link["unknown_ids_seen"] = sorted(codec.unknown_ids)[:50]
+        bad = sum(lk.parser.bad_packets for lk in self.links.values())
+        unknown: Counter[int] = Counter()
+        for lk in self.links.values():
+            unknown.update(lk.parser.unknown_ids)
+        if bad or unknown:
+            link: dict[str, Any] = {"bad_frames": bad}
+            if unknown:
+                link["unknown_message_ids"] = sum(unknown.values())
+                link["unknown_ids_seen"] = sorted(unknown)[:50]
             out["link"] = link
         return out
 

@@ -64,6 +64,7 @@ class MavCodec:
         self._mav.robust_parsing = True
         self.sysid = sysid
         self.compid = compid
+        self._key = signing_key
         self.bad_packets = 0
         self.unknown_ids: dict[int, int] = {}
         """Frames with message ids the common dialect does not define, by id (dropped)."""
@@ -75,6 +76,11 @@ class MavCodec:
             sig.sign_outgoing = True
             sig.allow_unsigned_callback = None
             sig.timestamp = int((time.time() - 1420070400) * 1e5)
+
+    def parser(self) -> MavCodec:
+        """A codec of the same ids and key with its own parse state: each link parses with its
+        own, so a partial frame on a stream (TCP, serial) survives another link's datagrams."""
+        return MavCodec(self.sysid, self.compid, self._key)
 
     def pack(self, spec: MessageSpec) -> bytes:
         """Encode one message; the sequence number advances by one."""
@@ -222,6 +228,9 @@ class Link(ABC):
                  bindings: Bindings | None = None) -> None:
         self.url = url
         self.codec = codec
+        """Encodes what the link sends (shared by the flight's links: one sequence, one signing stream)."""
+        self.parser = codec.parser()
+        """Parses what the link receives (its own state; ``bad_packets`` and ``unknown_ids`` counted here)."""
         self.on_message = on_message
         self.tlog = tlog
         self.bindings = bindings
@@ -295,11 +304,11 @@ class Link(ABC):
                     self.tlog.write(raw, outgoing=False)
             return
         if datagram:
-            self.codec.reset()
+            self.parser.reset()
         where = (self.url, peer)
         tlog = self.tlog
         bindings, screen = self.bindings, self.screen
-        for msg, raw in self.codec.parse(data):
+        for msg, raw in self.parser.parse(data):
             self.rx_packets += 1
             try:
                 if not trusted:

@@ -178,3 +178,25 @@ async def test_a_failing_handler_is_logged_once_per_kind_and_the_link_goes_on(ca
     assert calls.count("HEARTBEAT") == 5 and calls.count("PING") == 5  # every message still delivered
     failures = [r for r in caplog.records if "handler failed on HEARTBEAT" in r.getMessage()]
     assert len(failures) == 1
+
+
+def test_a_frame_split_across_tcp_reads_survives_another_links_datagrams() -> None:
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from mbc_gcs.link import TcpLink, UdpLink
+
+    got: list[tuple[str, int]] = []
+    codec = MavCodec()  # one codec for the flight's links, as fly uses
+
+    def inbox(msg: Any, now: float) -> None:
+        got.append((msg.get_type(), msg.get_srcSystem()))
+
+    tcp = TcpLink("tcp://127.0.0.1:5760", codec, inbox)
+    udp = UdpLink("udpin://127.0.0.1:0", codec, inbox)
+    enc1 = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    enc2 = mavlink2.MAVLink(None, srcSystem=2, srcComponent=1)
+    frame = bytes(enc1.heartbeat_encode(2, 3, 0, 0, 3).pack(enc1))
+    tcp._deliver(frame[:7], datagram=False)  # the first half of a frame on the TCP stream
+    udp._deliver(bytes(enc2.heartbeat_encode(2, 12, 0, 0, 3).pack(enc2)), datagram=True, peer=("127.0.0.1", 9))
+    tcp._deliver(frame[7:], datagram=False)
+    assert got == [("HEARTBEAT", 2), ("HEARTBEAT", 1)]
