@@ -51,37 +51,20 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "mbc_gcs", *args]
 
 
-def test_a_mission_file_flies_unchanged_against_sim_mission_at_their_defaults(tmp_path: Path) -> None:
-    mission = str(MISSIONS / "4agents.yaml")  # url_template udp://127.0.0.1:{port}, ports 14540-14543
-    with subprocess.Popen(_cli("sim", "--mission", mission), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                          cwd=ROOT) as sim:
+def test_a_mission_file_flies_unchanged_against_sim_mission_and_land_all_is_an_operator_stop(tmp_path: Path) -> None:
+    """missions/4agents.yaml (url_template udp://127.0.0.1:{port}, ports 14540-14543), `sim --mission`
+    and `fly` both at their defaults; land-all from a third terminal during the flight.
+    (Every file in missions/ flown to completion this way: bench/missions_live.py.)"""
+    mission = str(MISSIONS / "4agents.yaml")
+    logs = tmp_path / "logs"
+    with subprocess.Popen(_cli("sim", "--mission", mission), stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True, cwd=ROOT) as sim:
         try:
             assert sim.stdout is not None
             head = [sim.stdout.readline() for _ in range(5)]
             assert all(f"udp 127.0.0.1:{14540 + i}" in head[1 + i] for i in range(4)), "".join(head)
             assert all("-> 127.0.0.1:14550" in line for line in head[1:])  # the second, ground-station port
-            p = subprocess.run(_cli("fly", mission, "--no-tui", "--iterations", "3", "--logs", str(tmp_path / "logs")),
-                               capture_output=True, text=True, cwd=ROOT, timeout=240)
-        finally:
-            sim.terminate()
-            sim.communicate(timeout=20)
-    assert p.returncode == 0, p.stderr[-3000:]
-    for i in range(4):
-        assert f"link udp://127.0.0.1:{14540 + i}: sends to UDP 127.0.0.1:{14540 + i} from local port" in p.stderr
-    (run,) = list((tmp_path / "logs").iterdir())
-    s = json.loads((run / "summary.json").read_text())
-    assert s["landed_all"] and s["iterations"] == 3 and s["stopped_by"] is None
-
-
-def test_land_all_from_another_terminal_is_an_operator_stop(tmp_path: Path) -> None:
-    mission = str(low_mission(tmp_path, n=3, iterations=200))
-    logs = tmp_path / "logs"
-    with subprocess.Popen(_cli("sim", "--mission", mission, "--gcs-port", "0"), stdout=subprocess.PIPE,
-                          stderr=subprocess.PIPE, text=True, cwd=ROOT) as sim:
-        try:
-            assert sim.stdout is not None
-            sim.stdout.readline()
-            with subprocess.Popen(_cli("fly", mission, "--no-tui", "--logs", str(logs)), stdout=subprocess.PIPE,
+            with subprocess.Popen(_cli("fly", mission, "--no-tui", "--iterations", "40", "--logs", str(logs)), stdout=subprocess.PIPE,
                                   stderr=subprocess.PIPE, text=True, cwd=ROOT) as flight:
                 try:
                     assert flight.stderr is not None
@@ -99,16 +82,18 @@ def test_land_all_from_another_terminal_is_an_operator_stop(tmp_path: Path) -> N
         finally:
             sim.terminate()
             sim.communicate(timeout=20)
-    assert la.returncode == 0 and la.stdout.count(": landing") == 3, la.stdout + la.stderr
+    assert la.returncode == 0 and la.stdout.count(": landing") == 4, la.stdout + la.stderr
     text = "".join(err) + rest
+    for i in range(4):
+        assert f"link udp://127.0.0.1:{14540 + i}: sends to UDP 127.0.0.1:{14540 + i} from local port" in text
     assert flight.returncode == 3, text[-3000:]  # the documented operator-stop code
     assert "Traceback" not in text and "stopped by: operator" in out
     (run,) = list(logs.iterdir())
     s = json.loads((run / "summary.json").read_text())
     assert s["stopped_by"] == "operator" and "land-all" in s["stop_detail"]
-    assert s["taken_by_operator"] == [1, 2, 3] and s["failsafe"] == [] and s["lost"] == []
-    assert s["landed_all"] and s["end_action_done"] and s["iterations"] < 100
-    assert s["final_states"] == {"1": "landed", "2": "landed", "3": "landed"}
+    assert s["taken_by_operator"] == [1, 2, 3, 4] and s["failsafe"] == [] and s["lost"] == []
+    assert s["landed_all"] and s["end_action_done"] and 1 <= s["iterations"] < 100
+    assert s["final_states"] == {"1": "landed", "2": "landed", "3": "landed", "4": "landed"}
 
 
 async def test_a_watcher_on_forward_sees_every_vehicle_and_its_land_takes_one_out(tmp_path: Path) -> None:

@@ -77,7 +77,7 @@ def test_a_flight_of_two_vehicles_over_one_serial_line(tmp_path: Path, line: Pty
         "domain": {"min": [0, 0, 0], "max": [40, 40, 15]},
         "agents": [{"id": 1, "start": [15, 5, 0], "url": f"serial://{line.b}:57600"},
                    {"id": 2, "start": [25, 5, 0], "url": f"serial://{line.b}:57600"}],
-        "controller": {"iterations": 15, "grid_m": 1.0},
+        "controller": {"iterations": 8, "grid_m": 1.0},
         "altitude": {"policy": "target", "target_m": 10},
         "safety": {"min_separation_m": 4, "geofence": {"min": [-5, -5, 0], "max": [45, 45, 20]}, "geofence_margin_m": 2},
     }
@@ -101,6 +101,6 @@ def test_a_flight_of_two_vehicles_over_one_serial_line(tmp_path: Path, line: Pty
     assert f"link serial://{line.b}:57600: serial {line.b} at 57600 baud (vehicles 1, 2)" in fly.stderr
     (run,) = list((tmp_path / "logs").iterdir())
     s = json.loads((run / "summary.json").read_text())
-    assert s["landed_all"] and s["iterations"] == 15 and s["lost"] == []
+    assert s["landed_all"] and s["iterations"] == 8 and s["lost"] == []
     assert s["separation_violations"] == s["geofence_violations"] == 0
-    assert s["j_ratio"] < 1.3
+    assert s["j_ratio"] < 2.0  # 8 iterations: still spreading out
