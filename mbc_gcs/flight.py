@@ -37,7 +37,7 @@ from .link import Link, LinkError, MavCodec, create_link
 from .metrics import j_opt
 from .mission import Mission
 from .planner import final_j, history_metrics
-from .states import LagDetector, VehicleStateMachine, VState, Watchdog
+from .states import LANDING_MODES, MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY, LagDetector, VehicleStateMachine, VState, Watchdog
 from .telemetry import TelemetryCache, VehicleTelemetry
 from .tlog import TlogWriter
 from .vehicle import Clock, CommandError, MavlinkVehicle
@@ -63,8 +63,6 @@ by default; a fleet does not need it)."""
 
 REJECTED_TLOG_MAX_BYTES = 50_000_000
 """rejected.tlog (what came in and was dropped) stops growing here: a flood cannot fill the disk."""
-
-LANDING_MODES = frozenset({"LAND", "RTL", "SMART_RTL"})
 
 GCS_SYSID_PARAMS = ("MAV_GCS_SYSID", "SYSID_MYGCS")
 """ArduPilot's ground-station id: 4.7 and later, and the name before (only one exists on a vehicle)."""
@@ -232,7 +230,8 @@ class _Flight:
                 link = create_link(url, codec, self._on_message, self.tlog, self.bindings)
                 link.screen = self._screen
                 link.on_reject = self._on_reject
-                link.on_raw_admitted = self._forward_out
+                if self.opts.forward:  # a call per received frame only when someone watches
+                    link.on_raw_admitted = self._forward_out
                 await link.open()
                 self.links[url] = link
                 users = [a for a, u in urls.items() if u == url]
@@ -602,7 +601,7 @@ class _Flight:
             return f"watcher {cmd[1]}"
         if v is None:
             return "autopilot"
-        critical = v.system_status in (5, 6)
+        critical = v.system_status in (MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY)
         failsafe_text = any(now - t < 5.0 and ("failsafe" in text.lower() or "battery" in text.lower())
                             for t, _, text in v.texts)
         if v.mode in LANDING_MODES and not critical and not failsafe_text:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import time
 from collections import Counter
 from typing import Any, Callable
 
@@ -107,7 +106,3 @@ class Forwarder:
             with contextlib.suppress(Exception):
                 await link.close()
         self.links = []
-
-    def stats(self) -> dict[str, Any]:
-        return {"urls": self.urls, "readonly": self.readonly, "forwarded": self.forwarded,
-                "from_watchers": self.from_watchers, "dropped": dict(self.dropped), "t": time.time()}

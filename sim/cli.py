@@ -15,6 +15,7 @@ QGroundControl and ``mbc-gcs land-all`` reach the vehicles beside a flying groun
 from __future__ import annotations
 
 import argparse
+import errno
 import asyncio
 import math
 import signal
@@ -196,7 +197,7 @@ async def run(args: argparse.Namespace) -> int:
         await srv.start()
     except OSError as e:
         hint = ""
-        if e.errno == 98:  # EADDRINUSE
+        if e.errno == errno.EADDRINUSE:
             hint = (" (another program holds it: a running simulator, a flight listening there, QGroundControl on "
                     "14550. Stop it, or pick other ports: --base-port, --gcs-port 0)")
         print(f"error: cannot open the simulator's endpoints: {e.strerror or e}{hint}", file=sys.stderr)
