@@ -26,7 +26,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write  # noqa: E402
 
-from sim.autopilot import VehicleConfig  # noqa: E402
+from sim.autopilots import VehicleConfig  # noqa: E402
 from sim.fleet import FleetConfig  # noqa: E402
 from sim.server import FleetServer  # noqa: E402
 

@@ -191,7 +191,7 @@ class _Flight:
 
     # -- bring-up ----------------------------------------------------------------------------
     async def start_sim(self) -> dict[int, str]:
-        from sim.autopilot import VehicleConfig
+        from sim.autopilots import VehicleConfig
         from sim.fleet import FleetConfig
         from sim.server import FleetServer
 

@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from .autopilot import VehicleConfig
+from .autopilots import VehicleConfig
 from .fleet import FleetConfig, enu_home
 from .quad import Wind
 from .server import GCS_PORT, Faults, FleetServer, endpoint_for_url

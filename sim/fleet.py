@@ -1,6 +1,6 @@
 """A fleet of simulated vehicles on one simulation clock (pure: time is passed in).
 
-:class:`Fleet` owns the vectorised physics (:mod:`sim.quad`) and one :class:`~sim.autopilot.Autopilot`
+:class:`Fleet` owns the vectorised physics (:mod:`sim.quad`) and one :class:`~sim.autopilots.Autopilot`
 per vehicle. :meth:`Fleet.advance` moves simulation time forward in physics steps (250 Hz) and
 control ticks (50 Hz), and returns what each vehicle sends. The asyncio server
 (:mod:`sim.server`) only carries bytes.
@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from .autopilot import Autopilot, VehicleConfig
-from .codec import MessageSpec
+from .autopilots import Autopilot, VehicleConfig, create
+from .codec import MessageSpec, mavlink
 from .quad import FleetState, QuadParams, Setpoints, Wind, perfect_step, step
 
 __all__ = ("Fleet", "FleetConfig", "enu_home")
@@ -70,7 +70,7 @@ class Fleet:
         self.state = FleetState.on_the_ground(n)
         self.sp = Setpoints.hold(n)
         self.motors = np.zeros(n, dtype=bool)
-        self.autopilots = [Autopilot(v, self.state, self.sp, self.motors, i, now) for i, v in enumerate(cfg.vehicles)]
+        self.autopilots: list[Autopilot] = [create(v, self.state, self.sp, self.motors, i, now) for i, v in enumerate(cfg.vehicles)]
         self.t = now
         self._physics_dt = 1.0 / PHYSICS_HZ
         self._steps_per_tick = PHYSICS_HZ // CONTROL_HZ
@@ -118,7 +118,7 @@ class Fleet:
         idx = [
             i
             for i, ap in enumerate(self.autopilots)
-            if (iv := ap.intervals.get(32)) is not None and abs(iv - period) < 1e-9 and not ap.failed
+            if (iv := ap.intervals.get(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED)) is not None and abs(iv - period) < 1e-9 and not ap.failed
             and ap.gps_ok and tick >= ap.ekf_ready_at and ap.cfg.position_noise_m <= 0.0
         ]
         if not idx:

@@ -31,7 +31,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from .codec import Codec, MessageSpec
+from .codec import Codec, MessageSpec, mavlink
 from .fleet import Fleet, FleetConfig
 from .udp import UdpSocket
 
@@ -369,7 +369,7 @@ class FleetServer:
         for msg in self.codecs[i].decode(data, datagram=peer[0] == "udp"):
             if msg.get_srcSystem() == self.cfg.vehicles[i].sysid:
                 continue  # our own echo
-            if msg.get_msgId() == 256:  # SETUP_SIGNING: the key lives with the link, not the autopilot
+            if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_SETUP_SIGNING:  #: the key lives with the link, not the autopilot
                 self._setup_signing(i, msg)
                 continue
             for spec in self.fleet.handle(i, msg, now):

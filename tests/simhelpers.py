@@ -7,7 +7,7 @@ import threading
 from contextlib import contextmanager
 from typing import Any, Iterator
 
-from sim.autopilot import VehicleConfig
+from sim.autopilots import VehicleConfig
 from sim.fleet import FleetConfig
 from sim.server import FleetServer
 

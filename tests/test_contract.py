@@ -17,7 +17,7 @@ from mbc_gcs.link import MavCodec, create_link
 from mbc_gcs.states import VehicleStateMachine, VState
 from mbc_gcs.telemetry import TelemetryCache, VehicleTelemetry
 from mbc_gcs.vehicle import Clock, MavlinkVehicle
-from sim.autopilot import VehicleConfig
+from sim.autopilots import VehicleConfig
 from sim.fleet import FleetConfig
 from sim.server import Faults, FleetServer
 

@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from mbc_gcs.flight import FlightOptions, fly
 from mbc_gcs.mission import load_mission
-from sim.autopilot import VehicleConfig
+from sim.autopilots import VehicleConfig
 from sim.fleet import FleetConfig, enu_home
 from sim.server import FleetServer
 

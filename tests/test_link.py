@@ -11,7 +11,7 @@ from pymavlink import mavutil
 
 from mbc_gcs.link import Endpoint, LinkError, MavCodec, create_link, parse_url
 from mbc_gcs.tlog import TlogWriter
-from sim.autopilot import VehicleConfig
+from sim.autopilots import VehicleConfig
 from sim.fleet import FleetConfig
 from sim.server import FleetServer
 

@@ -12,7 +12,7 @@ from conftest import ROOT, start_sim_process
 
 from mbc_gcs.mission import load_mission
 from mbc_gcs.operator import command_all
-from sim.autopilot import VehicleConfig
+from sim.autopilots import VehicleConfig
 from sim.fleet import FleetConfig
 from sim.server import FleetServer
 

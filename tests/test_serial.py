@@ -18,7 +18,7 @@ from ptyline import PtyLine
 
 from mbc_gcs.ingest import Bindings
 from mbc_gcs.link import MavCodec, create_link
-from sim.autopilot import VehicleConfig
+from sim.autopilots import VehicleConfig
 from sim.fleet import FleetConfig
 from sim.server import EndpointSpec, FleetServer
 

@@ -7,7 +7,7 @@ from typing import Any
 
 import pytest
 
-from sim.autopilot import VehicleConfig
+from sim.autopilots import VehicleConfig
 from sim.codec import Codec
 from sim.fleet import Fleet, FleetConfig
 

@@ -51,7 +51,7 @@ def test_sequence_wraps_and_signed_frames_decode() -> None:
 def test_fleet_bulk_position_equals_the_per_vehicle_message() -> None:
     import numpy as np
 
-    from sim.autopilot import VehicleConfig
+    from sim.autopilots import VehicleConfig
     from sim.fleet import Fleet, FleetConfig
 
     fleet = Fleet(FleetConfig([VehicleConfig(sysid=i + 1, ekf_delay_s=0.0) for i in range(3)]))

@@ -10,7 +10,7 @@ import pytest
 from pymavlink import mavutil
 from simhelpers import sim_in_thread
 
-from sim.autopilot import VehicleConfig
+from sim.autopilots import VehicleConfig
 from sim.fleet import FleetConfig
 from sim.server import FleetServer
 

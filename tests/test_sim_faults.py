@@ -7,7 +7,7 @@ import contextlib
 import time
 from typing import Any
 
-from sim.autopilot import VehicleConfig
+from sim.autopilots import VehicleConfig
 from sim.codec import Codec
 from sim.fleet import FleetConfig
 from sim.server import Faults, FleetServer

@@ -10,7 +10,7 @@ from pymavlink import mavutil
 from simhelpers import sim_in_thread
 from test_sim_autopilot import Harness
 
-from sim.autopilot import VehicleConfig
+from sim.autopilots import VehicleConfig
 from sim.codec import Codec
 
 FENCE_R, FENCE_ALT = 100.0, 50.0
