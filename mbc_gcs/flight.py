@@ -37,7 +37,7 @@ from .link import Link, LinkError, MavCodec, create_link
 from .metrics import j_opt
 from .mission import Mission
 from .planner import final_j, history_metrics
-from .states import LANDING_MODES, MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY, LagDetector, VehicleStateMachine, VState, Watchdog
+from .states import LANDING_MODES, TROUBLE_STATES, LagDetector, VehicleStateMachine, VState, Watchdog
 from .telemetry import TelemetryCache, VehicleTelemetry
 from .tlog import TlogWriter
 from .vehicle import Clock, CommandError, MavlinkVehicle
@@ -601,7 +601,7 @@ class _Flight:
             return f"watcher {cmd[1]}"
         if v is None:
             return "autopilot"
-        critical = v.system_status in (MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY)
+        critical = v.system_status in TROUBLE_STATES
         failsafe_text = any(now - t < 5.0 and ("failsafe" in text.lower() or "battery" in text.lower())
                             for t, _, text in v.texts)
         if v.mode in LANDING_MODES and not critical and not failsafe_text:

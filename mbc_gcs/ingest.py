@@ -21,13 +21,9 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Hashable
 
-from pymavlink.dialects.v20 import common as mavlink
+from .protocol import mavlink
 
 __all__ = ("CHECKS", "Bindings", "PositionGate", "check_message", "is_autopilot_heartbeat")
-
-MAV_TYPE_GCS = 6
-MAV_AUTOPILOT_INVALID = 8
-MAV_COMP_ID_AUTOPILOT1 = 1
 
 _ENUMS = mavlink.enums
 
@@ -40,8 +36,8 @@ def _defined(enum: str, value: int) -> bool:
 
 def is_autopilot_heartbeat(msg: Any) -> bool:
     """A HEARTBEAT of a vehicle's autopilot (not a ground station, not another component)."""
-    return (msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == MAV_COMP_ID_AUTOPILOT1
-            and int(msg.type) != MAV_TYPE_GCS and int(msg.autopilot) != MAV_AUTOPILOT_INVALID
+    return (msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1
+            and int(msg.type) != mavlink.MAV_TYPE_GCS and int(msg.autopilot) != mavlink.MAV_AUTOPILOT_INVALID
             and _defined("MAV_TYPE", msg.type) and _defined("MAV_AUTOPILOT", msg.autopilot))
 
 

@@ -27,7 +27,8 @@ from sim.udp import UdpSocket
 
 from .frames import Geodetic
 from .link import Link, LinkError, MavCodec, create_link, split_frames
-from .telemetry import MAV_AUTOPILOT_PX4, VehicleTelemetry
+from .protocol import mavlink
+from .telemetry import VehicleTelemetry
 from .tlog import TlogWriter
 from .vehicle import Clock, CommandError
 
@@ -216,7 +217,7 @@ class MavsdkVehicle:
         self.system = system
         self.action, self.offboard, self.telemetry = ActionAsync(system), OffboardAsync(system), TelemetryAsync(system)
         tel = self.telemetry
-        self.tel.autopilot = MAV_AUTOPILOT_PX4
+        self.tel.autopilot = mavlink.MAV_AUTOPILOT_PX4
         # only what the flight reads: every callback crosses from MAVSDK's thread into the loop
         for name, gen, fn in (
             ("pos", tel.subscribe_position_velocity_ned, self._on_pos),
@@ -310,7 +311,8 @@ class MavsdkVehicle:
             return
         for mid, hz in rates_hz.items():
             with contextlib.suppress(LinkError, OSError):
-                self.relay.send(("command_long", {"target_system": self.sysid, "target_component": 1, "command": 511,
+                self.relay.send(("command_long", {"target_system": self.sysid, "target_component": mavlink.MAV_COMP_ID_AUTOPILOT1,
+                                                  "command": mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
                                                   "confirmation": 0, "param1": float(mid), "param2": 1e6 / hz,
                                                   "param3": 0.0, "param4": 0.0, "param5": 0.0, "param6": 0.0,
                                                   "param7": 0.0}))

@@ -24,6 +24,7 @@ from typing import Any
 from .ingest import Bindings
 from .link import Link, LinkError, MavCodec, create_link
 from .mission import Mission
+from .protocol import GCS_HEARTBEAT, mavlink
 from .telemetry import TelemetryCache
 from .vehicle import Clock, CommandError, MavlinkVehicle
 
@@ -69,7 +70,7 @@ async def command_all(mission: Mission, action: str, timeout_s: float = 10.0, si
                     continue
                 links[url] = link
             vehicles[a.id] = MavlinkVehicle(a.id, links[url], None, clock)  # type: ignore[arg-type]
-        hb = ("heartbeat", {"type": 6, "autopilot": 8, "base_mode": 0, "custom_mode": 0, "system_status": 4})
+        hb = GCS_HEARTBEAT
         for link in links.values():
             with contextlib.suppress(LinkError, OSError):
                 link.send(hb)
@@ -118,7 +119,7 @@ async def setup_signing(mission: Mission, key: bytes, timeout_s: float = 10.0) -
     for a in mission.agent_list():
         if not a.url:
             out[a.id] = "no connection url"
-    hb = ("heartbeat", {"type": 6, "autopilot": 8, "base_mode": 0, "custom_mode": 0, "system_status": 4})
+    hb = GCS_HEARTBEAT
 
     async def session(codec: MavCodec, until_s: float, send: Any) -> set[int]:
         """Open every URL with ``codec``, heartbeat, call ``send(link, agent)`` once per agent
@@ -159,7 +160,7 @@ async def setup_signing(mission: Mission, key: bytes, timeout_s: float = 10.0) -
 
     def provision(link: Link, a: Any) -> None:
         for _ in range(3):  # no acknowledgement exists for SETUP_SIGNING: send it a few times
-            link.send(("setup_signing", {"target_system": a.id, "target_component": 1, "secret_key": key,
+            link.send(("setup_signing", {"target_system": a.id, "target_component": mavlink.MAV_COMP_ID_AUTOPILOT1, "secret_key": key,
                                          "initial_timestamp": stamp}), sysid=a.id)
 
     seen = await session(MavCodec(255, 190), timeout_s, provision)

@@ -21,6 +21,7 @@ import numpy as np
 
 from .link import MAVLINK_V2, frame_size
 from .mission import Mission, MissionError, load_mission
+from .protocol import mavlink
 
 __all__ = ("FlightLog", "LogError", "list_runs", "load_log", "log_metrics", "scan_tlog", "verify")
 
@@ -232,13 +233,13 @@ def iter_tlog(data: bytes) -> Iterator[tuple[float, int, int, bytes]]:
         i += 1
 
 
-def scan_tlog(path: str | Path, decode: set[int] | frozenset[int] = frozenset({0, 253})) -> dict[str, Any]:
+def scan_tlog(path: str | Path, decode: set[int] | frozenset[int] = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_STATUSTEXT})) -> dict[str, Any]:
     """Count a tlog's packets per system id and decode only the message ids in ``decode``
     (default HEARTBEAT and STATUSTEXT); bad frames (a CRC that does not match) are counted."""
-    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+    from pymavlink.dialects.v20 import ardupilotmega as apm
 
     data = Path(path).read_bytes()
-    mav = mavlink.MAVLink(None)
+    mav = apm.MAVLink(None)
     mav.robust_parsing = True
     counts: dict[int, int] = {}
     decoded: list[tuple[float, Any]] = []
@@ -269,8 +270,8 @@ def tlog_events(scan: dict[str, Any], gcs_sysid: int = 255) -> list[dict[str, An
         sysid = msg.get_srcSystem()
         if sysid == gcs_sysid or sysid == 0:
             continue
-        if msg.get_type() == "HEARTBEAT" and msg.type != 6 and msg.get_srcComponent() == 1:
-            state = (mode_name(msg.autopilot, msg.base_mode, msg.custom_mode), bool(msg.base_mode & 128))
+        if msg.get_type() == "HEARTBEAT" and msg.type != mavlink.MAV_TYPE_GCS and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1:
+            state = (mode_name(msg.autopilot, msg.base_mode, msg.custom_mode), bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED))
             if last.get(sysid) != state:
                 if sysid in last:
                     if last[sysid][0] != state[0]:
@@ -278,7 +279,7 @@ def tlog_events(scan: dict[str, Any], gcs_sysid: int = 255) -> list[dict[str, An
                     if last[sysid][1] != state[1]:
                         events.append({"t_wall": round(t - t0, 3), "vehicle": sysid, "event": "armed" if state[1] else "disarmed"})
                 last[sysid] = state
-        elif msg.get_type() == "STATUSTEXT" and msg.severity <= 4:
+        elif msg.get_type() == "STATUSTEXT" and msg.severity <= mavlink.MAV_SEVERITY_WARNING:
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             events.append({"t_wall": round(t - t0, 3), "vehicle": sysid, "event": "text", "text": text.rstrip("\x00")})
     return events

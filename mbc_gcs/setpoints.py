@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import math
 from enum import IntEnum, IntFlag
-from typing import Any
+
+from .protocol import MessageSpec, mavlink
 
 __all__ = (
     "MavFrame",
@@ -21,37 +22,35 @@ __all__ = (
     "position_target_local_ned",
 )
 
-MessageSpec = tuple[str, dict[str, Any]]
-
 MAX_LOCAL_M = 10_000.0
 """Largest local set-point accepted [m from the local origin]."""
 
 
 class PositionTargetTypemask(IntFlag):
-    """POSITION_TARGET_TYPEMASK (common.xml): set bits are fields to ignore."""
+    """POSITION_TARGET_TYPEMASK (common.xml, values from pymavlink): set bits are fields to ignore."""
 
-    X_IGNORE = 1
-    Y_IGNORE = 2
-    Z_IGNORE = 4
-    VX_IGNORE = 8
-    VY_IGNORE = 16
-    VZ_IGNORE = 32
-    AX_IGNORE = 64
-    AY_IGNORE = 128
-    AZ_IGNORE = 256
-    FORCE_SET = 512
-    YAW_IGNORE = 1024
-    YAW_RATE_IGNORE = 2048
+    X_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE
+    Y_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+    Z_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
+    VX_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE
+    VY_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
+    VZ_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+    AX_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+    AY_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
+    AZ_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+    FORCE_SET = mavlink.POSITION_TARGET_TYPEMASK_FORCE_SET
+    YAW_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+    YAW_RATE_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 
 
 class MavFrame(IntEnum):
-    """MAV_FRAME values used for set-points."""
+    """MAV_FRAME values used for set-points (from pymavlink)."""
 
-    GLOBAL = 0
-    LOCAL_NED = 1
-    GLOBAL_RELATIVE_ALT = 3
-    GLOBAL_INT = 5
-    GLOBAL_RELATIVE_ALT_INT = 6
+    GLOBAL = mavlink.MAV_FRAME_GLOBAL
+    LOCAL_NED = mavlink.MAV_FRAME_LOCAL_NED
+    GLOBAL_RELATIVE_ALT = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
+    GLOBAL_INT = mavlink.MAV_FRAME_GLOBAL_INT
+    GLOBAL_RELATIVE_ALT_INT = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 
 
 _T = PositionTargetTypemask
@@ -76,7 +75,7 @@ def position_target_local_ned(
     down_m: float,
     yaw_deg: float | None = None,
     *,
-    target_component: int = 1,
+    target_component: int = mavlink.MAV_COMP_ID_AUTOPILOT1,
     time_boot_ms: int = 0,
 ) -> MessageSpec:
     """SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED (PX4 offboard and ArduPilot guided).
@@ -112,7 +111,7 @@ def position_target_global_int(
     *,
     relative_alt: bool,
     yaw_deg: float | None = None,
-    target_component: int = 1,
+    target_component: int = mavlink.MAV_COMP_ID_AUTOPILOT1,
     time_boot_ms: int = 0,
 ) -> MessageSpec:
     """SET_POSITION_TARGET_GLOBAL_INT.

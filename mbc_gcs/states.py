@@ -35,12 +35,14 @@ from typing import Any
 
 import numpy as np
 
+from .protocol import mavlink
+
 __all__ = ("LagDetector", "VState", "VehicleStateMachine", "Watchdog")
 
 CONTROL_MODES = frozenset({"OFFBOARD", "GUIDED"})
 LANDING_MODES = frozenset({"LAND", "RTL", "SMART_RTL"})
-MAV_STATE_CRITICAL = 5
-MAV_STATE_EMERGENCY = 6
+TROUBLE_STATES = frozenset({mavlink.MAV_STATE_CRITICAL, mavlink.MAV_STATE_EMERGENCY})
+"""HEARTBEAT.system_status values that mean the vehicle is in a failsafe."""
 
 
 class VState(str, Enum):
@@ -109,7 +111,7 @@ class VehicleStateMachine:
         if tel.landed:
             # armed on the ground: before take-off, or touched down and not yet disarmed
             return VState.LANDING if self.flown else VState.ARMED
-        critical = tel.system_status in (MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY)
+        critical = tel.system_status in TROUBLE_STATES
         if self.requested in ("land", "rtl"):
             # still in the control mode: the command is on its way
             return VState.LANDING if tel.mode in LANDING_MODES | CONTROL_MODES else VState.FAILSAFE

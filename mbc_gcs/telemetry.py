@@ -13,35 +13,32 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
+from pymavlink import mavutil
+
 from .frames import Geodetic, geodetic_to_enu, origin_from_home
+from .protocol import COPTER_MODE_NAMES, PX4_MODE_NAMES, mavlink
 
 __all__ = ("TelemetryCache", "VehicleTelemetry", "mode_name")
 
-MAV_AUTOPILOT_ARDUPILOTMEGA = 3
-MAV_AUTOPILOT_PX4 = 12
-MAV_TYPE_GCS = 6
 ORIGIN_TOLERANCE_M = 1.0
 """Two origins closer than this are the same (a derived origin carries HOME_POSITION's 1e-7 deg
 and millimetre rounding)."""
 
-_PX4_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
-_PX4_AUTO = {1: "READY", 2: "TAKEOFF", 3: "HOLD", 4: "MISSION", 5: "RTL", 6: "LAND"}
-_COPTER = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL", 7: "CIRCLE",
-           9: "LAND", 16: "POSHOLD", 17: "BRAKE", 21: "SMART_RTL"}
 
 
 def mode_name(autopilot: int | None, base_mode: int, custom_mode: int) -> str:
     """A readable flight mode from HEARTBEAT fields (PX4 main/sub modes, ArduCopter numbers)."""
-    if not base_mode & 1:
+    if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
         return "UNKNOWN"
-    if autopilot == MAV_AUTOPILOT_PX4:
+    if autopilot == mavlink.MAV_AUTOPILOT_PX4:
         main = (custom_mode >> 16) & 0xFF
         sub = (custom_mode >> 24) & 0xFF
-        if main == 4:
-            return _PX4_AUTO.get(sub, f"AUTO.{sub}")
-        return _PX4_MAIN.get(main, f"PX4.{main}")
-    if autopilot == MAV_AUTOPILOT_ARDUPILOTMEGA:
-        return _COPTER.get(custom_mode, f"MODE{custom_mode}")
+        names, auto_names = PX4_MODE_NAMES
+        if main == mavutil.PX4_CUSTOM_MAIN_MODE_AUTO:
+            return auto_names.get(sub, f"AUTO.{sub}")
+        return names.get(main, f"PX4.{main}")
+    if autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
+        return COPTER_MODE_NAMES.get(custom_mode, f"MODE{custom_mode}")
     return f"CUSTOM{custom_mode}"
 
 
@@ -108,7 +105,7 @@ class VehicleTelemetry:
         """On the ground: from EXTENDED_SYS_STATE when the vehicle sends it, otherwise disarmed,
         or low and still (ArduPilot sends no landed state unless asked)."""
         if self.landed_state is not None:
-            return self.landed_state == 1
+            return self.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
         if not self.armed:
             return True
         alt = self.rel_alt_m if self.rel_alt_m is not None else (-self.pos_ned[2] if self.pos_ned else None)
@@ -137,9 +134,9 @@ class TelemetryCache:
         kind = msg.get_type()
         if sysid == 0 or sysid == self.gcs_sysid:
             return None
-        if kind == "HEARTBEAT" and msg.type == MAV_TYPE_GCS:
+        if kind == "HEARTBEAT" and msg.type == mavlink.MAV_TYPE_GCS:
             return None
-        if kind == "HEARTBEAT" and msg.get_srcComponent() != 1:
+        if kind == "HEARTBEAT" and msg.get_srcComponent() != mavlink.MAV_COMP_ID_AUTOPILOT1:
             return None  # other components (cameras, gimbals) do not describe the vehicle
         v = self.vehicles.get(sysid)
         if v is None:
@@ -163,7 +160,7 @@ def _heartbeat(v: VehicleTelemetry, m: Any, now: float) -> None:
     if mode != v.mode:
         v.mode = mode
         v.mode_changes.append((now, mode))
-    armed = bool(v.base_mode & 128)
+    armed = bool(v.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
     if armed != v.armed or not v.arm_changes:
         v.armed = armed
         v.arm_changes.append((now, armed))

@@ -19,16 +19,15 @@ from typing import Any
 
 from .link import Link
 from .setpoints import MessageSpec, position_target_local_ned
-from .telemetry import MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4, VehicleTelemetry
+from .protocol import COPTER_MODE_NAMES, COPTER_MODES, FORCE_MAGIC, PX4_MODES, RESULT_NAMES, mavlink
+from .telemetry import VehicleTelemetry
 
 __all__ = ("Clock", "CommandError", "MavlinkVehicle")
 
 log = logging.getLogger("mbc_gcs").getChild("vehicle")
 
-CMD_NAV_LAND, CMD_NAV_TAKEOFF, CMD_NAV_RTL = 21, 22, 20
-CMD_DO_SET_MODE, CMD_ARM_DISARM, CMD_SET_MESSAGE_INTERVAL, CMD_REQUEST_MESSAGE = 176, 400, 511, 512
-RESULT_ACCEPTED, RESULT_IN_PROGRESS = 0, 5
-RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
+_m = mavlink
+AUTOPILOT = _m.MAV_COMP_ID_AUTOPILOT1
 
 
 class Clock:
@@ -108,7 +107,7 @@ class MavlinkVehicle:
             p = self._pending.get(int(msg.command))
             if p is None or p.future.done():
                 return
-            if int(msg.result) == RESULT_IN_PROGRESS:
+            if int(msg.result) == _m.MAV_RESULT_IN_PROGRESS:
                 p.in_progress = True  # keep waiting, longer
                 return
             p.future.set_result(int(msg.result))
@@ -142,7 +141,7 @@ class MavlinkVehicle:
         for attempt in range(retries):
             fut: asyncio.Future[int] = loop.create_future()
             pending = self._pending[command] = _Pending(command, fut)
-            self.send(("command_long", {"target_system": self.sysid, "target_component": 1, "command": command,
+            self.send(("command_long", {"target_system": self.sysid, "target_component": AUTOPILOT, "command": command,
                                         "confirmation": attempt, "param1": p[0], "param2": p[1], "param3": p[2],
                                         "param4": p[3], "param5": p[4], "param6": p[5], "param7": p[6]}))
             wait = self.command_timeout_s if timeout_s is None else timeout_s
@@ -164,7 +163,7 @@ class MavlinkVehicle:
             if check:
                 raise CommandError(f"vehicle {self.sysid}: command {command} not acknowledged after {retries} tries")
             return -1
-        if check and result != RESULT_ACCEPTED:
+        if check and result != _m.MAV_RESULT_ACCEPTED:
             raise CommandError(f"vehicle {self.sysid}: command {command} {RESULT_NAMES.get(result, result)}")
         return result
 
@@ -177,38 +176,39 @@ class MavlinkVehicle:
         """
         for mid, hz in rates_hz.items():
             if wait:
-                await self.command(CMD_SET_MESSAGE_INTERVAL, mid, 1e6 / hz, check=False)
+                await self.command(_m.MAV_CMD_SET_MESSAGE_INTERVAL, mid, 1e6 / hz, check=False)
             else:
-                self.send(("command_long", {"target_system": self.sysid, "target_component": 1,
-                                            "command": CMD_SET_MESSAGE_INTERVAL, "confirmation": 0, "param1": float(mid),
+                self.send(("command_long", {"target_system": self.sysid, "target_component": AUTOPILOT,
+                                            "command": _m.MAV_CMD_SET_MESSAGE_INTERVAL, "confirmation": 0, "param1": float(mid),
                                             "param2": 1e6 / hz, "param3": 0.0, "param4": 0.0, "param5": 0.0,
                                             "param6": 0.0, "param7": 0.0}))
 
     def request_message(self, message_id: int) -> None:
         """REQUEST_MESSAGE once, without waiting (the message itself shows up in the telemetry)."""
-        self.send(("command_long", {"target_system": self.sysid, "target_component": 1, "command": CMD_REQUEST_MESSAGE,
+        self.send(("command_long", {"target_system": self.sysid, "target_component": AUTOPILOT, "command": _m.MAV_CMD_REQUEST_MESSAGE,
                                     "confirmation": 0, "param1": float(message_id), "param2": 0.0, "param3": 0.0,
                                     "param4": 0.0, "param5": 0.0, "param6": 0.0, "param7": 0.0}))
 
     # -- dialects ----------------------------------------------------------------------------
     @property
     def is_px4(self) -> bool:
-        return self.tel.autopilot == MAV_AUTOPILOT_PX4
+        return self.tel.autopilot == _m.MAV_AUTOPILOT_PX4
 
     @property
     def is_ardupilot(self) -> bool:
-        return self.tel.autopilot == MAV_AUTOPILOT_ARDUPILOTMEGA
+        return self.tel.autopilot == _m.MAV_AUTOPILOT_ARDUPILOTMEGA
 
     async def set_mode(self, mode: str) -> None:
         """Switch mode (OFFBOARD/GUIDED, HOLD, LAND, RTL) and confirm it from the heartbeat."""
         if self.is_px4:
-            main, sub = {"OFFBOARD": (6, 0), "HOLD": (4, 3), "LAND": (4, 6), "RTL": (4, 5), "TAKEOFF": (4, 2)}[mode]
-            await self.command(CMD_DO_SET_MODE, 1 | (128 if self.tel.armed else 0), main, sub)
+            main, sub = PX4_MODES[mode]
+            flags = _m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (_m.MAV_MODE_FLAG_SAFETY_ARMED if self.tel.armed else 0)
+            await self.command(_m.MAV_CMD_DO_SET_MODE, flags, main, sub)
             want = mode
         else:
-            number = {"GUIDED": 4, "OFFBOARD": 4, "HOLD": 17, "BRAKE": 17, "LAND": 9, "RTL": 6, "LOITER": 5}[mode]
-            await self.command(CMD_DO_SET_MODE, 1, number)
-            want = {4: "GUIDED", 17: "BRAKE", 9: "LAND", 6: "RTL", 5: "LOITER"}[number]
+            number = COPTER_MODES[mode]
+            await self.command(_m.MAV_CMD_DO_SET_MODE, _m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, number)
+            want = COPTER_MODE_NAMES[number]
         # a mode command can be acknowledged while the vehicle stays in its old mode: confirm it
         for _ in range(40):
             if self.tel.mode == want:
@@ -223,18 +223,18 @@ class MavlinkVehicle:
 
     async def rtl(self) -> None:
         """Return to launch and land there."""
-        await self.command(CMD_NAV_RTL)
+        await self.command(_m.MAV_CMD_NAV_RETURN_TO_LAUNCH)
 
     async def arm(self) -> None:
-        await self.command(CMD_ARM_DISARM, 1)
+        await self.command(_m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
 
     async def disarm(self, force: bool = False) -> None:
-        await self.command(CMD_ARM_DISARM, 0, 21196 if force else 0)
+        await self.command(_m.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_MAGIC if force else 0)
 
     async def land(self) -> None:
         """Land in place (PX4: NAV_LAND; ArduPilot: LAND mode)."""
         if self.is_px4:
-            await self.command(CMD_NAV_LAND)
+            await self.command(_m.MAV_CMD_NAV_LAND)
         else:
             await self.set_mode("LAND")
 
@@ -242,12 +242,12 @@ class MavlinkVehicle:
         """Take off to ``alt_m`` above home (PX4 reads MIS_TAKEOFF_ALT: it is set first)."""
         if self.is_px4:
             for _ in range(3):  # idempotent: sent three times so a lossy link still delivers it
-                self.send(("param_set", {"target_system": self.sysid, "target_component": 1, "param_id": b"MIS_TAKEOFF_ALT",
-                                         "param_value": float(alt_m), "param_type": 9}))
+                self.send(("param_set", {"target_system": self.sysid, "target_component": AUTOPILOT, "param_id": b"MIS_TAKEOFF_ALT",
+                                         "param_value": float(alt_m), "param_type": _m.MAV_PARAM_TYPE_REAL32}))
                 await self.clock.sleep(0.1)
-            await self.command(CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+            await self.command(_m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
         else:
-            await self.command(CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt_m)
+            await self.command(_m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt_m)
 
     def send_position_ned(self, north_m: float, east_m: float, down_m: float) -> None:
         """One position set-point in the vehicle's local NED frame (refuses non-finite values)."""
