@@ -59,7 +59,7 @@ def _rss_mb() -> float:
 
 # -- the simulator process -----------------------------------------------------------------------
 def sim_process(n: int, ports_q: Any, cmd_q: Any, out_q: Any) -> None:
-    from sim.autopilot import VehicleConfig
+    from sim.autopilots import VehicleConfig
     from sim.fleet import FleetConfig
     from sim.server import FleetServer
 
@@ -113,7 +113,7 @@ def _mission(ports: list[int], backend: str = "mavlink") -> Any:
 
 
 def gcs_mbc(ports: list[int], seconds: float, out_q: Any, backend: str = "mavlink", checks: bool = True) -> None:
-    from mbc_gcs.flight import FlightOptions, _Flight
+    from mbc_gcs.flight import Flight, FlightOptions
     from mbc_gcs.mavsdk_backend import MavsdkVehicle
     from mbc_gcs.vehicle import MavlinkVehicle
 
@@ -131,26 +131,26 @@ def gcs_mbc(ports: list[int], seconds: float, out_q: Any, backend: str = "mavlin
         m = _mission(ports, backend)
         base = _rss_mb()
         with tempfile.TemporaryDirectory() as tmp:
-            f = _Flight(m, FlightOptions(logs=Path(tmp)))
-            urls = {a.id: a.url or "" for a in f.agents}
+            f = Flight(m, FlightOptions(logs=Path(tmp)))
+            urls = {a.id: a.url or "" for a in f.fleet.agents}
             t0 = time.perf_counter()
-            await f.open_links(urls)
+            await f.links.open(urls)
             if not checks:  # the same flight without sticky routing and the field checks: their cost
-                for link in f.links.values():
+                for link in f.links.links.values():
                     link.bindings = None
                     link.screen = None
             f._tasks.append(asyncio.create_task(f.heartbeat()))
-            f._tasks.append(asyncio.create_task(f.supervise()))
+            f._tasks.append(asyncio.create_task(f.supervisor.run(lambda: 0, None, f.status)))
             end = time.monotonic() + 30.0
-            while time.monotonic() < end and not all((v := f.cache.vehicles.get(a)) is not None and v.heartbeat_t is not None
-                                                     for a in f.ids):
+            while time.monotonic() < end and not all((v := f.fleet.cache.vehicles.get(a)) is not None and v.heartbeat_t is not None
+                                                     for a in f.fleet.ids):
                 await asyncio.sleep(0.1)
-            found = [a for a in f.ids if (v := f.cache.vehicles.get(a)) is not None and v.heartbeat_t is not None]
+            found = [a for a in f.fleet.ids if (v := f.fleet.cache.vehicles.get(a)) is not None and v.heartbeat_t is not None]
             discovery = time.perf_counter() - t0
             for aid in found:
-                f.targets_ned[aid] = (0.0, 0.0, -5.0)
-                f.streaming.add(aid)
-            f._tasks.append(asyncio.create_task(f.stream()))
+                f.targets.ned[aid] = (0.0, 0.0, -5.0)
+                f.targets.streaming.add(aid)
+            f._tasks.append(asyncio.create_task(f.setpoints()))
             await asyncio.sleep(2.0)  # settle
             w0, c0 = time.monotonic(), time.process_time()
             await asyncio.sleep(seconds)

@@ -44,6 +44,10 @@ class Clock:
         self._t0 = time.monotonic()
         self._follow = follow
 
+    def follow(self, other: Any) -> None:
+        """From now on read ``other``'s time (a dry run's simulator clock, once it runs)."""
+        self._follow = other
+
     def now(self) -> float:
         """Mission seconds since the clock started (never decreasing)."""
         if self._follow is not None:

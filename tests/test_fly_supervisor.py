@@ -48,7 +48,7 @@ async def test_a_stalled_controller_silences_the_heartbeat_and_everyone_lands(tm
 
 
 async def test_heartbeat_and_setpoints_go_out_only_while_the_controller_beats(tmp_path: Path) -> None:
-    from mbc_gcs.flight import _Flight
+    from mbc_gcs.flight import Flight
 
     class Capture:
         def __init__(self) -> None:
@@ -68,24 +68,25 @@ async def test_heartbeat_and_setpoints_go_out_only_while_the_controller_beats(tm
             self.link.sent.append("set_position_target_local_ned")
 
     m = load_mission(_mission(tmp_path, 10))
-    f = _Flight(m, FlightOptions(dry_run=True, speedup=50, logs=tmp_path / "logs"))
+    f = Flight(m, FlightOptions(dry_run=True, speedup=50, logs=tmp_path / "logs"))
     try:
         link = Capture()
-        f.links = {"x": link}  # type: ignore[dict-item]
-        f.vehicles = {1: Veh(link)}  # type: ignore[dict-item]
-        f.targets_ned[1] = (0.0, 0.0, -5.0)
-        f.streaming.add(1)
-        tasks = [asyncio.create_task(f.heartbeat()), asyncio.create_task(f.stream())]
-        f.watchdog.arm(f.clock.now())
+        f.links.links = {"x": link}  # type: ignore[dict-item]
+        f.fleet.vehicles = {1: Veh(link)}
+        f.targets.ned[1] = (0.0, 0.0, -5.0)
+        f.targets.streaming.add(1)
+        tasks = [asyncio.create_task(f.heartbeat()), asyncio.create_task(f.setpoints())]
+        watchdog = f.supervisor.watchdog
+        watchdog.arm(f.clock.now())
         await asyncio.sleep(0.2)  # 10 mission s, beating
-        f.watchdog.beat(f.clock.now())
+        watchdog.beat(f.clock.now())
         beating = list(link.sent)
         assert beating.count("heartbeat") >= 5 and beating.count("set_position_target_local_ned") >= 50
         await asyncio.sleep(1.5)  # the beat stops: silent once the time-out (50 mission s) is past
         link.sent.clear()
         await asyncio.sleep(0.3)
         assert link.sent == []
-        f.watchdog.disarm()  # the landing supervisor takes over: the heartbeat is back
+        watchdog.disarm()  # the landing supervisor takes over: the heartbeat is back
         await asyncio.sleep(0.1)
         assert "heartbeat" in link.sent
         for t in tasks:
@@ -196,17 +197,17 @@ async def test_sigterm_with_stop_action_hold_brakes_and_holds(tmp_path: Path) ->
 
 
 def test_an_ardupilot_vehicle_whose_gcs_id_is_not_ours_is_reported(tmp_path: Path) -> None:
-    from mbc_gcs.flight import _Flight
+    from mbc_gcs.flight import Flight
     from mbc_gcs.telemetry import VehicleTelemetry
 
     async def go() -> list[dict[str, object]]:
-        f = _Flight(load_mission(_mission(tmp_path, 10)), FlightOptions(logs=tmp_path / "logs", say=said.append))
+        f = Flight(load_mission(_mission(tmp_path, 10)), FlightOptions(logs=tmp_path / "logs", say=said.append))
         try:
-            f.cache.vehicles[1] = VehicleTelemetry(1, params={"MAV_GCS_SYSID": 200.0})  # ArduPilot 4.7's name
-            f.cache.vehicles[2] = VehicleTelemetry(2, params={"SYSID_MYGCS": 255.0})  # the older name, ours
+            f.fleet.cache.vehicles[1] = VehicleTelemetry(1, params={"MAV_GCS_SYSID": 200.0})  # ArduPilot 4.7's name
+            f.fleet.cache.vehicles[2] = VehicleTelemetry(2, params={"SYSID_MYGCS": 255.0})  # the older name, ours
             for aid in (1, 2, 1):
-                f._check_gcs_sysid(aid)
-            return f.events
+                f.preflight.check_gcs_sysid(aid)
+            return f.events.items
         finally:
             await f.close()
 
@@ -222,7 +223,7 @@ async def test_the_engine_and_j_opt_are_prepared_off_the_event_loop(tmp_path: Pa
     meanwhile (on the loop it stopped, and real-time vehicles all failed safe in HOLD)."""
     import time
 
-    from mbc_gcs.flight import _Flight
+    from mbc_gcs.flight import Flight
 
     monkeypatch.setenv("MBC_GCS_CACHE", str(tmp_path / "fresh-cache"))
     sends: list[float] = []
@@ -231,14 +232,14 @@ async def test_the_engine_and_j_opt_are_prepared_off_the_event_loop(tmp_path: Pa
         def send_position_ned(self, n: float, e: float, d: float) -> None:
             sends.append(time.monotonic())
 
-    f = _Flight(load_mission(MISSIONS / "volume.yaml"), FlightOptions(logs=tmp_path / "logs"))
+    f = Flight(load_mission(MISSIONS / "volume.yaml"), FlightOptions(logs=tmp_path / "logs"))
     try:
-        f.vehicles = {1: Veh()}
-        f.targets_ned[1] = (0.0, 0.0, -5.0)
-        f.streaming.add(1)
-        stream = asyncio.create_task(f.stream())
+        f.fleet.vehicles = {1: Veh()}
+        f.targets.ned[1] = (0.0, 0.0, -5.0)
+        f.targets.streaming.add(1)
+        stream = asyncio.create_task(f.setpoints())
         t0 = time.monotonic()
-        engine, jo = await f.prepare(9)
+        engine, jo = await f.loop.prepare(9)
         took = time.monotonic() - t0
         stream.cancel()
         await asyncio.gather(stream, return_exceptions=True)

@@ -1,0 +1,190 @@
+"""The closed MBC loop: measure, step the engine, send, record.
+
+Per iteration :class:`MbcLoop` beats the watchdog, reads every active vehicle's measured
+position (mission ENU, from the telemetry cache), runs one engine step
+(:class:`~mbc_gcs.engine.Engine`), hands the new targets to the set-point stream
+(:class:`~mbc_gcs.flight.context.Targets`), reports lagging vehicles and writes one line of
+iterations.jsonl. It ends at the iteration count, on a stop request, or when no vehicle is left
+in the MBC set (every one taken by an operator: an operator stop; otherwise an abort). The engine
+and J_opt are prepared in a worker thread from bring-up on (:meth:`prepare`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from typing import Any
+
+import numpy as np
+from scipy.spatial.distance import pdist
+
+from ..engine import Engine
+from ..metrics import j_opt
+from ..mission import Mission
+from ..states import LagDetector
+from ..vehicle import Clock
+from .context import Events, Fleet, Outcome, Targets
+from .options import FlightOptions
+from .record import FlightLog
+from .supervisor import Supervisor
+
+__all__ = ("MbcLoop",)
+
+_HOW = {
+    "operator": "switched to a landing mode by a ground station or pilot outside this one (land-all, QGroundControl, the RC)",
+    "operator (disarmed: kill)": "disarmed from outside this ground station (kill)",
+}
+
+
+class MbcLoop:
+    """The controller. Keeps its history so a cancelled loop still has a record."""
+
+    def __init__(self, mission: Mission, opts: FlightOptions, fleet: Fleet, targets: Targets, events: Events,
+                 clock: Clock, flog: FlightLog, outcome: Outcome, supervisor: Supervisor) -> None:
+        self.m = mission
+        self.opts = opts
+        self.fleet = fleet
+        self.targets = targets
+        self.events = events
+        self.clock = clock
+        self.flog = flog
+        self.outcome = outcome
+        self.supervisor = supervisor
+        self.total = opts.iterations or mission.controller.iterations
+        self.iteration = 0
+        self.j_now: float | None = None
+        self.j_opt_n: float | None = None
+        self.min_sep_m: float | None = None
+        self.commanded: dict[int, np.ndarray] = {}
+        self.lag = LagDetector(len(fleet.ids))
+        self.history: list[np.ndarray] = []
+        self.js: list[float] = []
+        self.engine: Engine | None = None
+        self._prepared: asyncio.Future[tuple[Engine, float]] | None = None
+
+    def start_preparing(self) -> None:
+        """Build the engine and J_opt in a worker thread, beside the bring-up."""
+        if self._prepared is None:
+            self._prepared = asyncio.ensure_future(self._compute(len(self.fleet.ids)))
+
+    async def prepare(self, n_active: int) -> tuple[Engine, float]:
+        """The engine and J_opt for ``n_active`` vehicles, computed in a worker thread: J_opt
+        takes seconds on a fresh cache (a volume mission: 3D restarted Lloyd), and on the event
+        loop that would stop the set-point stream and trip every vehicle's offboard-loss
+        failsafe (seen: all nine of volume.yaml in HOLD). Started at bring-up, awaited here."""
+        self.start_preparing()
+        assert self._prepared is not None
+        engine, jo = await self._prepared
+        if n_active != len(self.fleet.ids):
+            jo = (await asyncio.to_thread(j_opt, engine.grid, n_active)).value
+        return engine, jo
+
+    async def _compute(self, n: int) -> tuple[Engine, float]:
+        engine = await asyncio.to_thread(Engine, self.m)
+        return engine, (await asyncio.to_thread(j_opt, engine.grid, n)).value
+
+    async def run(self, flying: list[int]) -> dict[str, Any]:
+        """Fly the MBC iterations with the vehicles in ``flying``; returns :meth:`result`."""
+        fleet, ids = self.fleet, self.fleet.ids
+        fleet.active[:] = [aid in flying for aid in ids]
+        engine, self.j_opt_n = await self.prepare(int(fleet.active.sum()))
+        self.engine = engine
+        iters = self.total
+        period = self.m.timing.iteration_period_s
+        for aid in flying:
+            self.supervisor.machines[aid].request("control")
+        last = fleet.starts()
+        self.outcome.phase = "mbc"
+        self.flog.record({"kind": "start", "t": round(self.clock.now(), 3), "seed": engine.seed, "ids": ids,
+                          "active": flying, "speedup": self.clock.speedup, "dry_run": self.opts.dry_run,
+                          "iterations": iters, "period_s": period})
+        watchdog = self.supervisor.watchdog
+        watchdog.arm(self.clock.now())
+        t_next = self.clock.now()
+        for it in range(iters):
+            watchdog.beat(self.clock.now())
+            if self.outcome.stop.is_set():
+                self.events("operator_stop", iteration=it, signal=self.outcome.stopped_by)
+                break
+            active = fleet.active
+            pos = last.copy()
+            for k, aid in enumerate(ids):
+                if active[k] and aid in fleet.lost:
+                    active[k] = False
+                p = fleet.enu(aid)
+                if p is not None:
+                    pos[k] = p
+            last = pos
+            finite = np.isfinite(pos).all(axis=1)
+            if (active & ~finite).any():  # never reached (the screen drops them); never given to the engine
+                active &= finite
+            if not active.any():
+                self._nobody_left(flying, it)
+                break
+            fleet.last_active = active.copy()
+            r = engine.step(pos, active)
+            for k, aid in enumerate(ids):
+                if active[k]:
+                    self.targets.ned[aid] = fleet.ned(aid, r.targets[k])
+                    self.commanded[aid] = r.targets[k]
+            started, caught = self.lag.update(pos, r.targets, active)
+            for k in started:
+                self.events("lagging", vehicle=ids[k], error_m=round(float(self.lag.error_m[k]), 2), iteration=it)
+            for k in caught:
+                self.events("caught_up", vehicle=ids[k], iteration=it)
+            self.history.append(pos)
+            self.js.append(r.j_total)
+            if active.sum() >= 2:
+                self.min_sep_m = float(pdist(pos[active]).min())
+            self.iteration, self.j_now = it + 1, r.j_total
+            # full precision (JSON floats round-trip exactly): replay --verify re-runs the engine on these
+            self.flog.record({"iteration": it, "t": round(self.clock.now(), 3), "measured_enu": pos.tolist(),
+                              "commanded_enu": r.targets.tolist(), "j": r.j, "j_alt": r.j_alt, "sigma": r.sigma.tolist(),
+                              "a": r.a, "c": r.c, "active": [ids[k] for k in np.flatnonzero(active)], "events": r.events})
+            if self.opts.progress:
+                ret = self.opts.progress(it + 1, iters, {"j": r.j_total, "active": int(active.sum())})
+                if asyncio.iscoroutine(ret) or isinstance(ret, asyncio.Future):
+                    await ret
+            t_next += period
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self.outcome.stop.wait(), max(0.0, t_next - self.clock.now()) / self.clock.speedup)
+        return self.result()
+
+    def _nobody_left(self, flying: list[int], it: int) -> None:
+        """The MBC set is empty: an operator stop when every flown vehicle was taken from outside."""
+        left = self.supervisor.left_control
+        flown = [aid for aid in flying if aid not in self.fleet.lost]
+        if flown and all(left.get(aid, "autopilot") != "autopilot" for aid in flown):
+            self.outcome.stopped_by = "operator"
+            by: dict[str, list[int]] = {}
+            for aid in flown:
+                by.setdefault(left[aid], []).append(aid)
+            self.outcome.stop_detail = "; ".join(
+                f"vehicle{'s' if len(ids) > 1 else ''} {', '.join(map(str, ids))} "
+                + _HOW.get(who, f"switched to a landing mode by {who}") for who, ids in by.items())
+            self.events("operator_stop", iteration=it, signal=None, detail=self.outcome.stop_detail)
+        else:
+            self.outcome.abort = "every vehicle was lost or failed safe"
+            self.events("aborted", iteration=it, reason=self.outcome.abort)
+
+    def result(self) -> dict[str, Any]:
+        """The loop's record so far, closed with the positions measured now."""
+        assert self.engine is not None
+        fleet = self.fleet
+        last = self.history[-1] if self.history else fleet.starts()
+        final = np.array([p if (p := fleet.enu(aid)) is not None else last[k] for k, aid in enumerate(fleet.ids)])
+        self.flog.record({"kind": "final", "t": round(self.clock.now(), 3), "measured_enu": final.tolist(),
+                          "active": [fleet.ids[k] for k in np.flatnonzero(fleet.active)]})
+        # the metrics are over the vehicles that flew the last iteration (all may have left since: an operator stop)
+        return {"history": np.array(self.history + [final]), "j": list(self.js), "engine": self.engine,
+                "active": fleet.active.copy() if fleet.active.any() else fleet.last_active.copy()}
+
+    def cancel(self) -> None:
+        """Leave the worker thread to finish on its own; nothing waits for its result."""
+        if self._prepared is None:
+            return
+        if self._prepared.done():
+            if not self._prepared.cancelled():
+                self._prepared.exception()  # retrieved, so never reported as unretrieved
+        else:
+            self._prepared.cancel()

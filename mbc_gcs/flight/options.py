@@ -1,0 +1,78 @@
+"""How to fly (:class:`FlightOptions`), the flight's error, and the numbers every part shares."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from ..protocol import mavlink
+
+__all__ = ("FlightError", "FlightOptions")
+
+LOST_AFTER_S = 3.0
+"""A vehicle silent this long [mission s; at least a wall second] is lost and leaves the MBC set."""
+
+MAVSDK_MAX_SPEEDUP = 10.0
+"""Dry runs with MAVSDK agents run at most this fast: at 25x MAVSDK's callback thread cannot get
+its telemetry into a busy event loop (it drops callbacks; measured, see docs/benchmarks.md)."""
+
+_m = mavlink
+STREAMS_HZ = {
+    _m.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 20.0, _m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0, _m.MAVLINK_MSG_ID_ATTITUDE: 5.0,
+    _m.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 1.0, _m.MAVLINK_MSG_ID_HOME_POSITION: 1.0,
+    _m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0, _m.MAVLINK_MSG_ID_SYS_STATUS: 1.0, _m.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 1.0,
+}
+"""The telemetry a flight asks each vehicle for [Hz by message id]: LOCAL_POSITION_NED 20,
+GLOBAL_POSITION_INT 5, ATTITUDE 5, POSITION_TARGET_LOCAL_NED 1, HOME_POSITION 1,
+EXTENDED_SYS_STATE 2, SYS_STATUS 1, GPS_GLOBAL_ORIGIN 1 (PX4 sends several of these at 50 Hz
+by default; a fleet does not need it)."""
+
+REJECTED_TLOG_MAX_BYTES = 50_000_000
+"""rejected.tlog (what came in and was dropped) stops growing here: a flood cannot fill the disk."""
+
+GCS_SYSID = 255
+"""The ground station's system id (ArduPilot's MAV_GCS_SYSID default)."""
+GCS_COMPID = mavlink.MAV_COMP_ID_MISSIONPLANNER
+"""The ground station's component id (190)."""
+
+GCS_SYSID_PARAMS = ("MAV_GCS_SYSID", "SYSID_MYGCS")
+"""ArduPilot's ground-station id: 4.7 and later, and the name before (only one exists on a vehicle)."""
+
+
+class FlightError(Exception):
+    """The flight cannot start or go on (listed reasons)."""
+
+
+@dataclass
+class FlightOptions:
+    """How to fly."""
+
+    dry_run: bool = False
+    speedup: float = 20.0
+    """Dry runs only: the simulator's (and the mission clock's) speed-up."""
+    logs: Path = Path("logs")
+    min_agents: int | None = None
+    """Fly with at least this many healthy vehicles (default: all)."""
+    iterations: int | None = None
+    """Override the mission's iteration count."""
+    signing_key: bytes | None = None
+    takeoff_alt_m: float = 5.0
+    """First climb (dimension 3; dimension 2 climbs to the target altitude)."""
+    progress: Callable[[int, int, dict[str, Any]], Any] | None = None
+    """Called with (iteration, total, info dict) after every iteration; may return an awaitable,
+    which the controller awaits (a slow one stalls the controller and trips its watchdog)."""
+    monitor: Callable[[dict[str, Any]], Any] | None = None
+    """Called with status snapshots (a dict) about 4 times a wall second: the dashboard."""
+    sim_faults: dict[int, Any] = field(default_factory=dict)
+    stop_action: str | None = None
+    """On Ctrl-C / SIGTERM / a stalled controller: land, rtl or hold (default: the mission's
+    ``stop_action``)."""
+    preflight_timeout_s: float = 120.0
+    """How long booting vehicles are waited for (heartbeat, GPS, origin, position) [s, wall]."""
+    say: Callable[[str], Any] | None = None
+    """Called with lines for the operator (links, what each vehicle waits for); default: log."""
+    forward: list[str] = field(default_factory=list)
+    """URLs every vehicle packet is forwarded to (QGroundControl, MAVProxy, a logger)."""
+    forward_readonly: bool = False
+    """Drop what the watchers send instead of passing it to the vehicles."""

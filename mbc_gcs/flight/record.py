@@ -1,0 +1,103 @@
+"""The flight log: one directory per flight with flight.tlog (every MAVLink frame both ways),
+rejected.tlog (what came in and was dropped), iterations.jsonl (one record per MBC iteration,
+enough for ``replay --verify`` to re-run the engine), the mission and summary.json."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from contextlib import suppress
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from ..engine import Engine
+from ..metrics import j_opt
+from ..mission import Mission
+from ..planner import final_j, history_metrics
+from ..tlog import TlogWriter
+from .context import Events, Fleet, Outcome
+from .options import REJECTED_TLOG_MAX_BYTES
+
+__all__ = ("FlightLog", "summary")
+
+
+class FlightLog:
+    """The log directory ``logs/<UTC stamp>-<mission>`` and the files written while flying."""
+
+    def __init__(self, logs: Path, mission: Mission) -> None:
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        self.dir = logs / f"{stamp}-{mission.display_name}"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.tlog = TlogWriter(self.dir / "flight.tlog")
+        self.jsonl = open(self.dir / "iterations.jsonl", "a", buffering=1)
+        self._rejected: TlogWriter | None = None
+
+    def keep_mission(self, mission: Mission) -> None:
+        """The mission file as flown, and its hash."""
+        if mission.source:
+            with suppress(OSError):
+                shutil.copyfile(mission.source, self.dir / "mission.yaml")
+        (self.dir / "mission.sha256").write_text(f"{mission.sha256}\n")
+
+    def record(self, rec: dict[str, Any]) -> None:
+        """One line of iterations.jsonl (dropped once the log is closed)."""
+        if not self.jsonl.closed:
+            self.jsonl.write(json.dumps(rec) + "\n")
+
+    def rejected(self, raw: bytes) -> None:
+        """A dropped frame, into rejected.tlog (up to its cap)."""
+        if self._rejected is None:
+            self._rejected = TlogWriter(self.dir / "rejected.tlog")
+        if self._rejected.bytes < REJECTED_TLOG_MAX_BYTES:
+            self._rejected.write(raw, outgoing=False)
+
+    def write_summary(self, out: dict[str, Any]) -> None:
+        (self.dir / "summary.json").write_text(json.dumps(out, indent=2, default=float) + "\n")
+
+    def close(self) -> None:
+        self.tlog.close()
+        if self._rejected is not None:
+            self._rejected.close()
+        self.jsonl.close()
+
+
+def summary(mission: Mission, res: dict[str, Any] | None, *, dry_run: bool, fleet: Fleet, events: Events,
+            outcome: Outcome, final_states: dict[str, str], stalled: bool, rejected: dict[str, Any],
+            mission_s: float, sim_lost_s: float | None, done: bool, wall_s: float) -> dict[str, Any]:
+    """summary.json: the metrics from telemetry (when the MBC loop ran), how it ended, and what
+    was rejected on the links."""
+    out: dict[str, Any] = {
+        "mission": mission.display_name, "variant": mission.controller.variant, "dimension": mission.controller.dimension,
+        "agents": len(fleet.ids), "iterations": len(res["j"]) if res else 0, "dry_run": dry_run,
+    }
+    if res is not None:
+        hist = res["history"]
+        engine: Engine = res["engine"]
+        jo = j_opt(engine.grid, int(res["active"].sum())).value
+        jf, j_alt, _ = final_j(engine, hist[-1], res["active"])
+        out["seed"] = engine.seed
+        out.update(history_metrics(mission, hist, list(res["j"]) + [jf + j_alt], jo))
+        out["lloyd_converged_iteration_5pct"] = None
+    out.update({
+        "wall_s": wall_s, "per_iteration_ms": None, "mission_s": round(mission_s, 3),
+        # dry runs: simulated seconds the clock stood still because the machine fell behind
+        "sim_lost_s": None if sim_lost_s is None else round(sim_lost_s, 3),
+        "end_action": outcome.final_action, "end_action_done": done,
+        "landed_all": all(fleet.on_ground(a) for a in fleet.reachable()),
+        "stopped_by": outcome.stopped_by, "stop_detail": outcome.stop_detail, "aborted": outcome.abort,
+        "lost": sorted(fleet.lost),
+        "failsafe": events.vehicles("vehicle_failsafe"),
+        "taken_by_operator": events.vehicles("vehicle_taken_by_operator"),
+        "lagging": events.vehicles("lagging"),
+        "controller_stalled": stalled,
+        "rejected": rejected,
+        "final_states": final_states,
+        "final_positions_enu": {str(aid): None if (p := fleet.enu(aid)) is None else [round(float(c), 3) for c in p]
+                                for aid in fleet.ids},
+        "origins": {str(aid): None if (v := fleet.cache.vehicles.get(aid)) is None or v.origin is None else
+                    {"source": v.origin_source, "lat_deg": round(v.origin.lat_deg, 7), "lon_deg": round(v.origin.lon_deg, 7),
+                     "alt_m": round(v.origin.alt_m, 2)} for aid in fleet.ids},
+        "events": events.items, "source": "telemetry",
+    })
+    return out

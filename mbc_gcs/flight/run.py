@@ -1,0 +1,252 @@
+"""``fly()``: the parts of a flight, wired together, and the order they run in.
+
+bring-up (simulator for a dry run, links, forwarding, the engine prepared in a thread) ->
+streams + supervisor tasks -> preflight -> take-off -> the MBC loop (raced against the
+watchdog) -> the end action -> summary.json. Every way out (the end of the mission, Ctrl-C /
+SIGTERM, a stalled controller, a failed take-off, every vehicle lost) lands what flies and
+writes the summary before it returns or raises.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import logging
+import math
+import signal
+import time
+from typing import Any
+
+import numpy as np
+
+from ..link import LinkError
+from ..mission import Mission
+from ..vehicle import Clock
+from .bringup import Preflight, start_simulator, take_off
+from .context import Events, Fleet, Outcome, Targets
+from .end import end_flight
+from .ingress import Links
+from .loop import MbcLoop
+from .options import MAVSDK_MAX_SPEEDUP, FlightError, FlightOptions
+from .record import FlightLog, summary
+from .streams import heartbeat, setpoints
+from .supervisor import Supervisor
+
+__all__ = ("Flight", "fly")
+
+log = logging.getLogger("mbc_gcs").getChild("flight")
+
+
+class Flight:
+    """One flight's parts and the state they share (built, not yet started)."""
+
+    def __init__(self, mission: Mission, opts: FlightOptions) -> None:
+        self.m = mission
+        self.opts = opts
+        self.clock = Clock(opts.speedup if opts.dry_run else 1.0)
+        self.events = Events(self.clock)
+        self.fleet = Fleet(mission)
+        self.targets = Targets()
+        self.outcome = Outcome()
+        self.flog = FlightLog(opts.logs, mission)
+        self.links = Links(mission, self.fleet, self.clock, self.events, self.flog, opts, self.say)
+        self.supervisor = Supervisor(mission, self.fleet, self.targets, self.events, self.clock, self.links.gate,
+                                     self.links.watcher_commands)
+        self.preflight = Preflight(mission, opts, self.fleet, self.links, self.events, self.clock, self.outcome, self.say)
+        self.loop = MbcLoop(mission, opts, self.fleet, self.targets, self.events, self.clock, self.flog, self.outcome,
+                            self.supervisor)
+        self.sim: Any = None
+        self._tasks: list[asyncio.Task[None]] = []
+
+    def say(self, line: str) -> None:
+        if self.opts.say is not None:
+            self.opts.say(line)
+        else:
+            log.info("%s", line)
+
+    def heartbeat(self) -> Any:
+        """The GCS heartbeat task's coroutine."""
+        return heartbeat(self.links.all_outputs, self.supervisor.watchdog, self.clock)
+
+    def setpoints(self) -> Any:
+        """The set-point stream task's coroutine."""
+        return setpoints(self.fleet, self.targets, self.supervisor.watchdog, self.clock, self.m.timing.setpoint_rate_hz)
+
+    def start_tasks(self) -> None:
+        self._tasks.append(asyncio.create_task(self.heartbeat(), name="gcs-heartbeat"))
+        self._tasks.append(asyncio.create_task(self.setpoints(), name="setpoint-stream"))
+        self._tasks.append(asyncio.create_task(
+            self.supervisor.run(lambda: self.loop.iteration, self.opts.monitor, self.status), name="supervisor"))
+
+    def status(self) -> dict[str, Any]:
+        """A snapshot for the dashboard: the flight and a row per vehicle (plain data)."""
+        now = self.clock.now()
+        fleet, loop, phase = self.fleet, self.loop, self.outcome.phase
+        rows = []
+        for k, aid in enumerate(fleet.ids):
+            v = fleet.cache.vehicles.get(aid)
+            pos = fleet.enu(aid)
+            tgt = loop.commanded.get(aid) if phase == "mbc" else None
+            err = loop.lag.error_m[k] if phase == "mbc" else math.nan
+            rows.append({
+                "id": aid, "backend": getattr(fleet.vehicles.get(aid), "backend", None) or fleet.agents[k].backend,
+                "state": self.supervisor.machines[aid].state.value,
+                "mode": v.mode if v else None, "armed": bool(v.armed) if v else None,
+                "active": bool(fleet.active[k]), "lagging": bool(loop.lag.lagging[k]),
+                "pos_enu": None if pos is None else [round(float(x), 2) for x in pos],
+                "target_enu": None if tgt is None else [round(float(x), 2) for x in tgt],
+                "tracking_m": None if not np.isfinite(err) else round(float(err), 2),
+                "battery_pct": v.battery_pct if v else None,
+                "link_age_s": None if v is None or v.last_heard_t is None else round(v.age(now), 2),
+                "rejected": self.links.rejected_count(str(aid)),
+                "waiting": self.preflight.waiting.get(aid),
+            })
+        jr = None if loop.j_now is None or not loop.j_opt_n else loop.j_now / loop.j_opt_n
+        deadline = self.preflight.deadline
+        return {"mission": self.m.display_name, "phase": phase, "t": round(now, 1), "iteration": loop.iteration,
+                "total": loop.total, "j": loop.j_now, "j_ratio": jr, "min_separation_m": loop.min_sep_m,
+                "active": int(fleet.active.sum()), "vehicles": rows, "events": self.events.items[-5:],
+                "rejected_other": self.links.rejected_count("other"),
+                "wait_left_s": None if deadline is None else max(0.0, round(deadline - time.monotonic(), 1))}
+
+    async def end(self, reason: str, action: str) -> bool:
+        return await end_flight(reason, action, self.fleet, self.targets, self.supervisor, self.supervisor.watchdog,
+                                self.events, self.clock, self.outcome)
+
+    def summary(self, res: dict[str, Any] | None, done: bool, wall_s: float) -> dict[str, Any]:
+        self.supervisor.update(self.clock.now())  # the last telemetry, not the last supervisor tick
+        return summary(self.m, res, dry_run=self.opts.dry_run, fleet=self.fleet, events=self.events,
+                       outcome=self.outcome, final_states=self.supervisor.final_states(),
+                       stalled=self.supervisor.stalled.is_set(), rejected=self.links.rejected_summary(),
+                       mission_s=self.clock.now(), sim_lost_s=self.sim.clock.lost_s if self.sim is not None else None,
+                       done=done, wall_s=wall_s)
+
+    async def close(self) -> None:
+        self.loop.cancel()
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await t
+        await self.links.close()
+        if self.sim is not None:
+            await self.sim.stop()
+        self.flog.close()
+
+
+async def _bring_up(f: Flight) -> list[int]:
+    """Links, tasks, preflight: the vehicles ready to take off."""
+    if f.opts.dry_run:
+        f.sim, urls = await start_simulator(f.fleet, f.clock, f.opts)
+    else:
+        urls = {a.id: a.url or "" for a in f.fleet.agents}
+    missing = [aid for aid, u in urls.items() if not u]
+    if missing:
+        raise FlightError([f"agent {aid}: no connection url in the mission" for aid in missing])
+    try:
+        await f.links.open(urls)
+        await f.links.open_forwarding()
+    except LinkError as e:
+        raise FlightError([str(e)]) from None
+    f.loop.start_preparing()  # beside the bring-up
+    f.start_tasks()
+    f.outcome.phase = "preflight"
+    return await f.preflight.run()
+
+
+async def _fly_mbc(f: Flight, flying: list[int]) -> dict[str, Any] | None:
+    """The MBC loop, raced against the watchdog: a stalled controller is cancelled, its record kept."""
+    f.events("mbc_start", vehicles=flying)
+    loop_task = asyncio.create_task(f.loop.run(flying), name="mbc-controller")
+    stall = asyncio.create_task(f.supervisor.stalled.wait(), name="watchdog")
+    res: dict[str, Any] | None = None
+    try:
+        await asyncio.wait({loop_task, stall}, return_when=asyncio.FIRST_COMPLETED)
+        if loop_task.done():
+            res = loop_task.result()
+        else:  # the controller stopped beating: cancel it, keep what it recorded
+            loop_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await loop_task
+            res = f.loop.result()
+    finally:
+        stall.cancel()
+        if not loop_task.done():
+            loop_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await loop_task
+        if res is None and f.loop.engine is not None:
+            res = f.loop.result()
+    return res
+
+
+async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], Any]:
+    """Fly a mission; returns its summary and the log directory.
+
+    Raises:
+        FlightError: the flight could not start (preflight, take-off) or every vehicle was lost.
+    """
+    if opts.dry_run and opts.speedup > MAVSDK_MAX_SPEEDUP and any(a.backend == "mavsdk" for a in mission.agent_list()):
+        log.warning("MAVSDK backend: the dry run runs at %gx instead of %gx (MAVSDK drops telemetry callbacks "
+                    "beyond that on this clock)", MAVSDK_MAX_SPEEDUP, opts.speedup)
+        opts = dataclasses.replace(opts, speedup=MAVSDK_MAX_SPEEDUP)
+    f = Flight(mission, opts)
+    outcome = f.outcome
+    t0 = time.monotonic()
+    loop = asyncio.get_running_loop()
+
+    def _stop(name: str) -> None:
+        if not outcome.stop.is_set():
+            outcome.stopped_by = name
+            log.warning("%s: stopping, every vehicle lands", name)
+            outcome.stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(sig, _stop, sig.name)
+    f.flog.keep_mission(mission)
+    landed = False
+    res: dict[str, Any] | None = None
+    failure: FlightError | None = None
+    took_off = False
+    flying: list[int] = []
+    try:
+        try:
+            ok = await _bring_up(f)
+            outcome.phase = "takeoff"
+            took_off = True
+            flying = await take_off(mission, opts, f.fleet, f.targets, f.events, f.clock, ok)
+        except FlightError as e:
+            failure = e
+        if failure is None:
+            res = await _fly_mbc(f, flying)
+        if failure is None or took_off:
+            # every end lands the vehicles: a partial take-off leaves none in the air
+            if failure is not None:
+                why = "take-off failed"
+            elif outcome.stop.is_set() or outcome.stopped_by == "operator":
+                why = "operator stop"
+            elif f.supervisor.stalled.is_set():
+                why = "controller stalled"
+            elif outcome.abort or res is None:
+                why = "error"
+            else:
+                why = ""
+            action = mission.end_action if not why else opts.stop_action or mission.stop_action
+            landed = await f.end(why or "end of mission", action)
+            outcome.phase = "done"
+        out = f.summary(res, landed, time.monotonic() - t0)
+        if failure is not None:
+            out["aborted"] = " ".join(failure.args[0]) if failure.args and isinstance(failure.args[0], list) else str(failure)
+        f.flog.write_summary(out)
+        if failure is not None:
+            raise failure
+        if outcome.abort:
+            raise FlightError([outcome.abort, f"log: {f.flog.dir}"])
+        return out, f.flog.dir
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.remove_signal_handler(sig)
+        await f.close()

@@ -1,0 +1,52 @@
+"""The two streams that keep vehicles under control, behind the controller's watchdog.
+
+- :func:`heartbeat`: the ground station's 1 Hz HEARTBEAT on every link (and through MAVSDK's
+  relays: MAVSDK's own heartbeat is a wall-clock second and does not stop when our controller
+  does).
+- :func:`setpoints`: every streamed vehicle's latest target at ``setpoint_rate_hz``, on an
+  absolute schedule (no drift; after a stall it resynchronises instead of bursting).
+
+Both go quiet while the watchdog says the controller stalled: the vehicles' own failsafes (data
+link, offboard loss) then act, as they would if the ground station died.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Any, Callable
+
+from ..link import LinkError
+from ..protocol import GCS_HEARTBEAT
+from ..states import Watchdog
+from ..vehicle import Clock
+from .context import Fleet, Targets
+
+__all__ = ("heartbeat", "setpoints")
+
+
+async def heartbeat(outputs: Callable[[], list[Any]], watchdog: Watchdog, clock: Clock) -> None:
+    """Send the GCS heartbeat on ``outputs()`` every mission second while the controller beats."""
+    while True:
+        if watchdog.healthy(clock.now()):
+            for out in outputs():
+                with contextlib.suppress(LinkError, OSError):
+                    out.send(GCS_HEARTBEAT)
+        await clock.sleep(1.0)
+
+
+async def setpoints(fleet: Fleet, targets: Targets, watchdog: Watchdog, clock: Clock, rate_hz: float) -> None:
+    """Stream ``targets`` to their vehicles at ``rate_hz`` while the controller beats."""
+    period = 1.0 / rate_hz
+    t_next = clock.now()
+    while True:
+        if watchdog.healthy(clock.now()):
+            for aid in list(targets.streaming):
+                t = targets.ned.get(aid)
+                if t is not None and aid not in fleet.lost:
+                    with contextlib.suppress(LinkError, OSError, ValueError):
+                        fleet.vehicles[aid].send_position_ned(*t)
+        t_next += period
+        now = clock.now()
+        if t_next < now - period:
+            t_next = now
+        await clock.sleep(t_next - now)
