@@ -11,8 +11,11 @@ import argparse
 import json
 import logging
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
+
+from .console import Progress
 
 __all__ = ("main",)
 
@@ -178,91 +181,6 @@ def _report_mission_error(err: Any) -> int:
     return EXIT_USAGE
 
 
-class _Progress:
-    """A rich progress bar on a terminal, plain lines at quarters otherwise."""
-
-    def __init__(self) -> None:
-        from rich.console import Console
-
-        self.console = Console(stderr=True)
-        self.live = self.console.is_terminal
-        self._bars: dict[str, Any] = {}
-        self._last: dict[str, int] = {}
-        self._progress: Any = None
-        if self.live:
-            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-            self._progress = Progress(
-                TextColumn("{task.description:<24}"),
-                BarColumn(),
-                TextColumn("{task.completed}/{task.total}"),
-                TimeElapsedColumn(),
-                console=self.console,
-                transient=True,
-            )
-
-    def __enter__(self) -> _Progress:
-        if self._progress is not None:
-            self._progress.__enter__()
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        if self._progress is not None:
-            self._progress.__exit__(*exc)
-
-    def __call__(self, label: str, done: int, total: int) -> None:
-        if self._progress is not None:
-            if label not in self._bars:
-                self._bars[label] = self._progress.add_task(label, total=total)
-            self._progress.update(self._bars[label], completed=done)
-            return
-        quarter = (4 * done) // total
-        if quarter > self._last.get(label, 0):
-            self._last[label] = quarter
-            print(f"{label}: {done}/{total}", file=sys.stderr, flush=True)
-
-
-def _fmt(v: Any, digits: int = 4) -> str:
-    if v is None:
-        return "not reached"
-    if isinstance(v, float):
-        return f"{v:.{digits}g}" if abs(v) < 1e4 else f"{v:.1f}"
-    return str(v)
-
-
-def _metrics_table(summary: dict[str, Any]) -> Any:
-    from rich.table import Table
-
-    t = Table(title=f"{summary['mission']}: {summary['variant'].upper()} {summary['dimension']}D, "
-                    f"{summary['agents']} agents, {summary['iterations']} it., seed {summary['seed']}")
-    t.add_column("metric")
-    t.add_column("value", justify="right")
-    rows = [
-        ("J final / J_opt", _fmt(summary["j_ratio"], 5)),
-        ("J final [m^2]", _fmt(summary["j_final"], 6)),
-        ("J_opt [m^2]", _fmt(summary["j_opt"], 6)),
-        ("converged within 5 % at iteration", _fmt(summary["converged_iteration_5pct"])),
-        ("converged within 1 % at iteration", _fmt(summary["converged_iteration_1pct"])),
-        ("Lloyd (same caps) within 5 % at", _fmt(summary["lloyd_converged_iteration_5pct"])),
-        ("mean path per agent [m]", _fmt(summary["mean_path_m"], 5)),
-        ("straight-line bound [m]", _fmt(summary["path_lower_bound_m"], 5)),
-        ("path / bound", _fmt(summary["path_ratio"], 4)),
-        ("wall time [s]", _fmt(summary["wall_s"], 3)),
-        ("per iteration [ms]", _fmt(summary["per_iteration_ms"], 3)),
-        ("min separation [m]", _fmt(summary["min_separation_m"], 4)),
-        ("separation violations", _fmt(summary["separation_violations"])),
-        ("obstacle violations", _fmt(summary["obstacle_violations"])),
-        ("geofence violations", _fmt(summary["geofence_violations"])),
-    ]
-    if summary.get("climb_iterations"):
-        rows.insert(3, ("climb before coverage [iterations]", _fmt(summary["climb_iterations"])))
-    from rich.markup import escape
-
-    for k, v in rows:
-        t.add_row(escape(k), v)
-    return t
-
-
 def cmd_plan(args: argparse.Namespace) -> int:
     from .mission import MissionError
 
@@ -270,10 +188,10 @@ def cmd_plan(args: argparse.Namespace) -> int:
         mission = _load(args.mission)
     except MissionError as err:
         return _report_mission_error(err)
-    from .planner import run_plan, summary
+    from .planner import metrics_table, run_plan, summary
 
     out = Path(args.out) if args.out else Path("plans") / mission.display_name
-    with _Progress() as prog:
+    with Progress() as prog:
         result = run_plan(mission, seed=args.seed, reference=not args.no_reference, progress=prog)
     summ = summary(result)
     try:
@@ -293,7 +211,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         from rich.console import Console
 
         con = Console()
-        con.print(_metrics_table(summ))
+        con.print(metrics_table(summ))
         con.print(f"wrote {', '.join(str(p) for p in written)}")
     unsafe = summ["separation_violations"] or summ["obstacle_violations"] or summ["geofence_violations"]
     if unsafe:
@@ -391,21 +309,13 @@ def cmd_fly(args: argparse.Namespace) -> int:
         return EXIT_OPERATOR_STOP if lines and str(lines[0]).startswith("stopped by") else EXIT_FAILED
     from rich.console import Console
 
+    from .flight.record import summary_lines
+
     con = Console()
-    summary.setdefault("per_iteration_ms", None)
-    keys = ("j_ratio", "converged_iteration_5pct", "mean_path_m", "path_ratio", "min_separation_m",
-            "separation_violations", "obstacle_violations", "geofence_violations", "end_action", "end_action_done", "landed_all", "wall_s")
-    for k in keys:
-        con.print(f"{k}: {_fmt(summary.get(k))}")
-    # telemetry that came before a vehicle's first heartbeat is dropped as a matter of course: not shown
-    shown = {who: {why: n for why, n in c.items() if why != "before_heartbeat"} for who, c in (summary.get("rejected") or {}).items()}
-    if any(shown.values()):
-        con.print("rejected: " + "; ".join(f"{who}: " + ", ".join(f"{why} {n}" for why, n in c.items())
-                                            for who, c in shown.items() if c))
-    if summary.get("stopped_by"):
-        con.print(f"stopped by: {summary['stopped_by']}" + (f" ({summary['stop_detail']})" if summary.get("stop_detail") else ""))
-    con.print(f"log: {logdir}")
-    ok = summary.get("end_action_done") and not (summary["separation_violations"] or summary["obstacle_violations"] or summary["geofence_violations"])
+    for line in summary_lines(summary, logdir):
+        con.print(line)
+    unsafe = summary["separation_violations"] or summary["obstacle_violations"] or summary["geofence_violations"]
+    ok = summary.get("end_action_done") and not unsafe
     if summary.get("stopped_by") and ok:
         return EXIT_OPERATOR_STOP
     return EXIT_OK if ok else EXIT_FAILED
@@ -470,7 +380,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.seeds < 1 or any(n < 1 for n in args.agents):
         print("error: --seeds and --agents must be positive", file=sys.stderr)
         return EXIT_USAGE
-    with _Progress() as prog:
+    with Progress() as prog:
         md, files = run_compare(args.agents, args.seeds, Path(args.out), base=base, progress=prog)
     print(md)
     print(f"wrote {', '.join(str(f) for f in files)}")
@@ -508,6 +418,9 @@ def cmd_setup_signing(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(e, file=sys.stderr)
         return EXIT_USAGE
+    if key is None:  # --signing-key is required: never reached
+        print("error: setup-signing needs --signing-key", file=sys.stderr)
+        return EXIT_USAGE
     result = asyncio.run(setup_signing(mission, key, timeout_s=args.timeout))
     for aid, what in result.items():
         print(f"vehicle {aid}: {what}")
@@ -515,7 +428,7 @@ def cmd_setup_signing(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from .replay import LogError, build_report, load_log, plot_report, scan_tlog
+    from .replay import LogError, build_report, load_log, plot_report, print_report, scan_tlog
 
     try:
         flog = load_log(args.logdir)
@@ -558,53 +471,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(rep, indent=1, default=float))
         return EXIT_OK
-    _print_report(flog, rep, files)
+    print_report(flog, rep, files)
     return EXIT_OK
-
-
-def _print_report(flog: Any, rep: dict[str, Any], files: list[Path]) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    con = Console()
-    con.print(f"[bold]{rep.get('mission', '?')}[/bold]  {flog.path}")
-    con.print(f"log: {rep['end']}" + (f", {rep['iterations']} of {rep.get('planned_iterations')} iterations"
-                                      if rep.get("planned_iterations") else ""))
-    for p in rep["problems"]:
-        con.print(f"[yellow]note:[/yellow] {p}")
-    m = rep.get("metrics")
-    if m:
-        t = Table(title="metrics rebuilt from the log")
-        t.add_column("metric")
-        t.add_column("value", justify="right")
-        for k in ("j_ratio", "converged_iteration_5pct", "converged_iteration_1pct", "mean_path_m", "path_ratio",
-                  "min_separation_m", "separation_violations", "obstacle_violations", "geofence_violations"):
-            t.add_row(k, _fmt(m.get(k)))
-        con.print(t)
-        if flog.summary:
-            differ = [k for k, v in m.items() if k in flog.summary and flog.summary[k] != v]
-            con.print("identical to summary.json" if not differ else f"[yellow]differs from summary.json:[/yellow] {', '.join(differ)}")
-    if rep.get("vehicles"):
-        t = Table(title="per vehicle")
-        for c in ("id", "tracking mean [m]", "p95", "max", "path [m]", "active at end", "final state"):
-            t.add_column(c, justify="right")
-        for v in rep["vehicles"]:
-            t.add_row(str(v["id"]), _fmt(v["tracking_mean_m"], 3), _fmt(v["tracking_p95_m"], 3), _fmt(v["tracking_max_m"], 3),
-                      f"{v['path_m']:.1f}", "yes" if v["active_at_end"] else "no", str(v.get("final_state") or "-"))
-        con.print(t)
-    events = rep.get("events") or []
-    if events:
-        con.print(f"events ({len(events)}):")
-        for e in events[:12]:
-            con.print(f"  {e.get('t', 0):8.1f}  {e.get('event')}  " + " ".join(f"{k}={v}" for k, v in e.items() if k not in ("t", "event")))
-        if len(events) > 12:
-            con.print(f"  ... {len(events) - 12} more in report.json")
-    if rep.get("tlog"):
-        tl = rep["tlog"]
-        con.print(f"flight.tlog: {sum(tl['packets_by_sysid'].values())} packets, by system id {tl['packets_by_sysid']}"
-                  + (f", {tl['bad_frames']} bad frames" if tl["bad_frames"] else ""))
-    if files:
-        con.print("wrote " + ", ".join(str(f) for f in files))
 
 
 def _replay_to(args: argparse.Namespace, flog: Any) -> int:
@@ -641,9 +509,8 @@ def _replay_to(args: argparse.Namespace, flog: Any) -> int:
 
 def _replay_refly(args: argparse.Namespace, flog: Any) -> int:
     from rich.console import Console
-    from rich.table import Table
 
-    from .replay import LogError, refly
+    from .replay import LogError, refly, refly_table
 
     model: dict[str, float] = {}
     for item in args.model:
@@ -669,24 +536,16 @@ def _replay_refly(args: argparse.Namespace, flog: Any) -> int:
     if args.json:
         print(json.dumps(res, indent=1))
         return EXIT_OK
-    t = Table(title=f"re-flown with the recorded set-points (wind {list(args.wind)} m/s NED"
-                    + (f", {model}" if model else "") + "): model vs recorded")
-    for c in ("vehicle", "from [s]", "to [s]", "set-points", "RMS [m]", "max [m]", "at the end [m]"):
-        t.add_column(c, justify="right")
-    for v in res["vehicles"]:
-        t.add_row(str(v["id"]), f"{v['from_s']:.1f}", f"{v['to_s']:.1f}", str(v["setpoints"]), f"{v['rms_m']:.2f}",
-                  f"{v['max_m']:.2f}", f"{v['final_m']:.2f}")
     con = Console()
-    con.print(t)
+    con.print(refly_table(res, args.wind, model))
     con.print(f"wrote {out / 'refly.json'}")
     return EXIT_OK
 
 
 def cmd_logs(args: argparse.Namespace) -> int:
     from rich.console import Console
-    from rich.table import Table
 
-    from .replay import list_runs
+    from .replay import list_runs, runs_table
 
     if not Path(args.dir).is_dir():
         print(f"error: {args.dir}: no such folder", file=sys.stderr)
@@ -698,13 +557,7 @@ def cmd_logs(args: argparse.Namespace) -> int:
     if not rows:
         print(f"no runs in {args.dir}")
         return EXIT_OK
-    t = Table(title=f"runs in {args.dir}")
-    for c in ("run", "mission", "agents", "iterations", "duration [s]", "outcome"):
-        t.add_column(c)
-    for r in rows:
-        t.add_row(r["run"], str(r["mission"]), str(r["agents"] or "-"), str(r["iterations"] or "-"),
-                  "-" if r["duration_s"] is None else f"{r['duration_s']:.1f}", r["outcome"])
-    Console().print(t)
+    Console().print(runs_table(rows, args.dir))
     return EXIT_OK
 
 

@@ -9,13 +9,15 @@ returns the history and the metrics (:class:`PlanResult`); :func:`summary` makes
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from . import __version__
+from .console import fmt
 from .engine import Engine, altitude_targets, build_grid
 from .metrics import (
     JOpt,
@@ -28,7 +30,7 @@ from .metrics import (
 )
 from .mission import Mission
 
-__all__ = ("PlanResult", "RunTrace", "final_j", "history_metrics", "run_plan", "run_trace", "summary")
+__all__ = ("PlanResult", "RunTrace", "final_j", "history_metrics", "metrics_table", "run_plan", "run_trace", "summary")
 
 FloatArray = NDArray[np.float64]
 Progress = Callable[[str, int, int], None]
@@ -272,3 +274,34 @@ def summary(result: PlanResult) -> dict[str, Any]:
     }
     head.update(result.metrics)
     return head
+
+
+PLAN_TABLE = (
+    ("J final / J_opt", "j_ratio", 5), ("J final [m^2]", "j_final", 6), ("J_opt [m^2]", "j_opt", 6),
+    ("converged within 5 % at iteration", "converged_iteration_5pct", 4),
+    ("converged within 1 % at iteration", "converged_iteration_1pct", 4),
+    ("Lloyd (same caps) within 5 % at", "lloyd_converged_iteration_5pct", 4),
+    ("mean path per agent [m]", "mean_path_m", 5), ("straight-line bound [m]", "path_lower_bound_m", 5),
+    ("path / bound", "path_ratio", 4), ("wall time [s]", "wall_s", 3), ("per iteration [ms]", "per_iteration_ms", 3),
+    ("min separation [m]", "min_separation_m", 4), ("separation violations", "separation_violations", 4),
+    ("obstacle violations", "obstacle_violations", 4), ("geofence violations", "geofence_violations", 4),
+)
+"""The rows of the table ``plan`` prints: (label, summary key, significant digits)."""
+
+
+def metrics_table(summary: dict[str, Any]) -> Any:
+    """The plan's summary as a rich table (what ``mbc-gcs plan`` prints)."""
+    from rich.table import Table
+
+    t = Table(title=f"{summary['mission']}: {summary['variant'].upper()} {summary['dimension']}D, "
+                    f"{summary['agents']} agents, {summary['iterations']} it., seed {summary['seed']}")
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    rows = [(label, fmt(summary[key], digits)) for label, key, digits in PLAN_TABLE]
+    if summary.get("climb_iterations"):
+        rows.insert(3, ("climb before coverage [iterations]", fmt(summary["climb_iterations"])))
+    from rich.markup import escape
+
+    for k, v in rows:
+        t.add_row(escape(k), v)
+    return t

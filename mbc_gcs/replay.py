@@ -13,17 +13,22 @@ import hashlib
 import json
 import math
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
+from .console import fmt
 from .link import MAVLINK_V2, frame_size
 from .mission import Mission, MissionError, load_mission
 from .protocol import mavlink
 
-__all__ = ("FlightLog", "LogError", "list_runs", "load_log", "log_metrics", "scan_tlog", "verify")
+__all__ = (
+    "FlightLog", "LogError", "list_runs", "load_log", "log_metrics", "print_report", "refly_table", "runs_table", "scan_tlog",
+    "verify",
+)
 
 class LogError(Exception):
     """The directory is not a flight log at all."""
@@ -223,6 +228,7 @@ def iter_tlog(data: bytes) -> Iterator[tuple[float, int, int, bytes]]:
             t = us * 1e-6
             if last_t is None or abs(t - last_t) < 86400.0:
                 last_t = t
+                # header byte offsets (MAVLink 2: sysid 5, msgid 7-9; MAVLink 1: sysid 3, msgid 5): pymavlink names none
                 if data[i + 8] == MAVLINK_V2:
                     sysid, msgid = data[i + 13], data[i + 15] | data[i + 16] << 8 | data[i + 17] << 16
                 else:
@@ -233,7 +239,10 @@ def iter_tlog(data: bytes) -> Iterator[tuple[float, int, int, bytes]]:
         i += 1
 
 
-def scan_tlog(path: str | Path, decode: set[int] | frozenset[int] = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_STATUSTEXT})) -> dict[str, Any]:
+_EVENT_IDS = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_STATUSTEXT})
+
+
+def scan_tlog(path: str | Path, decode: set[int] | frozenset[int] = _EVENT_IDS) -> dict[str, Any]:
     """Count a tlog's packets per system id and decode only the message ids in ``decode``
     (default HEARTBEAT and STATUSTEXT); bad frames (a CRC that does not match) are counted."""
     from pymavlink.dialects.v20 import ardupilotmega as apm
@@ -288,7 +297,7 @@ def tlog_events(scan: dict[str, Any], gcs_sysid: int = 255) -> list[dict[str, An
 # -- the run list --------------------------------------------------------------------------------
 def list_runs(root: str | Path) -> list[dict[str, Any]]:
     """The runs under ``root`` (a logs/ directory), oldest first: a row each."""
-    rows = []
+    rows: list[dict[str, Any]] = []
     base = Path(root)
     if not base.is_dir():
         return rows
@@ -367,7 +376,8 @@ def build_report(log: FlightLog, scan: dict[str, Any] | None = None) -> dict[str
         rep["t"] = t.tolist()
         rep["separation_m"] = sep.tolist()
         rep["j"] = [float(r["j"]) + float(r["j_alt"]) for r in log.records]
-        rep["tracking_m"] = np.where(np.isfinite(err), err, None).tolist() if len(err) else []
+        errs = np.asarray(err, dtype=float)
+        rep["tracking_m"] = [[float(e) if math.isfinite(e) else None for e in row] for row in errs] if len(err) else []
         per = []
         for k, aid in enumerate(ids):
             e = err[:, k] if len(err) else np.array([])
@@ -548,7 +558,8 @@ def refly(log: FlightLog, wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
     def boot_at(v: int, wall: np.ndarray) -> np.ndarray:
         w = np.array([p[0] for p in pos[v]])
         b = np.array([p[1] for p in pos[v]])
-        return np.interp(wall, w, b)
+        at: np.ndarray = np.interp(wall, w, b)
+        return at
 
     n = len(ids)
     spt = [boot_at(v, np.array([t for t, _ in sp[v]])) for v in ids]
@@ -601,3 +612,76 @@ def refly(log: FlightLog, wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
                      "setpoints": len(spt[k]), "rms_m": float(np.sqrt(np.mean(d**2))), "max_m": float(d.max()),
                      "final_m": float(d[-1])})
     return {"vehicles": rows, "wind_ned": list(wind_ned), "rate_hz": rate_hz, "model": dict(model or {})}
+
+
+def print_report(flog: FlightLog, rep: dict[str, Any], files: list[Path]) -> None:
+    """What ``mbc-gcs replay LOGDIR`` prints: the metrics rebuilt from the log, per vehicle, events, the tlog."""
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    con.print(f"[bold]{rep.get('mission', '?')}[/bold]  {flog.path}")
+    con.print(f"log: {rep['end']}" + (f", {rep['iterations']} of {rep.get('planned_iterations')} iterations"
+                                      if rep.get("planned_iterations") else ""))
+    for p in rep["problems"]:
+        con.print(f"[yellow]note:[/yellow] {p}")
+    m = rep.get("metrics")
+    if m:
+        t = Table(title="metrics rebuilt from the log")
+        t.add_column("metric")
+        t.add_column("value", justify="right")
+        for k in ("j_ratio", "converged_iteration_5pct", "converged_iteration_1pct", "mean_path_m", "path_ratio",
+                  "min_separation_m", "separation_violations", "obstacle_violations", "geofence_violations"):
+            t.add_row(k, fmt(m.get(k)))
+        con.print(t)
+        if flog.summary:
+            differ = [k for k, v in m.items() if k in flog.summary and flog.summary[k] != v]
+            con.print("identical to summary.json" if not differ else f"[yellow]differs from summary.json:[/yellow] {', '.join(differ)}")
+    if rep.get("vehicles"):
+        t = Table(title="per vehicle")
+        for c in ("id", "tracking mean [m]", "p95", "max", "path [m]", "active at end", "final state"):
+            t.add_column(c, justify="right")
+        for v in rep["vehicles"]:
+            t.add_row(str(v["id"]), fmt(v["tracking_mean_m"], 3), fmt(v["tracking_p95_m"], 3), fmt(v["tracking_max_m"], 3),
+                      f"{v['path_m']:.1f}", "yes" if v["active_at_end"] else "no", str(v.get("final_state") or "-"))
+        con.print(t)
+    events = rep.get("events") or []
+    if events:
+        con.print(f"events ({len(events)}):")
+        for e in events[:12]:
+            con.print(f"  {e.get('t', 0):8.1f}  {e.get('event')}  " + " ".join(f"{k}={v}" for k, v in e.items() if k not in ("t", "event")))
+        if len(events) > 12:
+            con.print(f"  ... {len(events) - 12} more in report.json")
+    if rep.get("tlog"):
+        tl = rep["tlog"]
+        con.print(f"flight.tlog: {sum(tl['packets_by_sysid'].values())} packets, by system id {tl['packets_by_sysid']}"
+                  + (f", {tl['bad_frames']} bad frames" if tl["bad_frames"] else ""))
+    if files:
+        con.print("wrote " + ", ".join(str(f) for f in files))
+
+
+def refly_table(res: dict[str, Any], wind_ned: Any, model: dict[str, float]) -> Any:
+    """``replay --refly``'s result as a rich table: the model against the recorded flight."""
+    from rich.table import Table
+
+    t = Table(title=f"re-flown with the recorded set-points (wind {list(wind_ned)} m/s NED"
+                    + (f", {model}" if model else "") + "): model vs recorded")
+    for c in ("vehicle", "from [s]", "to [s]", "set-points", "RMS [m]", "max [m]", "at the end [m]"):
+        t.add_column(c, justify="right")
+    for v in res["vehicles"]:
+        t.add_row(str(v["id"]), f"{v['from_s']:.1f}", f"{v['to_s']:.1f}", str(v["setpoints"]), f"{v['rms_m']:.2f}",
+                  f"{v['max_m']:.2f}", f"{v['final_m']:.2f}")
+    return t
+
+
+def runs_table(rows: list[dict[str, Any]], folder: str) -> Any:
+    """``mbc-gcs logs``: the runs of a folder (:func:`list_runs`) as a rich table."""
+    from rich.table import Table
+
+    t = Table(title=f"runs in {folder}")
+    for c in ("run", "mission", "agents", "iterations", "duration [s]", "outcome"):
+        t.add_column(c)
+    for r in rows:
+        t.add_row(r["run"], str(r["mission"]), str(r["agents"] or "-"), str(r["iterations"] or "-"),
+                  "-" if r["duration_s"] is None else f"{r['duration_s']:.1f}", r["outcome"])
+    return t

@@ -14,16 +14,15 @@ from __future__ import annotations
 
 import asyncio
 import time
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from ..frames import enu_to_geodetic
 from ..ingest import Bindings
-from ..mission import Mission
 from ..protocol import mavlink
 from ..vehicle import Clock, CommandError
-from .context import Events, Fleet, Outcome, Targets
+from .context import Fleet, FlightContext
 from .ingress import Links
 from .options import GCS_SYSID, GCS_SYSID_PARAMS, STREAMS_HZ, FlightError, FlightOptions
 
@@ -58,16 +57,10 @@ async def start_simulator(fleet: Fleet, clock: Clock, opts: FlightOptions) -> tu
 class Preflight:
     """The wait for ready vehicles before take-off."""
 
-    def __init__(self, mission: Mission, opts: FlightOptions, fleet: Fleet, links: Links, events: Events,
-                 clock: Clock, outcome: Outcome, say: Callable[[str], None]) -> None:
-        self.m = mission
-        self.opts = opts
-        self.fleet = fleet
+    def __init__(self, ctx: FlightContext, links: Links) -> None:
+        self.m, self.opts, self.fleet, self.clock, self.events = ctx.mission, ctx.opts, ctx.fleet, ctx.clock, ctx.events
+        self.outcome, self.say = ctx.outcome, ctx.say
         self.links = links
-        self.events = events
-        self.clock = clock
-        self.outcome = outcome
-        self.say = say
         self.waiting: dict[int, str] = {}
         """What each vehicle not yet ready waits for (the dashboard shows it)."""
         self.deadline: float | None = None
@@ -193,8 +186,10 @@ class Preflight:
 
     def _never_ready(self, aid: int, why: str) -> str:
         """The reason a vehicle is not flown, with what to check for a missing heartbeat."""
+        if why.startswith("a position"):
+            return f"outside the geofence {why[why.index('('):]}"
         if why != "heartbeat":
-            return f"not ready (still waiting for {why})" if not why.startswith("a position") else f"outside the geofence {why[why.index('('):]}"
+            return f"not ready (still waiting for {why})"
         url = next((a.url for a in self.fleet.agents if a.id == aid), None)
         link = self.links.links.get(url or "")
         tried = link.describe() if link is not None else (url or "no url")
@@ -205,16 +200,16 @@ class Preflight:
                 f"there; a listening URL needs the vehicle to send there), and the firewall")
 
 
-async def take_off(mission: Mission, opts: FlightOptions, fleet: Fleet, targets: Targets, events: Events,
-                   clock: Clock, ok: list[int]) -> list[int]:
+async def take_off(ctx: FlightContext, ok: list[int]) -> list[int]:
     """Take off every vehicle in ``ok`` and hand it to the set-point stream in OFFBOARD / GUIDED;
     returns the ones that made it.
 
     Raises:
         FlightError: fewer than ``min_agents`` (default: all) took off.
     """
-    dim2 = mission.controller.dimension == 2
-    alt = mission.altitude.target_m if dim2 else opts.takeoff_alt_m
+    fleet, targets, events, clock = ctx.fleet, ctx.targets, ctx.events, ctx.clock
+    dim2 = ctx.mission.controller.dimension == 2
+    alt = ctx.mission.altitude.target_m if dim2 else ctx.opts.takeoff_alt_m
 
     async def one(aid: int) -> int | None:
         veh = fleet.vehicles[aid]
@@ -259,6 +254,6 @@ async def take_off(mission: Mission, opts: FlightOptions, fleet: Fleet, targets:
 
     results = await asyncio.gather(*(one(aid) for aid in ok))
     flying = [aid for aid in results if aid is not None]
-    if len(flying) < (opts.min_agents or len(fleet.ids)):
+    if len(flying) < (ctx.opts.min_agents or len(fleet.ids)):
         raise FlightError([f"only {len(flying)} of {len(fleet.ids)} vehicles took off"])
     return flying

@@ -8,6 +8,8 @@
 - :class:`Targets`: the set-point each streamed vehicle is sent, and which vehicles are streamed.
 - :class:`Outcome`: how the flight is ending: the stop request (Ctrl-C, SIGTERM), who stopped
   it, why it aborted, the end action taken.
+- :class:`FlightContext`: the mission, the options, the clock and the four above, handed to
+  every part as one argument.
 
 The parts (bring-up, streams, supervisor, MBC loop, end action, flight log) each take the pieces
 they read and write; none reaches into another part.
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,9 +30,9 @@ from ..link import Link
 from ..mission import AgentSpec, Mission
 from ..telemetry import TelemetryCache
 from ..vehicle import Clock
-from .options import GCS_SYSID
+from .options import GCS_SYSID, FlightOptions
 
-__all__ = ("Events", "Fleet", "Outcome", "Targets")
+__all__ = ("Events", "Fleet", "FlightContext", "Outcome", "Targets")
 
 log = logging.getLogger("mbc_gcs").getChild("flight")
 
@@ -126,3 +129,20 @@ class Outcome:
     final_action: str | None = None
     phase: str = "starting"
     """starting, preflight, takeoff, mbc, landing / holding, done."""
+
+
+@dataclass
+class FlightContext:
+    """What every part of a flight reads or writes: the mission, the options, the mission clock,
+    and the shared state (events, fleet, targets, outcome). The parts get this and, where they
+    need one, another part; they never reach into each other's attributes otherwise."""
+
+    mission: Mission
+    opts: FlightOptions
+    clock: Clock
+    events: Events
+    fleet: Fleet
+    targets: Targets
+    outcome: Outcome
+    say: Callable[[str], None]
+    """Lines for the operator (links, what each vehicle waits for)."""

@@ -11,9 +11,9 @@ from __future__ import annotations
 import asyncio
 
 from ..link import LinkError
-from ..states import LANDING_MODES, Watchdog
-from ..vehicle import Clock, CommandError
-from .context import Events, Fleet, Outcome, Targets
+from ..states import LANDING_MODES
+from ..vehicle import CommandError
+from .context import FlightContext
 from .supervisor import Supervisor
 
 __all__ = ("end_flight",)
@@ -23,17 +23,17 @@ LAND_WAIT_S = 600.0
 """How long the landing is watched before the flight gives up waiting [mission s]."""
 
 
-async def end_flight(reason: str, action: str, fleet: Fleet, targets: Targets, supervisor: Supervisor,
-                     watchdog: Watchdog, events: Events, clock: Clock, outcome: Outcome) -> bool:
+async def end_flight(ctx: FlightContext, supervisor: Supervisor, reason: str, action: str) -> bool:
     """End the flight: ``land`` in place, ``rtl`` (return and land) or ``hold``.
 
     Returns whether every reachable vehicle is on the ground and disarmed (for ``hold``:
     whether every one is holding).
     """
+    fleet, targets, events, clock, outcome = ctx.fleet, ctx.targets, ctx.events, ctx.clock, ctx.outcome
     events("end_action", action=action, reason=reason)
     outcome.final_action = action
     outcome.phase = "landing" if action != "hold" else "holding"
-    watchdog.disarm()
+    supervisor.watchdog.disarm()
     todo = fleet.reachable()
     for aid in todo:
         supervisor.machines[aid].request(action)

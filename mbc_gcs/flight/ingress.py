@@ -13,18 +13,17 @@ from __future__ import annotations
 import contextlib
 import math
 from collections import Counter
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from ..ingest import CHECKS, Bindings, PositionGate
 from ..link import Link, LinkError, MavCodec, create_link
-from ..mission import Mission
 from ..telemetry import VehicleTelemetry
-from ..vehicle import Clock, MavlinkVehicle
-from .context import Events, Fleet
-from .options import GCS_COMPID, GCS_SYSID, FlightError, FlightOptions
-from .record import FlightLog
+from ..vehicle import MavlinkVehicle
+from .context import FlightContext
+from .options import GCS_COMPID, GCS_SYSID, FlightError
+from .record import FlightRecorder
 
 __all__ = ("Links",)
 
@@ -32,17 +31,14 @@ __all__ = ("Links",)
 class Links:
     """Every link of a flight and the checks at its door."""
 
-    def __init__(self, mission: Mission, fleet: Fleet, clock: Clock, events: Events, flog: FlightLog,
-                 opts: FlightOptions, say: Callable[[str], None]) -> None:
-        self.fleet = fleet
-        self.clock = clock
-        self.opts = opts
+    def __init__(self, ctx: FlightContext, flog: FlightRecorder) -> None:
+        self.fleet, self.clock, self.opts, self.say = ctx.fleet, ctx.clock, ctx.opts, ctx.say
         self.flog = flog
-        self.say = say
-        self.bindings = Bindings(accept=frozenset(fleet.ids), gcs_sysid=GCS_SYSID,
+        events = ctx.events
+        self.bindings = Bindings(accept=frozenset(ctx.fleet.ids), gcs_sysid=GCS_SYSID,
                                  on_event=lambda kind, info: events(f"link_{kind}", **info))
-        fence = mission.geofence_box()
-        starts = fleet.starts()
+        fence = ctx.mission.geofence_box()
+        starts = ctx.fleet.starts()
         # a vehicle's local origin is near its start; nothing flies farther than the fence allows
         reach = float(np.linalg.norm(np.asarray(fence.max) - np.asarray(fence.min))) + float(np.abs(starts).max(initial=0.0))
         self.gate = PositionGate(envelope_m=reach + 1000.0)

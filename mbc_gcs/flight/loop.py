@@ -20,12 +20,9 @@ from scipy.spatial.distance import pdist
 
 from ..engine import Engine
 from ..metrics import j_opt
-from ..mission import Mission
 from ..states import LagDetector
-from ..vehicle import Clock
-from .context import Events, Fleet, Outcome, Targets
-from .options import FlightOptions
-from .record import FlightLog
+from .context import FlightContext
+from .record import FlightRecorder
 from .supervisor import Supervisor
 
 __all__ = ("MbcLoop",)
@@ -39,18 +36,13 @@ _HOW = {
 class MbcLoop:
     """The controller. Keeps its history so a cancelled loop still has a record."""
 
-    def __init__(self, mission: Mission, opts: FlightOptions, fleet: Fleet, targets: Targets, events: Events,
-                 clock: Clock, flog: FlightLog, outcome: Outcome, supervisor: Supervisor) -> None:
-        self.m = mission
-        self.opts = opts
-        self.fleet = fleet
-        self.targets = targets
-        self.events = events
-        self.clock = clock
+    def __init__(self, ctx: FlightContext, flog: FlightRecorder, supervisor: Supervisor) -> None:
+        self.m, self.opts, self.fleet, self.clock, self.events = ctx.mission, ctx.opts, ctx.fleet, ctx.clock, ctx.events
+        self.targets, self.outcome = ctx.targets, ctx.outcome
         self.flog = flog
-        self.outcome = outcome
         self.supervisor = supervisor
-        self.total = opts.iterations or mission.controller.iterations
+        fleet = ctx.fleet
+        self.total = ctx.opts.iterations or ctx.mission.controller.iterations
         self.iteration = 0
         self.j_now: float | None = None
         self.j_opt_n: float | None = None

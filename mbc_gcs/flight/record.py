@@ -7,10 +7,11 @@ from __future__ import annotations
 import json
 import shutil
 from contextlib import suppress
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from ..console import fmt
 from ..engine import Engine
 from ..metrics import j_opt
 from ..mission import Mission
@@ -19,14 +20,14 @@ from ..tlog import TlogWriter
 from .context import Events, Fleet, Outcome
 from .options import REJECTED_TLOG_MAX_BYTES
 
-__all__ = ("FlightLog", "summary")
+__all__ = ("FlightRecorder", "summary", "summary_lines")
 
 
-class FlightLog:
+class FlightRecorder:
     """The log directory ``logs/<UTC stamp>-<mission>`` and the files written while flying."""
 
     def __init__(self, logs: Path, mission: Mission) -> None:
-        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
         self.dir = logs / f"{stamp}-{mission.display_name}"
         self.dir.mkdir(parents=True, exist_ok=True)
         self.tlog = TlogWriter(self.dir / "flight.tlog")
@@ -101,3 +102,23 @@ def summary(mission: Mission, res: dict[str, Any] | None, *, dry_run: bool, flee
         "events": events.items, "source": "telemetry",
     })
     return out
+
+
+SUMMARY_KEYS = ("j_ratio", "converged_iteration_5pct", "mean_path_m", "path_ratio", "min_separation_m",
+                "separation_violations", "obstacle_violations", "geofence_violations", "end_action", "end_action_done",
+                "landed_all", "wall_s")
+"""What ``mbc-gcs fly`` prints of summary.json."""
+
+
+def summary_lines(out: dict[str, Any], logdir: Path) -> list[str]:
+    """The lines ``mbc-gcs fly`` prints at the end: the key figures, what was rejected, who stopped it, the log."""
+    lines = [f"{k}: {fmt(out.get(k))}" for k in SUMMARY_KEYS]
+    # telemetry that came before a vehicle's first heartbeat is dropped as a matter of course: not shown
+    shown = {who: {why: n for why, n in c.items() if why != "before_heartbeat"} for who, c in (out.get("rejected") or {}).items()}
+    if any(shown.values()):
+        lines.append("rejected: " + "; ".join(f"{who}: " + ", ".join(f"{why} {n}" for why, n in c.items())
+                                              for who, c in shown.items() if c))
+    if out.get("stopped_by"):
+        lines.append(f"stopped by: {out['stopped_by']}" + (f" ({out['stop_detail']})" if out.get("stop_detail") else ""))
+    lines.append(f"log: {logdir}")
+    return lines

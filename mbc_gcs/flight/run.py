@@ -24,12 +24,12 @@ from ..link import LinkError
 from ..mission import Mission
 from ..vehicle import Clock
 from .bringup import Preflight, start_simulator, take_off
-from .context import Events, Fleet, Outcome, Targets
+from .context import Events, Fleet, FlightContext, Outcome, Targets
 from .end import end_flight
 from .ingress import Links
 from .loop import MbcLoop
 from .options import MAVSDK_MAX_SPEEDUP, FlightError, FlightOptions
-from .record import FlightLog, summary
+from .record import FlightRecorder, summary
 from .streams import heartbeat, setpoints
 from .supervisor import Supervisor
 
@@ -44,18 +44,14 @@ class Flight:
     def __init__(self, mission: Mission, opts: FlightOptions) -> None:
         self.m = mission
         self.opts = opts
-        self.clock = Clock(opts.speedup if opts.dry_run else 1.0)
-        self.events = Events(self.clock)
-        self.fleet = Fleet(mission)
-        self.targets = Targets()
-        self.outcome = Outcome()
-        self.flog = FlightLog(opts.logs, mission)
-        self.links = Links(mission, self.fleet, self.clock, self.events, self.flog, opts, self.say)
-        self.supervisor = Supervisor(mission, self.fleet, self.targets, self.events, self.clock, self.links.gate,
-                                     self.links.watcher_commands)
-        self.preflight = Preflight(mission, opts, self.fleet, self.links, self.events, self.clock, self.outcome, self.say)
-        self.loop = MbcLoop(mission, opts, self.fleet, self.targets, self.events, self.clock, self.flog, self.outcome,
-                            self.supervisor)
+        clock = Clock(opts.speedup if opts.dry_run else 1.0)
+        ctx = self.ctx = FlightContext(mission, opts, clock, Events(clock), Fleet(mission), Targets(), Outcome(), self.say)
+        self.clock, self.events, self.fleet, self.targets, self.outcome = clock, ctx.events, ctx.fleet, ctx.targets, ctx.outcome
+        self.flog = FlightRecorder(opts.logs, mission)
+        self.links = Links(ctx, self.flog)
+        self.supervisor = Supervisor(ctx, self.links.gate, self.links.watcher_commands)
+        self.preflight = Preflight(ctx, self.links)
+        self.loop = MbcLoop(ctx, self.flog, self.supervisor)
         self.sim: Any = None
         self._tasks: list[asyncio.Task[None]] = []
 
@@ -111,8 +107,7 @@ class Flight:
                 "wait_left_s": None if deadline is None else max(0.0, round(deadline - time.monotonic(), 1))}
 
     async def end(self, reason: str, action: str) -> bool:
-        return await end_flight(reason, action, self.fleet, self.targets, self.supervisor, self.supervisor.watchdog,
-                                self.events, self.clock, self.outcome)
+        return await end_flight(self.ctx, self.supervisor, reason, action)
 
     def summary(self, res: dict[str, Any] | None, done: bool, wall_s: float) -> dict[str, Any]:
         self.supervisor.update(self.clock.now())  # the last telemetry, not the last supervisor tick
@@ -216,7 +211,7 @@ async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], An
             ok = await _bring_up(f)
             outcome.phase = "takeoff"
             took_off = True
-            flying = await take_off(mission, opts, f.fleet, f.targets, f.events, f.clock, ok)
+            flying = await take_off(f.ctx, ok)
         except FlightError as e:
             failure = e
         if failure is None:

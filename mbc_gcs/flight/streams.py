@@ -13,7 +13,8 @@ link, offboard loss) then act, as they would if the ground station died.
 from __future__ import annotations
 
 import contextlib
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from ..link import LinkError
 from ..protocol import GCS_HEARTBEAT

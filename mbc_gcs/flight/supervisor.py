@@ -13,13 +13,12 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from ..ingest import PositionGate
-from ..mission import Mission
 from ..states import LANDING_MODES, TROUBLE_STATES, VehicleStateMachine, VState, Watchdog
-from ..vehicle import Clock
-from .context import Events, Fleet, Targets
+from .context import FlightContext
 from .options import LOST_AFTER_S
 
 __all__ = ("Supervisor",)
@@ -28,21 +27,18 @@ __all__ = ("Supervisor",)
 class Supervisor:
     """The vehicles' states and the controller's health."""
 
-    def __init__(self, mission: Mission, fleet: Fleet, targets: Targets, events: Events, clock: Clock,
-                 gate: PositionGate, watcher_commands: dict[int, tuple[float, str]]) -> None:
-        self.fleet = fleet
-        self.targets = targets
-        self.events = events
-        self.clock = clock
+    def __init__(self, ctx: FlightContext, gate: PositionGate, watcher_commands: dict[int, tuple[float, str]]) -> None:
+        self.fleet, self.targets, self.events, self.clock = ctx.fleet, ctx.targets, ctx.events, ctx.clock
         self.gate = gate
         self.watcher_commands = watcher_commands
+        clock, fleet = ctx.clock, ctx.fleet
         # a silence of LOST_AFTER_S mission seconds, and at least a wall second: at a dry run's
         # speed-up a pause of the process (a garbage collection) is many mission seconds
         self.lost_after_s = max(LOST_AFTER_S, clock.speedup)
         self.machines = {aid: VehicleStateMachine(aid, self.lost_after_s) for aid in fleet.ids}
         # three iteration periods, and at least a wall second: a sped-up dry run turns the event
         # loop's wall-time jitter into long mission-time gaps
-        self.watchdog = Watchdog(max(3.0 * mission.timing.iteration_period_s, clock.speedup))
+        self.watchdog = Watchdog(max(3.0 * ctx.mission.timing.iteration_period_s, clock.speedup))
         self.stalled = asyncio.Event()
         """Set when the armed watchdog times out."""
         self.left_control: dict[int, str] = {}
