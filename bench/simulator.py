@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import multiprocessing as mp
 import socket
 import sys
-import multiprocessing as mp
 import time
 from pathlib import Path
 
@@ -31,7 +31,7 @@ from sim.fleet import FleetConfig  # noqa: E402
 from sim.server import FleetServer  # noqa: E402
 
 
-def drain(port_q: "mp.Queue[int]", count_q: "mp.Queue[object]", seconds: float) -> None:
+def drain(port_q: mp.Queue[int], count_q: mp.Queue[object], seconds: float) -> None:
     """The ground-station side, in its own process (so it does not share the simulator's core)."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
@@ -47,7 +47,7 @@ def drain(port_q: "mp.Queue[int]", count_q: "mp.Queue[object]", seconds: float) 
         try:
             sock.recv(65536)
             n += 1
-        except socket.timeout:
+        except TimeoutError:
             break
     count_q.put(n)
 

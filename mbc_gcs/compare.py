@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import json
 import statistics
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 from .mission import Mission, parse_mission
 from .planner import run_plan
@@ -161,7 +162,8 @@ def _plot(rows: list[dict[str, Any]], path: Path) -> None:
     th_c = [r["thesis"]["convergence"] if r["thesis"] else np.nan for r in rows]
     axes[1].bar(xs - w / 2, th_c, w, label="thesis")
     axes[1].bar(xs + w / 2, [r["convergence_5pct"] for r in rows], w, label="mbc-gcs (5 %)")
-    axes[1].scatter(xs + w / 2, [r["lloyd_convergence_5pct"] for r in rows], color="k", marker="_", s=200, label="Lloyd, same caps", zorder=3)
+    axes[1].scatter(xs + w / 2, [r["lloyd_convergence_5pct"] for r in rows], color="k", marker="_", s=200,
+                    label="Lloyd, same caps", zorder=3)
     axes[1].set_ylabel("convergence [iterations]")
     th_p = [r["thesis"]["path_m"] if r["thesis"] else np.nan for r in rows]
     axes[2].bar(xs - w / 2, th_p, w, label="thesis")

@@ -20,8 +20,9 @@ shape (N, n) with n the grid's dimension (2: the ground plane, 3: the volume).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -54,7 +55,8 @@ class Box:
         n = points.shape[-1]
         lo = np.asarray(self.lo[:n]) - margin
         hi = np.asarray(self.hi[:n]) + margin
-        return np.all((points >= lo) & (points <= hi), axis=-1)
+        inside: NDArray[np.bool_] = np.all((points >= lo) & (points <= hi), axis=-1)
+        return inside
 
 
 @dataclass
@@ -86,7 +88,8 @@ def _axis_overlap(edges: FloatArray, lo: float, hi: float) -> FloatArray:
     left = np.maximum(edges[:-1], lo)
     right = np.minimum(edges[1:], hi)
     width = edges[1:] - edges[:-1]
-    return np.clip(right - left, 0.0, None) / width
+    frac: FloatArray = np.clip(right - left, 0.0, None) / width
+    return frac
 
 
 class CoverageGrid:
@@ -114,8 +117,8 @@ class CoverageGrid:
         self.n = len(self.lo)
         if self.n not in (2, 3) or len(self.hi) != self.n:
             raise ValueError("a coverage grid has 2 or 3 axes")
-        counts = [max(1, int(round((h - l) / cell_m))) for l, h in zip(self.lo, self.hi)]
-        self.edges = [np.linspace(l, h, c + 1) for l, h, c in zip(self.lo, self.hi, counts)]
+        counts = [max(1, int(round((h - lo) / cell_m))) for lo, h in zip(self.lo, self.hi)]
+        self.edges = [np.linspace(lo, h, c + 1) for lo, h, c in zip(self.lo, self.hi, counts)]
         self.axes = [0.5 * (e[:-1] + e[1:]) for e in self.edges]
         """Cell centres per axis [m]."""
         self.cell = np.array([e[1] - e[0] for e in self.edges])
@@ -171,14 +174,15 @@ class CoverageGrid:
             for d in range(self.n)
         ]
 
-    def _d2_agent(self, fields: list[FloatArray], i: int) -> FloatArray:
+    def _d2_agent(self, fields: list[FloatArray], i: int) -> NDArray[np.floating[Any]]:
         if self.n == 2:
             out = fields[0][i][:, None] + fields[1][i][None, :]
         else:
             out = (fields[0][i][:, None] + fields[1][i][None, :])[:, :, None] + fields[2][i][
                 None, None, :
             ]
-        return out.ravel()
+        flat: NDArray[np.floating[Any]] = out.ravel()
+        return flat
 
     def full_pass(self, x: FloatArray) -> PassResult:
         """Nearest and second-nearest agent of every cell, J, masses and centroids at ``x``.
@@ -222,11 +226,11 @@ class CoverageGrid:
         return self._finish_pass(x, idx[:, 0].astype(np.intp), (d[:, 0] ** 2).astype(np.float32), d[:, 1] - d[:, 0], tree)
 
     def _finish_pass(
-        self, x: FloatArray, owner: NDArray[np.intp], best32: NDArray[np.float32], gap: FloatArray, tree: Any = None
+        self, x: FloatArray, owner: NDArray[np.intp], best32: NDArray[np.floating[Any]], gap: FloatArray, tree: Any = None
     ) -> PassResult:
         nagents = x.shape[0]
         w = self.weights
-        mass = np.bincount(owner, weights=w, minlength=nagents)
+        mass: FloatArray = np.bincount(owner, weights=w, minlength=nagents).astype(np.float64, copy=False)
         moment = np.empty((nagents, self.n))
         for d in range(self.n):
             moment[:, d] = np.bincount(owner, weights=self._wpoints[:, d], minlength=nagents)

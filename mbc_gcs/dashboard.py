@@ -62,7 +62,7 @@ def render(status: dict[str, Any]) -> Group:
             state = f"{state}: waiting for {row['waiting']}"
         table.add_row(
             str(row.get("id")), row.get("backend") or "-", Text(state, style=style), row.get("mode") or "-",
-            {True: "yes", False: "no"}.get(row.get("armed"), "-"),  # type: ignore[arg-type]
+            {True: "yes", False: "no"}.get(row.get("armed"), "-"),
             _vec(row.get("pos_enu")), _vec(row.get("target_enu")),
             Text(trk, style="bold yellow" if row.get("lagging") else ""),
             _num(row.get("battery_pct"), "{:.0f} %"),

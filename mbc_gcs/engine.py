@@ -129,16 +129,16 @@ def altitude_targets(mission: Mission, ids: list[int], positions: FloatArray) ->
     # Hysteresis: an agent already down at the cap keeps it a little farther out, so one that
     # hovers near the border does not climb and descend in turn.
     hyst = 2.0 * mission.controller.step_cap_m
-    for cap in alt.aoi_caps:
-        low = positions[:, 2] <= cap.cap_m + 0.5
+    for aoi in alt.aoi_caps:
+        low = positions[:, 2] <= aoi.cap_m + 0.5
         reach = np.where(low, la + hyst, la)
         inside = (
-            (positions[:, 0] >= cap.min[0] - reach)
-            & (positions[:, 0] <= cap.max[0] + reach)
-            & (positions[:, 1] >= cap.min[1] - reach)
-            & (positions[:, 1] <= cap.max[1] + reach)
+            (positions[:, 0] >= aoi.min[0] - reach)
+            & (positions[:, 0] <= aoi.max[0] + reach)
+            & (positions[:, 1] >= aoi.min[1] - reach)
+            & (positions[:, 1] <= aoi.max[1] + reach)
         )
-        zt = np.where(inside, np.minimum(zt, cap.cap_m), zt)
+        zt = np.where(inside, np.minimum(zt, aoi.cap_m), zt)
     return zt
 
 
@@ -249,7 +249,7 @@ class Engine:
         if g.a0 != "auto":
             return float(g.a0)
         # dJn/dx_i = 2 (m_i / M)(x_i - c_i) ~ (2 / N)(x_i - c_i): a = N / 2 is a Lloyd step.
-        return g.step_gain * 0.5 * n_active * (1.0 + g.A) ** g.alpha
+        return float(g.step_gain * 0.5 * n_active * (1.0 + g.A) ** g.alpha)
 
     def gains(self, t: int, n_active: int) -> tuple[float, float]:
         """(a(t) with the annealing scale, c(t))."""
@@ -301,7 +301,8 @@ class Engine:
         """u_i = -a / sum(lambda) sum_k lambda_k sigma_k / c Delta_i^(k)[-1], shape (N, n)."""
         lam = self.lam[: len(sigma)]
         # Delta^[-1] (element-wise reciprocal) equals Delta for +-1 entries.
-        return -a / lam.sum() * np.einsum("k,k,kid->id", lam, sigma / c, 1.0 / delta)
+        u: FloatArray = -a / lam.sum() * np.einsum("k,k,kid->id", lam, sigma / c, 1.0 / delta)
+        return u
 
     def pbc_control(self, xc: FloatArray, delta: FloatArray, a: float, c: float) -> tuple[FloatArray, float, float, PassResult]:
         """PBC (Ito et al. 2020): one virtual probe, u = -a (J(x + c D) - J(x)) / c D^[-1]."""

@@ -18,7 +18,8 @@ from __future__ import annotations
 import contextlib
 import logging
 from collections import Counter
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from .link import Link, LinkError, MavCodec, create_link
 

@@ -18,8 +18,9 @@ Every rejection has a reason, so the flight can count them per vehicle and reaso
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Hashable
+from typing import Any
 
 from .protocol import mavlink
 

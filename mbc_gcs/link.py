@@ -26,8 +26,9 @@ import logging
 import socket
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 from urllib.parse import urlsplit
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -188,8 +189,13 @@ def _parse_serial(url: str, rest: str) -> Endpoint:
     return Endpoint("serial", device, baud)
 
 
-MAVLINK_V1, MAVLINK_V2 = 0xFE, 0xFD
-"""The start-of-frame bytes of MAVLink 1 and 2."""
+MAVLINK_V1: int = mavlink.PROTOCOL_MARKER_V1
+MAVLINK_V2: int = mavlink.PROTOCOL_MARKER_V2
+"""The start-of-frame bytes of MAVLink 1 and 2 (0xFE, 0xFD)."""
+_CRC_LEN = 2
+_V1_OVERHEAD: int = mavlink.HEADER_LEN_V1 + _CRC_LEN
+_V2_OVERHEAD: int = mavlink.HEADER_LEN_V2 + _CRC_LEN
+_SIGNATURE_LEN: int = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
 
 
 def frame_size(data: bytes, i: int) -> int:
@@ -198,9 +204,9 @@ def frame_size(data: bytes, i: int) -> int:
     ``data[i]`` is no frame start or the header is cut."""
     b = data[i]
     if b == MAVLINK_V2 and i + 3 <= len(data):
-        return 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+        return _V2_OVERHEAD + data[i + 1] + (_SIGNATURE_LEN if data[i + 2] & mavlink.MAVLINK_IFLAG_SIGNED else 0)
     if b == MAVLINK_V1 and i + 2 <= len(data):
-        return 8 + data[i + 1]
+        return _V1_OVERHEAD + data[i + 1]
     return 0
 
 

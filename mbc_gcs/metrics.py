@@ -10,9 +10,9 @@ import hashlib
 import json
 import math
 import os
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,7 +36,7 @@ __all__ = (
 FloatArray = NDArray[np.float64]
 
 
-def converged_iteration(j: Sequence[float], j_ref: float, tol: float) -> int | None:
+def converged_iteration(j: Sequence[float] | FloatArray, j_ref: float, tol: float) -> int | None:
     """The first iteration after which J stays within ``tol`` (relative) of ``j_ref``.
 
     Args:
@@ -59,7 +59,8 @@ def converged_iteration(j: Sequence[float], j_ref: float, tol: float) -> int | N
 def path_lengths(history: FloatArray) -> FloatArray:
     """Distance flown by each agent along its commanded positions [m], shape (N,)."""
     steps = np.diff(history, axis=0)
-    return np.sqrt(np.sum(steps * steps, axis=2)).sum(axis=0)
+    lengths: FloatArray = np.sqrt(np.sum(steps * steps, axis=2)).sum(axis=0)
+    return lengths
 
 
 def path_lower_bound(starts: FloatArray, goals: FloatArray) -> float:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 import math
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import (
@@ -207,7 +207,7 @@ def _agents_kind(value: Any) -> str:
 class GainsSpec(_Model):
     """SPSA gains: a(t) = a0 / (t + 1 + A)^alpha, c(t) = c0 / (t + 1)^gamma."""
 
-    a0: Annotated[Union[Positive, Literal["auto"]], BeforeValidator(_auto_or_positive)] = Field(
+    a0: Annotated[Positive | Literal["auto"], BeforeValidator(_auto_or_positive)] = Field(
         "auto",
         description="Step gain numerator for the mass-normalised J; 'auto' makes the first step "
         "step_gain times a Lloyd step.",
@@ -355,7 +355,7 @@ class Mission(_Model):
     density: DensitySpec = Field(default_factory=DensitySpec)
     obstacles: list[ObstacleSpec] = Field(default_factory=list)
     agents: Annotated[
-        Union[Annotated[AgentsCount, Tag("count")], Annotated[list[AgentSpec], Tag("list")]],
+        Annotated[AgentsCount, Tag("count")] | Annotated[list[AgentSpec], Tag("list")],
         Discriminator(_agents_kind),
     ] = Field(description="A count with a start layout, or an explicit list of agents.")
     controller: ControllerSpec = Field(default_factory=ControllerSpec)
@@ -535,9 +535,9 @@ def _semantic_problems(m: Mission) -> list[str]:
     dup = sorted({i for i in ids if ids.count(i) > 1})
     if dup:
         p.append(f"agents: duplicate ids {dup}")
-    for i, a in enumerate(agents):
-        s = a.start
-        path = f"agents[{i}].start" if isinstance(m.agents, list) else f"agents.layout (agent {a.id})"
+    for i, agent in enumerate(agents):
+        s = agent.start
+        path = f"agents[{i}].start" if isinstance(m.agents, list) else f"agents.layout (agent {agent.id})"
         inside = all(fence.min[k] <= s[k] <= fence.max[k] for k in range(3))
         if not inside:
             p.append(f"{path}: start {s} is outside the geofence {fence.min}..{fence.max}")

@@ -129,11 +129,14 @@ async def setup_signing(mission: Mission, key: bytes, timeout_s: float = 10.0) -
         links: dict[str, Link] = {}
 
         def on_message(msg: Any, now: float) -> None:
-            if msg.get_type() == "HEARTBEAT" and msg.type != 6:
+            if msg.get_type() == "HEARTBEAT" and msg.type != mavlink.MAV_TYPE_GCS:
                 heard.add(msg.get_srcSystem())
 
         try:
             for a in agents:
+                if not a.url:
+                    out.setdefault(a.id, "no connection url in the mission")
+                    continue
                 if a.url not in links:
                     link = create_link(a.url, codec, on_message)
                     try:

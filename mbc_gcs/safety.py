@@ -104,7 +104,8 @@ def swept_min_distance(x: FloatArray, p: FloatArray, pairs: NDArray[np.intp]) ->
         t = np.where(dd > 0, -np.sum(r0 * dr, axis=1) / dd, 0.0)
     t = np.clip(t, 0.0, 1.0)
     r = r0 + t[:, None] * dr
-    return np.sqrt(np.sum(r * r, axis=1))
+    dist: FloatArray = np.sqrt(np.sum(r * r, axis=1))
+    return dist
 
 
 class SafetyFilter:
@@ -297,4 +298,5 @@ def _pairs_within(p: FloatArray, r: float) -> NDArray[np.intp]:
         d2 = np.sum((p[iu] - p[ju]) ** 2, axis=1)
         keep = d2 < r * r
         return np.stack([iu[keep], ju[keep]], axis=1)
-    return cKDTree(p).query_pairs(r, output_type="ndarray").astype(np.intp)
+    pairs: NDArray[np.intp] = cKDTree(p).query_pairs(r, output_type="ndarray").astype(np.intp)
+    return pairs

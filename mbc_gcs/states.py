@@ -45,7 +45,7 @@ TROUBLE_STATES = frozenset({mavlink.MAV_STATE_CRITICAL, mavlink.MAV_STATE_EMERGE
 """HEARTBEAT.system_status values that mean the vehicle is in a failsafe."""
 
 
-class VState(str, Enum):
+class VState(str, Enum):  # noqa: UP042 - a str mixin, kept: StrEnum would change str() of the members
     UNKNOWN = "unknown"
     DISCOVERED = "discovered"
     HEALTHY = "healthy"

@@ -13,6 +13,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 from pymavlink import mavutil
 
 from .frames import Geodetic, geodetic_to_enu, origin_from_home
@@ -105,7 +106,7 @@ class VehicleTelemetry:
         """On the ground: from EXTENDED_SYS_STATE when the vehicle sends it, otherwise disarmed,
         or low and still (ArduPilot sends no landed state unless asked)."""
         if self.landed_state is not None:
-            return self.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+            return bool(self.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND)
         if not self.armed:
             return True
         alt = self.rel_alt_m if self.rel_alt_m is not None else (-self.pos_ned[2] if self.pos_ned else None)
@@ -210,7 +211,7 @@ def _home(v: VehicleTelemetry, m: Any, now: float) -> None:
     v.home = Geodetic(m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
     v.home_ned = (float(m.x), float(m.y), float(m.z))
     if v.origin_source != "gps_global_origin":
-        _set_origin(v, origin_from_home(v.home, v.home_ned), "home_position", now)
+        _set_origin(v, origin_from_home(v.home, np.array(v.home_ned)), "home_position", now)
 
 
 def _origin(v: VehicleTelemetry, m: Any, now: float) -> None:

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from .link import Link
-from .setpoints import MessageSpec, position_target_local_ned
 from .protocol import COPTER_MODE_NAMES, COPTER_MODES, FORCE_MAGIC, PX4_MODES, RESULT_NAMES, mavlink
+from .setpoints import MessageSpec, position_target_local_ned
 from .telemetry import VehicleTelemetry
 
 __all__ = ("Clock", "CommandError", "MavlinkVehicle")
@@ -153,7 +153,7 @@ class MavlinkVehicle:
                 try:
                     result = await asyncio.wait_for(asyncio.shield(fut), wait)
                     break
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     if pending.in_progress:
                         pending.in_progress = False
                         wait = in_progress_timeout_s
@@ -196,11 +196,11 @@ class MavlinkVehicle:
     # -- dialects ----------------------------------------------------------------------------
     @property
     def is_px4(self) -> bool:
-        return self.tel.autopilot == _m.MAV_AUTOPILOT_PX4
+        return bool(self.tel.autopilot == _m.MAV_AUTOPILOT_PX4)
 
     @property
     def is_ardupilot(self) -> bool:
-        return self.tel.autopilot == _m.MAV_AUTOPILOT_ARDUPILOTMEGA
+        return bool(self.tel.autopilot == _m.MAV_AUTOPILOT_ARDUPILOTMEGA)
 
     async def set_mode(self, mode: str) -> None:
         """Switch mode (OFFBOARD/GUIDED, HOLD, LAND, RTL) and confirm it from the heartbeat."""

@@ -15,13 +15,14 @@ QGroundControl and ``mbc-gcs land-all`` reach the vehicles beside a flying groun
 from __future__ import annotations
 
 import argparse
-import errno
 import asyncio
+import errno
 import math
 import signal
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from .autopilots import VehicleConfig
 from .fleet import FleetConfig, enu_home
@@ -76,7 +77,7 @@ def _load_yaml(path: str) -> Any:
 def homes_from_mission(path: str) -> list[tuple[int, str, float, float, float]]:
     """(sysid, autopilot, lat, lon, alt AMSL) per agent of a mission file (ENU starts from its
     origin). Only ``origin`` and ``agents`` are read."""
-    return [h[:5] for h in agents_from_mission(path)]  # type: ignore[misc]
+    return [h[:5] for h in agents_from_mission(path)]
 
 
 def agents_from_mission(path: str) -> list[tuple[int, str, float, float, float, str | None]]:
@@ -215,7 +216,7 @@ async def run(args: argparse.Namespace) -> int:
         if args.duration:
             try:
                 await asyncio.wait_for(stop.wait(), srv.clock.wall(args.duration))
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 pass
         else:
             await stop.wait()

@@ -8,10 +8,12 @@ messages are encoded, so sequence numbers and signing timestamps stay monotonic.
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+_mcrf4xx: Callable[..., int] | None
 try:  # the C CRC pymavlink itself uses when present
     from fastcrc.crc16 import mcrf4xx as _mcrf4xx
 except ImportError:  # pragma: no cover
@@ -127,7 +129,7 @@ class Codec:
             for fname, alen, default in order:
                 v = fields.get(fname, default)
                 if alen and not isinstance(v, (bytes, str)):
-                    v = list(v)
+                    v = list(v or ())
                     vals.extend(v + [0] * (alen - len(v)))
                 else:
                     vals.append(v.encode() if isinstance(v, str) else v)
@@ -143,8 +145,10 @@ class Codec:
         seq = mav.seq
         mav.seq = (seq + 1) % 256
         mav.total_packets_sent += 1
-        header = _HEADER.pack(0xFD, len(payload), 0, 0, seq, mav.srcSystem, mav.srcComponent, msgid & 0xFFFF, msgid >> 16)
+        header = _HEADER.pack(mavlink.PROTOCOL_MARKER_V2, len(payload), 0, 0, seq, mav.srcSystem, mav.srcComponent,
+                              msgid & 0xFFFF, msgid >> 16)
         body = header[1:] + payload
+        assert _mcrf4xx is not None  # the callers fall back to pymavlink without it
         crc = _mcrf4xx(body + bytes((crc_extra,)), 0xFFFF)
         frame = header + payload + _CRC.pack(crc)
         mav.total_bytes_sent += len(frame)
@@ -175,7 +179,7 @@ class Codec:
             data: the bytes received.
             datagram: the bytes are one UDP datagram (no frame continues across datagrams).
         """
-        out = []
+        out: list[Any] = []
         if datagram:
             self.reset_parser()
         try:

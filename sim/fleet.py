@@ -27,7 +27,9 @@ _LPN = np.dtype([("t", "<u4"), ("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("vx", 
 """LOCAL_POSITION_NED's payload in wire order (32: time_boot_ms, x, y, z, vx, vy, vz)."""
 
 
-def enu_home(origin_lat: float, origin_lon: float, origin_alt: float, east_m: float, north_m: float, up_m: float) -> tuple[float, float, float]:
+def enu_home(
+    origin_lat: float, origin_lon: float, origin_alt: float, east_m: float, north_m: float, up_m: float
+) -> tuple[float, float, float]:
     """The latitude, longitude [deg] and altitude [m AMSL] of an ENU offset from an origin."""
     r = 6378137.0
     lat = origin_lat + math.degrees(north_m / r)

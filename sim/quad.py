@@ -215,9 +215,9 @@ def step(
     # integrate; the controller never lets the speed exceed its limits
     v_new = v + acc * dt
     if np.any(motors_on):
-        lim = _limit_xy(v_new[motors_on].copy(), params.max_speed_xy_m_s)
-        lim[:, 2] = np.clip(lim[:, 2], -params.max_speed_up_m_s, max(params.max_speed_down_m_s, params.land_speed_m_s))
-        v_new[motors_on] = lim
+        v_on = _limit_xy(v_new[motors_on].copy(), params.max_speed_xy_m_s)
+        v_on[:, 2] = np.clip(v_on[:, 2], -params.max_speed_up_m_s, max(params.max_speed_down_m_s, params.land_speed_m_s))
+        v_new[motors_on] = v_on
     p_new = p + v_new * dt
     # ground contact: the ground holds a vehicle at z = 0 unless it climbs away
     ground = (p_new[:, 2] >= 0.0) & (v_new[:, 2] >= 0.0)

@@ -24,6 +24,7 @@ latency, a link drop or a vehicle failure at a simulation time, GPS loss, low ba
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import math
 import random
@@ -284,7 +285,7 @@ class FleetServer:
         try:
             for ep in self._eps:
                 await self._open(ep)
-        except OSError as e:
+        except OSError:
             await self.stop()
             raise
         self.ports = [eps[0].port or 0 for eps in self._by_vehicle]
@@ -296,16 +297,16 @@ class FleetServer:
         s = ep.spec
         try:
             if s.kind == "tcp":
-                ep.server = await asyncio.start_server(lambda r, w, ep=ep: self._tcp_client(ep, r, w), s.host, s.port)
+                ep.server = await asyncio.start_server(functools.partial(self._tcp_client, ep), s.host, s.port)
                 ep.port = ep.server.sockets[0].getsockname()[1]
             elif s.kind == "serial":
                 from .serialport import SerialPort
 
-                ep.serial = SerialPort(s.host, s.port, lambda data, ep=ep: self._received(ep, data, ("stream", None)))
+                ep.serial = SerialPort(s.host, s.port, functools.partial(self._received_stream, ep))
                 ep.serial.open()
                 ep.port = s.port
             else:
-                udp = UdpSocket(lambda data, addr, ep=ep: self._received(ep, data, ("udp", addr)))
+                udp = UdpSocket(functools.partial(self._received_datagram, ep))
                 ep.port = udp.open(s.host, s.port)
                 ep.udp = udp
                 if s.remote is not None:
@@ -354,6 +355,12 @@ class FleetServer:
             return False
         return True
 
+    def _received_datagram(self, ep: _Endpoint, data: bytes, addr: Any) -> None:
+        self._received(ep, data, ("udp", addr))
+
+    def _received_stream(self, ep: _Endpoint, data: bytes) -> None:
+        self._received(ep, data, ("stream", None))
+
     def _received(self, ep: _Endpoint, data: bytes, peer: tuple[str, Any]) -> None:
         now = self.clock.now()
         if peer[0] == "udp":
@@ -369,7 +376,7 @@ class FleetServer:
         for msg in self.codecs[i].decode(data, datagram=peer[0] == "udp"):
             if msg.get_srcSystem() == self.cfg.vehicles[i].sysid:
                 continue  # our own echo
-            if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_SETUP_SIGNING:  #: the key lives with the link, not the autopilot
+            if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_SETUP_SIGNING:  # the key lives with the link, not the autopilot
                 self._setup_signing(i, msg)
                 continue
             for spec in self.fleet.handle(i, msg, now):

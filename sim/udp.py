@@ -18,7 +18,7 @@ import asyncio
 import errno
 import logging
 import socket
-from typing import Callable
+from collections.abc import Callable
 
 __all__ = ("UdpSocket",)
 

@@ -141,7 +141,7 @@ async def test_a_watcher_on_forward_sees_every_vehicle_and_its_land_takes_one_ou
         watcher.close()
     assert landed_sent.is_set()
     assert sorted(seen) == [1, 2, 3, 4]
-    for sysid, track in seen.items():
+    for track in seen.values():
         assert len(track) > 200 and np.ptp(np.array(track)[:, 2]) > 5.0  # positions updating: the climb
     ev = next(e for e in summary["events"] if e["event"] == "vehicle_taken_by_operator")
     assert ev["vehicle"] == 2 and ev["by"].startswith("watcher udpout://127.0.0.1:")

@@ -14,7 +14,8 @@ that subclasses :class:`Autopilot` and registers a name; nothing else changes.
 
 from __future__ import annotations
 
-from typing import Any, Callable, TypeVar
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 from .core import Autopilot, VehicleConfig
 

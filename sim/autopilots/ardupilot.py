@@ -27,7 +27,7 @@ from pymavlink.dialects.v20 import ardupilotmega as apm
 
 from ..codec import MessageSpec, mavlink
 from . import register
-from .core import Autopilot, Mode, _finite
+from .core import ACCEPTED, FAILED, UNSUPPORTED, Autopilot, Mode, _finite
 
 __all__ = ("ArduPilot",)
 
@@ -79,7 +79,7 @@ class ArduPilot(Autopilot):
     local_frames = (_m.MAV_FRAME_LOCAL_NED, _m.MAV_FRAME_LOCAL_OFFSET_NED, _m.MAV_FRAME_BODY_NED, _m.MAV_FRAME_BODY_OFFSET_NED)
     global_frames = (_m.MAV_FRAME_GLOBAL, _m.MAV_FRAME_GLOBAL_INT, _m.MAV_FRAME_GLOBAL_RELATIVE_ALT,
                      _m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, _m.MAV_FRAME_GLOBAL_TERRAIN_ALT, _m.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)
-    refused = _m.MAV_RESULT_FAILED
+    refused = FAILED
     flight_sw_version = (4 << 24) | (7 << 16) | 0
     texts: ClassVar[dict[str, str]] = {
         "no_estimate": "PreArm: Need Position Estimate",
@@ -125,9 +125,9 @@ class ArduPilot(Autopilot):
     def takeoff(self, p: list[float], now: float) -> int:
         if self.mode != self.mode_offboard:
             self._text(_m.MAV_SEVERITY_WARNING, "Takeoff: not in GUIDED")
-            return _m.MAV_RESULT_FAILED
+            return FAILED
         if not _finite(p[6]) or p[6] <= 0 or not self.on_ground:
-            return _m.MAV_RESULT_FAILED
+            return FAILED
         self.target = None
         return self._start_takeoff(min(p[6], self.params["FENCE_ALT_MAX"] or p[6]), now)
 
@@ -136,17 +136,17 @@ class ArduPilot(Autopilot):
         if main in (GUIDED, LOITER, BRAKE, STABILIZE):
             if main in (GUIDED, LOITER) and not self.estimate_ok:
                 self._text(_m.MAV_SEVERITY_WARNING, "Flight mode change failed: need position estimate")
-                return _m.MAV_RESULT_FAILED
+                return FAILED
             self._set_mode(main, 0)
             if main == GUIDED:
                 self.target = None
-            return _m.MAV_RESULT_ACCEPTED
+            return ACCEPTED
         if main in (LAND, RTL):
             if not self.estimate_ok and main == RTL:
-                return _m.MAV_RESULT_FAILED
+                return FAILED
             self._set_mode(main, 0)
-            return _m.MAV_RESULT_ACCEPTED
-        return _m.MAV_RESULT_UNSUPPORTED
+            return ACCEPTED
+        return UNSUPPORTED
 
     def counts_gcs_heartbeat(self, msg: Any) -> bool:
         # only its own GCS (MAV_GCS_SYSID, 0 = any) feeds the failsafe

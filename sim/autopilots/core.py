@@ -19,15 +19,16 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
 from ..codec import MessageSpec, mavlink
 from ..quad import FleetState, QuadParams, Setpoints
 
-__all__ = ("Autopilot", "Mode", "VehicleConfig")
+__all__ = ("ACCEPTED", "DENIED", "FAILED", "IN_PROGRESS", "TEMPORARILY_REJECTED", "UNSUPPORTED", "Autopilot", "Mode", "VehicleConfig")
 
 EARTH_RADIUS_M = 6378137.0
 UINT16_MAX = 65535
@@ -66,6 +67,14 @@ TM_POSITION_ONLY = (
 
 OFFSET_FRAMES = (mavlink.MAV_FRAME_LOCAL_OFFSET_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED)
 AMSL_FRAMES = (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT)
+
+# MAV_RESULT, typed (pymavlink's module is untyped)
+ACCEPTED: int = mavlink.MAV_RESULT_ACCEPTED
+TEMPORARILY_REJECTED: int = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+DENIED: int = mavlink.MAV_RESULT_DENIED
+UNSUPPORTED: int = mavlink.MAV_RESULT_UNSUPPORTED
+FAILED: int = mavlink.MAV_RESULT_FAILED
+IN_PROGRESS: int = mavlink.MAV_RESULT_IN_PROGRESS
 
 MAX_SETPOINT_M = 1.0e5
 """Set-points farther than this from home are rejected as garbage [m]."""
@@ -271,11 +280,13 @@ class Autopilot:
     # -- state -------------------------------------------------------------------------------
     @property
     def pos_ned(self) -> np.ndarray:
-        return self.fleet.pos_ned[self.i]
+        row: np.ndarray = self.fleet.pos_ned[self.i]
+        return row
 
     @property
     def vel_ned(self) -> np.ndarray:
-        return self.fleet.vel_ned[self.i]
+        row: np.ndarray = self.fleet.vel_ned[self.i]
+        return row
 
     @property
     def on_ground(self) -> bool:
@@ -454,7 +465,7 @@ class Autopilot:
             return self._command_inner(msg, cmd, p, now)
         except (ValueError, OverflowError, TypeError):
             # a parameter no conversion survives (inf where an integer is due): refuse, with an ack
-            return [self._ack(msg, cmd, mavlink.MAV_RESULT_DENIED)]
+            return [self._ack(msg, cmd, DENIED)]
 
     def _command_inner(self, msg: Any, cmd: int, p: list[float], now: float) -> list[MessageSpec]:
         m = mavlink
@@ -466,30 +477,30 @@ class Autopilot:
             if not self.armed or self.on_ground:
                 return [self._ack(msg, cmd, self.refused)]
             self._land() if cmd == m.MAV_CMD_NAV_LAND else self._rtl()
-            return [self._ack(msg, cmd, m.MAV_RESULT_ACCEPTED)]
+            return [self._ack(msg, cmd, ACCEPTED)]
         if cmd == m.MAV_CMD_DO_SET_MODE:
             if not _finite(p[0], p[1]):
-                return [self._ack(msg, cmd, m.MAV_RESULT_DENIED)]
+                return [self._ack(msg, cmd, DENIED)]
             if not int(p[0]) & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                return [self._ack(msg, cmd, m.MAV_RESULT_UNSUPPORTED)]
+                return [self._ack(msg, cmd, UNSUPPORTED)]
             mode = (int(p[1]), int(p[2]) if _finite(p[2]) else 0)
             return [self._ack(msg, cmd, self.request_mode(msg, mode, now))]
         if cmd == m.MAV_CMD_DO_FLIGHTTERMINATION:
             if _finite(p[0]) and p[0] > 0.5:
                 self._disarm("Flight termination")
-            return [self._ack(msg, cmd, m.MAV_RESULT_ACCEPTED)]
+            return [self._ack(msg, cmd, ACCEPTED)]
         if cmd == m.MAV_CMD_SET_MESSAGE_INTERVAL:
             return [self._ack(msg, cmd, self._set_interval(p))]
         if cmd == m.MAV_CMD_REQUEST_MESSAGE:
             if not _finite(p[0]):
-                return [self._ack(msg, cmd, m.MAV_RESULT_DENIED)]
+                return [self._ack(msg, cmd, DENIED)]
             spec = self._one_message(int(p[0]), now)
-            return [self._ack(msg, cmd, m.MAV_RESULT_ACCEPTED if spec else m.MAV_RESULT_UNSUPPORTED)] + ([spec] if spec else [])
+            return [self._ack(msg, cmd, ACCEPTED if spec else UNSUPPORTED)] + ([spec] if spec else [])
         if cmd == m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            return [self._ack(msg, cmd, m.MAV_RESULT_ACCEPTED), self._autopilot_version()]
+            return [self._ack(msg, cmd, ACCEPTED), self._autopilot_version()]
         if cmd == m.MAV_CMD_GET_HOME_POSITION:
-            return [self._ack(msg, cmd, m.MAV_RESULT_ACCEPTED), self._home_position(now)]
-        return [self._ack(msg, cmd, m.MAV_RESULT_UNSUPPORTED)]
+            return [self._ack(msg, cmd, ACCEPTED), self._home_position(now)]
+        return [self._ack(msg, cmd, UNSUPPORTED)]
 
     def _refuse(self, key: str) -> int:
         self._text(mavlink.MAV_SEVERITY_CRITICAL, self.texts[key])
@@ -497,11 +508,11 @@ class Autopilot:
 
     def _arm_disarm(self, p: list[float], now: float) -> int:
         if not _finite(p[0]):
-            return mavlink.MAV_RESULT_DENIED
+            return DENIED
         force = _finite(p[1]) and int(p[1]) == FORCE_MAGIC
         if p[0] >= 0.5:
             if self.armed:
-                return mavlink.MAV_RESULT_ACCEPTED
+                return ACCEPTED
             if not force:
                 if not self.estimate_ok:
                     return self._refuse("no_estimate")
@@ -521,13 +532,13 @@ class Autopilot:
             self._move_home()
             self.hold_ned = self.home_ned
             self._text(mavlink.MAV_SEVERITY_INFO, self.texts["armed"])
-            return mavlink.MAV_RESULT_ACCEPTED
+            return ACCEPTED
         if not self.armed:
-            return mavlink.MAV_RESULT_ACCEPTED
+            return ACCEPTED
         if not self.on_ground and not force:
             return self._refuse("disarm_in_air")
         self._disarm(self.texts["disarmed"])
-        return mavlink.MAV_RESULT_ACCEPTED
+        return ACCEPTED
 
     def _takeoff(self, p: list[float], now: float) -> int:
         if not self.armed or not self.estimate_ok:
@@ -541,7 +552,7 @@ class Autopilot:
         self._takeoff_started = now
         pos = self.pos_ned
         self.hold_ned = (float(pos[0]), float(pos[1]), -alt_m)
-        return mavlink.MAV_RESULT_ACCEPTED
+        return ACCEPTED
 
     def _on_set_mode(self, msg: Any, now: float) -> list[MessageSpec]:
         if msg.target_system not in (0, self.cfg.sysid):
@@ -563,12 +574,12 @@ class Autopilot:
 
     def _set_interval(self, p: list[float]) -> int:
         if not _finite(p[0], p[1]):
-            return mavlink.MAV_RESULT_DENIED
+            return DENIED
         mid, us = int(p[0]), float(p[1])
         if mid not in _STREAMABLE:
-            return mavlink.MAV_RESULT_UNSUPPORTED
+            return UNSUPPORTED
         if self.interval_ignored(mid):
-            return mavlink.MAV_RESULT_ACCEPTED
+            return ACCEPTED
         if us < 0:
             self.intervals.pop(mid, None)
         elif us == 0:
@@ -580,7 +591,7 @@ class Autopilot:
         else:
             self.intervals[mid] = max(us * 1e-6, 0.002)
         self.next_due.pop(mid, None)
-        return mavlink.MAV_RESULT_ACCEPTED
+        return ACCEPTED
 
     def _on_request_data_stream(self, msg: Any, now: float) -> list[MessageSpec]:
         # the legacy stream groups: all position-ish messages at the given rate
@@ -595,28 +606,35 @@ class Autopilot:
                 self.intervals.pop(mid, None)
         return []
 
-    def _on_set_position_target_local_ned(self, msg: Any, now: float) -> list[MessageSpec]:
+    def _target_frame(self, msg: Any, allowed: tuple[int, ...]) -> tuple[int, int] | None:
+        """(frame, type mask) of a set-point addressed to this vehicle in a frame it obeys, else None."""
         if not self._for_me(msg) or msg.target_system == 0:
-            return []
+            return None
         frame = int(msg.coordinate_frame)
-        if frame not in self.local_frames:
-            return []
-        mask = int(msg.type_mask)
-        pos = None if mask & TM_POSITION else (msg.x, msg.y, msg.z)
+        return (frame, int(msg.type_mask)) if frame in allowed else None
+
+    @staticmethod
+    def _velocity_yaw(msg: Any, mask: int) -> tuple[Any, Any]:
         vel = None if mask & TM_VELOCITY else (msg.vx, msg.vy, msg.vz)
         yaw = None if mask & mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE else msg.yaw
+        return vel, yaw
+
+    def _on_set_position_target_local_ned(self, msg: Any, now: float) -> list[MessageSpec]:
+        fm = self._target_frame(msg, self.local_frames)
+        if fm is None:
+            return []
+        frame, mask = fm
+        pos = None if mask & TM_POSITION else (msg.x, msg.y, msg.z)
         cur = self.pos_ned
         if pos is not None and frame in OFFSET_FRAMES:
             pos = (cur[0] + pos[0], cur[1] + pos[1], cur[2] + pos[2])
-        return self._accept_target(pos, vel, yaw, now, frame, mask)
+        return self._accept_target(pos, *self._velocity_yaw(msg, mask), now, frame, mask)
 
     def _on_set_position_target_global_int(self, msg: Any, now: float) -> list[MessageSpec]:
-        if not self._for_me(msg) or msg.target_system == 0:
+        fm = self._target_frame(msg, self.global_frames)
+        if fm is None:
             return []
-        frame = int(msg.coordinate_frame)
-        if frame not in self.global_frames:
-            return []
-        mask = int(msg.type_mask)
+        frame, mask = fm
         pos = None
         if not mask & TM_POSITION:
             lat, lon = msg.lat_int * 1e-7, msg.lon_int * 1e-7
@@ -625,9 +643,7 @@ class Autopilot:
             n, e = self.global_to_ned(lat, lon)
             alt_rel = msg.alt - self.cfg.home_alt_m if frame in AMSL_FRAMES else msg.alt
             pos = (n, e, -alt_rel)
-        vel = None if mask & TM_VELOCITY else (msg.vx, msg.vy, msg.vz)
-        yaw = None if mask & mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE else msg.yaw
-        return self._accept_target(pos, vel, yaw, now, mavlink.MAV_FRAME_LOCAL_NED, mask)
+        return self._accept_target(pos, *self._velocity_yaw(msg, mask), now, mavlink.MAV_FRAME_LOCAL_NED, mask)
 
     def _accept_target(self, pos: Any, vel: Any, yaw: Any, now: float, frame: int, mask: int) -> list[MessageSpec]:
         vals = [v for t in (pos, vel) if t is not None for v in t] + ([yaw] if yaw is not None else [])
@@ -886,7 +902,8 @@ class Autopilot:
                                 "fix_type": mavlink.GPS_FIX_TYPE_3D_FIX if ok else mavlink.GPS_FIX_TYPE_NO_GPS,
                                 "lat": int(round(lat * 1e7)) if ok else 0,
                                 "lon": int(round(lon * 1e7)) if ok else 0, "alt": int(round((self.cfg.home_alt_m - p[2]) * 1000)),
-                                "eph": 80 if ok else UINT16_MAX, "epv": 120 if ok else UINT16_MAX, "vel": int(np.hypot(*self.vel_ned[:2]) * 100),
+                                "eph": 80 if ok else UINT16_MAX, "epv": 120 if ok else UINT16_MAX,
+                                "vel": int(np.hypot(*self.vel_ned[:2]) * 100),
                                 "cog": UINT16_MAX, "satellites_visible": 12 if ok else 0})
 
     def _battery(self, now: float) -> MessageSpec:

@@ -30,7 +30,7 @@ from pymavlink import mavutil
 
 from ..codec import MessageSpec, mavlink
 from . import register
-from .core import Autopilot, Mode, _finite
+from .core import ACCEPTED, DENIED, IN_PROGRESS, TEMPORARILY_REJECTED, UNSUPPORTED, Autopilot, Mode, _finite
 
 __all__ = ("PX4",)
 
@@ -74,6 +74,7 @@ DLL_HOLD, DLL_RTL, DLL_LAND = 1, 2, 3
 """NAV_DLL_ACT: data-link-loss actions (0 disabled)."""
 
 _m = mavlink
+GPS_GLOBAL_ORIGIN_ID: int = _m.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 
 
 @register("px4")
@@ -93,7 +94,7 @@ class PX4(Autopilot):
     }
     local_frames = (_m.MAV_FRAME_LOCAL_NED, _m.MAV_FRAME_BODY_NED)
     global_frames = (_m.MAV_FRAME_GLOBAL, _m.MAV_FRAME_GLOBAL_INT)
-    refused = _m.MAV_RESULT_DENIED
+    refused = DENIED
     flight_sw_version = (1 << 24) | (15 << 16) | (0 << 8) | 255  # 1.15.0 release (type 255)
     texts: ClassVar[dict[str, str]] = {
         "no_estimate": "Arming denied: no position estimate",
@@ -140,7 +141,7 @@ class PX4(Autopilot):
     def arm_refusal(self, now: float) -> tuple[int, str] | None:
         if self.mode == OFFBOARD and now - self.target_time >= 0.5:
             # disarmed in OFFBOARD without set-points: "No offboard signal", not armable
-            return _m.MAV_RESULT_TEMPORARILY_REJECTED, "Arming denied: Resolve system health failures first"
+            return TEMPORARILY_REJECTED, "Arming denied: Resolve system health failures first"
         return None
 
     def takeoff(self, p: list[float], now: float) -> int:
@@ -156,26 +157,26 @@ class PX4(Autopilot):
         if main == MAIN_OFFBOARD:
             if now - self.target_time >= 0.5:
                 self._text(_m.MAV_SEVERITY_WARNING, "Switching to Offboard rejected: no setpoints")
-                return _m.MAV_RESULT_TEMPORARILY_REJECTED
+                return TEMPORARILY_REJECTED
             if self._stream_age(now) >= 1.0:
                 self._enter_offboard(now)
-                return _m.MAV_RESULT_ACCEPTED
+                return ACCEPTED
             self.pending_offboard = (msg.get_srcSystem(), msg.get_srcComponent(), now)
-            return _m.MAV_RESULT_IN_PROGRESS
+            return IN_PROGRESS
         if main == MAIN_AUTO and sub in (SUB_LOITER, SUB_RTL, SUB_LAND, SUB_TAKEOFF):
             if sub in (SUB_RTL, SUB_LAND) and (not self.armed or self.on_ground):
-                return _m.MAV_RESULT_DENIED
+                return DENIED
             if sub == SUB_TAKEOFF:
                 return self._takeoff([math.nan] * 7, now)
             self._set_mode(main, sub)
             if sub == SUB_LOITER:
                 self.user_offboard = False
-            return _m.MAV_RESULT_ACCEPTED
+            return ACCEPTED
         if main in (MAIN_POSCTL, MAIN_MANUAL):
             self.user_offboard = False
             self._set_mode(main, 0)
-            return _m.MAV_RESULT_ACCEPTED
-        return _m.MAV_RESULT_UNSUPPORTED
+            return ACCEPTED
+        return UNSUPPORTED
 
     def _enter_offboard(self, now: float) -> None:
         self._set_mode(*OFFBOARD)
@@ -194,10 +195,10 @@ class PX4(Autopilot):
             return []
         sysid, compid, _since = self.pending_offboard
         if now - self.target_time >= 0.5:
-            result, progress = _m.MAV_RESULT_TEMPORARILY_REJECTED, 0
+            result, progress = TEMPORARILY_REJECTED, 0
         elif self._stream_age(now) >= 1.0:
             self._enter_offboard(now)
-            result, progress = _m.MAV_RESULT_ACCEPTED, 100
+            result, progress = ACCEPTED, 100
         else:
             return []
         self.pending_offboard = None
@@ -244,4 +245,4 @@ class PX4(Autopilot):
     def interval_ignored(self, mid: int) -> bool:
         # release/1.16 SITL, measured: accepted, but GPS_GLOBAL_ORIGIN comes only when asked for
         # with REQUEST_MESSAGE
-        return mid == _m.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
+        return mid == GPS_GLOBAL_ORIGIN_ID
