@@ -103,10 +103,6 @@ class ArduPilot(Autopilot):
         (LAND, 0): "LAND", (BRAKE, 0): "BRAKE",
     }
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.origin_sent = False
-
     def custom_mode(self) -> int:
         return self.main
 
@@ -173,8 +169,8 @@ class ArduPilot(Autopilot):
             self._text(_m.MAV_SEVERITY_WARNING, "Takeoff cancelled by position target")
 
     def announcements(self, now: float) -> list[MessageSpec]:
-        if self.origin_sent or not self.estimate_ok:
+        if not self.estimate_ok:
             return []
-        self.origin_sent = True
+        self.announcing = False  # once: the EKF's origin
         self._text(_m.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS")
         return [self._gps_origin(now)]

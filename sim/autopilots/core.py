@@ -182,7 +182,7 @@ class Autopilot:
         self.landed_at: float | None = None
         self.taken_off = False
         self._takeoff_started = now
-        self.main, self.sub = self.initial_mode
+        self._enter_mode(*self.initial_mode)
         self.hold_ned: tuple[float, float, float] | None = None
         self.takeoff_alt_m = 0.0
         self.rtl_phase = 0
@@ -203,6 +203,10 @@ class Autopilot:
         self.intervals: dict[int, float] = {mid: 1.0 / hz for mid, hz in self.default_rates_hz.items()}
         self.next_due: dict[int, float] = {}
         self.statustext_queue: list[MessageSpec] = []
+        self.in_progress: tuple[int, int, int, float] | None = None
+        """A command answered IN_PROGRESS that completes later: (command, sysid, compid, since)."""
+        self.announcing = True
+        """:meth:`announcements` has something left to say."""
         self._last_sp: tuple[Any, ...] | None = None
         self.home_ned = (0.0, 0.0, 0.0)
         """Home in the local frame (the origin is where the vehicle booted, ``cfg.home_*``). Both
@@ -251,14 +255,13 @@ class Autopilot:
         raise NotImplementedError
 
     def offboard_failsafe(self, now: float) -> None:
-        """Checked every update while armed (PX4: set-point stream loss in OFFBOARD)."""
+        """Checked every update while armed in the control mode (PX4: set-point stream loss in OFFBOARD)."""
 
-    def pending(self, now: float) -> list[MessageSpec]:
-        """Commands that complete later (PX4: OFFBOARD once the stream has lasted a second)."""
+    def progress(self, now: float) -> list[MessageSpec]:
+        """Called each update while :attr:`in_progress` is set: finish (or fail) the command and
+        clear it, returning its final COMMAND_ACK (PX4: OFFBOARD once the stream lasted a second)."""
+        self.in_progress = None
         return []
-
-    def has_pending(self) -> bool:
-        return False
 
     def landed_disarm_delay_s(self) -> float:
         raise NotImplementedError
@@ -274,7 +277,9 @@ class Autopilot:
         return False
 
     def announcements(self, now: float) -> list[MessageSpec]:
-        """Messages the autopilot sends once, unasked, when they become true (checked each telemetry tick)."""
+        """Messages the autopilot sends once, unasked, when they become true: checked each
+        telemetry tick while :attr:`announcing` is true (the personality clears it when done)."""
+        self.announcing = False
         return []
 
     # -- state -------------------------------------------------------------------------------
@@ -296,10 +301,6 @@ class Autopilot:
     def estimate_ok(self) -> bool:
         return self.gps_ok and self._now >= self.ekf_ready_at
 
-    @property
-    def mode(self) -> Mode:
-        return (self.main, self.sub)
-
     def mode_name(self) -> str:
         """A readable mode name."""
         return self.mode_names.get(self.mode, f"MODE{self.main}.{self.sub}" if self.sub else f"MODE{self.main}")
@@ -317,10 +318,21 @@ class Autopilot:
              "target_component": msg.get_srcComponent()},
         )
 
-    def _set_mode(self, main: int, sub: int = 0, reason: str = "") -> None:
-        if (main, sub) == (self.main, self.sub):
-            return
+    def _enter_mode(self, main: int, sub: int) -> None:
+        """The mode and what it means, worked out once per change (the control loop reads these
+        flags 50 times a second per vehicle)."""
         self.main, self.sub = main, sub
+        mode = self.mode = (main, sub)
+        self._holding = mode in self.hold_modes
+        self._offboard = mode == self.mode_offboard
+        self._landing = mode == self.mode_land
+        self._returning = mode == self.mode_rtl
+        self._taking_off = mode == self.mode_takeoff
+
+    def _set_mode(self, main: int, sub: int = 0, reason: str = "") -> None:
+        if (main, sub) == self.mode:
+            return
+        self._enter_mode(main, sub)
         self.rtl_phase = 0
         if self._is_hold_like():
             p = self.pos_ned
@@ -328,19 +340,19 @@ class Autopilot:
         self._text(mavlink.MAV_SEVERITY_INFO, f"{reason}{self.mode_name()}" if reason else f"Mode: {self.mode_name()}")
 
     def _is_hold_like(self) -> bool:
-        return self.mode in self.hold_modes
+        return self._holding
 
     def _in_offboard(self) -> bool:
-        return self.mode == self.mode_offboard
+        return self._offboard
 
     def _is_landing(self) -> bool:
-        return self.mode == self.mode_land
+        return self._landing
 
     def _is_rtl(self) -> bool:
-        return self.mode == self.mode_rtl
+        return self._returning
 
     def _is_taking_off(self) -> bool:
-        return self.mode == self.mode_takeoff
+        return self._taking_off
 
     def _hold(self, reason: str = "") -> None:
         self._set_mode(*self.mode_hold, reason=reason)
@@ -721,11 +733,11 @@ class Autopilot:
         self._now = now
         if self.failed:
             return []
-        if not self.armed and not self.has_pending() and not self.statustext_queue:
+        if not self.armed and self.in_progress is None and not self.statustext_queue:
             # idle on the ground: nothing to decide (the hot path for parked fleets)
             self._write_sp()
             return _NOTHING
-        out = self.pending(now)
+        out = self.progress(now) if self.in_progress is not None else []
         self._failsafes(now)
         self._flight_logic(now)
         out.extend(self.statustext_queue)
@@ -736,15 +748,16 @@ class Autopilot:
         if not self.armed:
             return
         in_air = not self.on_ground
-        self.offboard_failsafe(now)
+        if self._offboard:
+            self.offboard_failsafe(now)
         if self.gcs_heartbeat_at is not None and in_air and not self.gcs_lost:
             if now - self.gcs_heartbeat_at > self.datalink_timeout_s():
                 self.gcs_lost = True
                 self.datalink_lost("Failsafe: no GCS, ")
-        if in_air and not self.gps_ok and not self._is_landing():
+        if in_air and not self.gps_ok and not self._landing:
             self._land("Failsafe: GPS lost, ")
         rem = self.battery_remaining()
-        if in_air and rem < 0.12 and not self._is_landing() and not self._is_rtl():
+        if in_air and rem < 0.12 and not self._landing and not self._returning:
             self._rtl("Failsafe: low battery, ") if rem >= 0.07 else self._land("Failsafe: battery critical, ")
 
     def _write_sp(self, pos: Any = None, vel: Any = None, yaw: Any = None, descend: bool = False) -> None:
@@ -764,39 +777,40 @@ class Autopilot:
         if not self.armed:
             self._write_sp()
             return
-        if self.on_ground and not self.taken_off:
+        on_ground = self.on_ground
+        if on_ground and not self.taken_off:
             # spinning on the ground, waiting for a take-off
             self._write_sp(pos=(here[0], here[1], 0.0))
             delay = self.params[self.pre_takeoff_disarm_param]
             if delay > 0 and now - self.armed_at > delay:
                 self._disarm(self.texts["idle_disarm"])
             return
-        if self._is_landing():
+        if self._landing:
             self._write_sp(pos=(here[0], here[1], 0.0), descend=True)
-        elif self._is_rtl():
+        elif self._returning:
             self._rtl_logic(here)
-        elif self._is_taking_off():
+        elif self._taking_off:
             assert self.hold_ned is not None
             self._write_sp(pos=self.hold_ned)
             if abs(here[2] - self.hold_ned[2]) < 0.3:
                 target = self.hold_ned
                 self._hold()
                 self.hold_ned = target  # hold the take-off point, not where the switch happened
-        elif self._in_offboard() and self.target is not None:
+        elif self._offboard and self.target is not None:
             t = self.target
             self._write_sp(pos=t["pos"], vel=t["vel"], yaw=t["yaw"])
         else:
             # hold modes, offboard before the first set-point, a take-off climb in GUIDED
             self._write_sp(pos=self.hold_ned or here)
         # landed detection and auto-disarm
-        if self.on_ground and self.taken_off and (self._is_landing() or now - self._takeoff_started > 2.0):
+        if on_ground and self.taken_off and (self._landing or now - self._takeoff_started > 2.0):
             if self.landed_at is None:
                 self.landed_at = now
                 self._text(mavlink.MAV_SEVERITY_INFO, "Landing detected")
             if now - self.landed_at >= self.landed_disarm_delay_s():
                 self._disarm(self.texts["landed_disarm"])
                 self.after_landed_disarm()
-        elif not self.on_ground:
+        elif not on_ground:
             self.landed_at = None
 
     def _rtl_logic(self, here: tuple[float, float, float]) -> None:
@@ -960,7 +974,7 @@ class Autopilot:
         self._now = now
         if self.failed:
             return []
-        out = self.announcements(now)
+        out = self.announcements(now) if self.announcing else []
         next_due = self.next_due
         for mid, interval in self.intervals.items():
             due = next_due.get(mid, now)

@@ -121,8 +121,7 @@ class PX4(Autopilot):
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        self.pending_offboard: tuple[int, int, float] | None = None
-        """An OFFBOARD switch answered IN_PROGRESS: (sysid, compid, since)."""
+        self.announcing = False  # PX4 sends nothing unasked beyond its streams
         self.user_offboard = False
         """The last mode a ground station selected was OFFBOARD (it returns there after landing)."""
 
@@ -161,7 +160,7 @@ class PX4(Autopilot):
             if self._stream_age(now) >= 1.0:
                 self._enter_offboard(now)
                 return ACCEPTED
-            self.pending_offboard = (msg.get_srcSystem(), msg.get_srcComponent(), now)
+            self.in_progress = (_m.MAV_CMD_DO_SET_MODE, msg.get_srcSystem(), msg.get_srcComponent(), now)
             return IN_PROGRESS
         if main == MAIN_AUTO and sub in (SUB_LOITER, SUB_RTL, SUB_LAND, SUB_TAKEOFF):
             if sub in (SUB_RTL, SUB_LAND) and (not self.armed or self.on_ground):
@@ -187,13 +186,10 @@ class PX4(Autopilot):
             self.taken_off = True
             self._takeoff_started = now
 
-    def has_pending(self) -> bool:
-        return self.pending_offboard is not None
-
-    def pending(self, now: float) -> list[MessageSpec]:
-        if self.pending_offboard is None:
-            return []
-        sysid, compid, _since = self.pending_offboard
+    def progress(self, now: float) -> list[MessageSpec]:
+        # the only command PX4 answers IN_PROGRESS here: the switch to OFFBOARD
+        assert self.in_progress is not None
+        command, sysid, compid, _since = self.in_progress
         if now - self.target_time >= 0.5:
             result, progress = TEMPORARILY_REJECTED, 0
         elif self._stream_age(now) >= 1.0:
@@ -201,8 +197,8 @@ class PX4(Autopilot):
             result, progress = ACCEPTED, 100
         else:
             return []
-        self.pending_offboard = None
-        return [("command_ack", {"command": _m.MAV_CMD_DO_SET_MODE, "result": result, "progress": progress,
+        self.in_progress = None
+        return [("command_ack", {"command": command, "result": result, "progress": progress,
                                  "target_system": sysid, "target_component": compid})]
 
     def offboard_failsafe(self, now: float) -> None:

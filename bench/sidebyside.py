@@ -1,0 +1,110 @@
+"""Benchmark: this checkout beside an older revision, alternating, on one machine in one run.
+
+For a change that must not move the figures (a refactor): each repetition runs, for the base
+revision and then for this checkout,
+
+- ``bench/simulator.py`` (100 vehicles, both telemetry sets): the simulator's speed-up,
+- ``bench/streaming.py --backends mbc`` (100 vehicles at 10 Hz): CPU, jitter, deadlines,
+- ``mbc-gcs fly --dry-run missions/9agents.yaml``: wall time and the flight's figures,
+
+each from its own tree (a git worktree of the base revision, imported through PYTHONPATH), so
+both arms see the same machine load. The spread over the repetitions is what a difference has
+to beat.
+
+    python bench/sidebyside.py --base fdb01c1 [--reps 3]
+
+Writes bench/results/sidebyside.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import write  # noqa: E402
+
+HERE = Path(__file__).resolve().parent.parent
+
+
+def _run(tree: Path, args: list[str], timeout: float = 900.0) -> str:
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    out = subprocess.run([sys.executable, *args], cwd=tree, env=env, capture_output=True, text=True, timeout=timeout)
+    if out.returncode != 0:
+        raise RuntimeError(f"{tree}: {' '.join(args)} failed ({out.returncode}):\n{out.stderr[-2000:]}")
+    return out.stdout
+
+
+def simulator(tree: Path) -> dict[str, float]:
+    kept = tree / "bench" / "results" / "sim.json"  # simulator.py rewrites it: the committed figures are put back
+    before = kept.read_bytes() if kept.exists() else None
+    try:
+        rows = [ast.literal_eval(line) for line in _run(tree, ["bench/simulator.py"]).splitlines() if line.startswith("{")]
+    finally:
+        if before is not None:
+            kept.write_bytes(before)
+    return {f"sim_{r['telemetry']}_x_real_time": float(r["factor"]) for r in rows}
+
+
+def streaming(tree: Path, name: str) -> dict[str, float]:
+    out = _run(tree, ["bench/streaming.py", "--backends", "mbc", "--name", name])
+    row = ast.literal_eval(next(line for line in out.splitlines() if line.startswith("mbc:")).split(":", 1)[1].strip())
+    return {"stream_cpu_core_fraction": row["cpu_core_fraction"], "stream_jitter_p99_ms": row["jitter_p99_ms"],
+            "stream_deadlines_met_pct": row["deadlines_met_pct"], "stream_rss_per_vehicle_kb": row["rss_per_vehicle_kb"]}
+
+
+def dry_run(tree: Path, logs: Path) -> dict[str, Any]:
+    _run(tree, ["-m", "mbc_gcs", "fly", "--dry-run", "missions/9agents.yaml", "--no-tui", "--logs", str(logs)])
+    summary = json.loads(next(logs.glob("*/summary.json")).read_text())
+    return {"dry_wall_s": summary["wall_s"], "dry_j_ratio": summary["j_ratio"],
+            "dry_converged_5pct": summary["converged_iteration_5pct"], "dry_path_ratio": summary["path_ratio"],
+            "dry_sim_lost_s": summary["sim_lost_s"], "dry_landed_all": summary["landed_all"]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--base", required=True, help="the revision to compare with (a commit, tag or branch)")
+    ap.add_argument("--reps", type=int, default=3)
+    args = ap.parse_args()
+    base_rev = subprocess.run(["git", "rev-parse", "--short", args.base], cwd=HERE, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    with tempfile.TemporaryDirectory() as tmp:
+        base = Path(tmp) / "base"
+        subprocess.run(["git", "worktree", "add", "--detach", "-q", str(base), base_rev], cwd=HERE, check=True)
+        try:
+            arms: dict[str, list[dict[str, Any]]] = {"base": [], "this": []}
+            for k in range(args.reps):
+                for arm, tree in (("base", base), ("this", HERE)):
+                    row: dict[str, Any] = {}
+                    row.update(simulator(tree))
+                    row.update(streaming(tree, str(Path(tmp) / f"streaming-{arm}-{k}")))
+                    row.update(dry_run(tree, Path(tmp) / f"logs-{arm}-{k}"))
+                    arms[arm].append(row)
+                    print(f"{arm} #{k + 1}: {row}", flush=True)
+        finally:
+            subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=HERE, check=False)
+    keys = list(arms["base"][0])
+    table = {}
+    for key in keys:
+        vals = {arm: [r[key] for r in rows] for arm, rows in arms.items()}
+        if all(isinstance(v, (int, float)) and not isinstance(v, bool) for vs in vals.values() for v in vs if v is not None):
+            table[key] = {arm: {"mean": round(statistics.fmean(v for v in vs if v is not None), 4),
+                                "min": min(v for v in vs if v is not None), "max": max(v for v in vs if v is not None)}
+                          for arm, vs in vals.items()}
+        else:
+            table[key] = vals
+    for key, v in table.items():
+        print(f"{key}: {v}")
+    print(write("sidebyside", {"base": base_rev, "reps": args.reps, "runs": arms, "summary": table}))
+
+
+if __name__ == "__main__":
+    main()
