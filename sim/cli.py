@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from .autopilots import VehicleConfig
+from .autopilots import PERSONALITIES, VehicleConfig
 from .fleet import FleetConfig, enu_home
 from .quad import Wind
 from .server import GCS_PORT, Faults, FleetServer, endpoint_for_url
@@ -40,7 +40,7 @@ def build_parser(prog: str = "python -m sim") -> argparse.ArgumentParser:
     p.add_argument("--count", type=int, help="number of vehicles (default: the mission's agents, or 1)")
     p.add_argument("--mission", metavar="FILE", help="take homes, ids and autopilots from a mission file")
     p.add_argument("--speedup", type=float, default=1.0, help="simulation speed-up over real time (default 1)")
-    p.add_argument("--autopilot", choices=["px4", "ardupilot"], help="personality (default: the mission's, or px4)")
+    p.add_argument("--autopilot", choices=sorted(PERSONALITIES), help="personality (default: the mission's, or px4)")
     p.add_argument("--layout", choices=["auto", "mission", "px4", "ardupilot", "udp-server"], default="auto",
                    help="ports: mission = where each agent's URL points (the default with --mission); "
                         "px4 = UDP 14580+i sending to 14540+i; ardupilot = TCP 5760+10i; "
@@ -164,7 +164,7 @@ def make_server(args: argparse.Namespace) -> FleetServer:
     wind = Wind(mean_ned=tuple(args.wind) if args.wind else (0.0, 0.0, 0.0), gust_m_s=args.gusts)
     layout = args.layout
     if layout == "auto":
-        layout = "mission" if args.mission else "ardupilot" if vehicles[0].autopilot == "ardupilot" else "px4"
+        layout = "mission" if args.mission else PERSONALITIES[vehicles[0].autopilot].sitl_layout
     endpoints = None
     if layout == "mission":
         if not args.mission:

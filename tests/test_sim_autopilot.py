@@ -250,3 +250,32 @@ def test_timesync_and_ping_replies() -> None:
     assert r[0].ts1 == 12345 and r[0].tc1 == int(2.0 * 1e9)
     r = h.send("ping", time_usec=99, seq=4, target_system=0, target_component=0)
     assert r[0].seq == 4 and r[0].target_system == 255
+
+
+def test_personalities_are_chosen_by_name() -> None:
+    from sim.autopilots import PERSONALITIES, create
+
+    assert {"px4", "ardupilot", "ardupilot-4.6"} <= set(PERSONALITIES)
+    for name, cls in PERSONALITIES.items():
+        ap = create(VehicleConfig(autopilot=name))
+        assert type(ap) is cls and ap.name == name
+    with pytest.raises(ValueError, match="unknown autopilot personality 'inav'.*ardupilot, ardupilot-4.6, px4"):
+        create(VehicleConfig(autopilot="inav"))
+
+
+def test_ardupilot_46_is_arducopter_under_the_old_parameter_names() -> None:
+    h = Harness("ardupilot-4.6", ekf_delay_s=1.0)
+
+    def param(name: str) -> float | None:
+        r = h.send("param_request_read", target_system=1, target_component=1, param_id=name.encode(), param_index=-1)
+        return r[0].param_value if r else None
+
+    assert param("SYSID_THISMAV") == 1 and param("SYSID_MYGCS") == 255
+    assert param("MAV_SYSID") is None and param("MAV_GCS_SYSID") is None
+    h.run(1.5)
+    assert h.guided_takeoff(10) == (0, 0, 0)  # the rules are ArduCopter's
+    h.run(6.0)
+    # its GCS failsafe counts only the ground station SYSID_MYGCS names: ours (255) no longer
+    h.send("param_set", target_system=1, target_component=1, param_id=b"SYSID_MYGCS", param_value=200.0, param_type=9)
+    h.run(6.5)
+    assert h.ap.mode_name() == "RTL" and any("no GCS" in t for t in h.texts())

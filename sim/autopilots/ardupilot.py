@@ -15,8 +15,9 @@ Everything ArduCopter does its own way, in one place (mavlink.md section 7):
 - Fence FENCE_ENABLE / FENCE_RADIUS / FENCE_ALT_MAX; RTL at RTL_ALT (cm).
 - Streams only when requested (SET_MESSAGE_INTERVAL or REQUEST_DATA_STREAM), but announces
   GPS_GLOBAL_ORIGIN once, unasked, when its EKF has an origin.
-- Parameter names of 4.7 (MAV_SYSID, MAV_GCS_SYSID; 4.6 and older say SYSID_THISMAV and
-  SYSID_MYGCS).
+- Parameter names of 4.7 (MAV_SYSID, MAV_GCS_SYSID). ``ardupilot-4.6`` (:class:`ArduPilot46`) is
+  the same vehicle with the names of 4.6 and older (SYSID_THISMAV, SYSID_MYGCS), which the ground
+  station has to read as well.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from ..codec import MessageSpec, mavlink
 from . import register
 from .core import ACCEPTED, FAILED, UNSUPPORTED, Autopilot, Mode, _finite
 
-__all__ = ("ArduPilot",)
+__all__ = ("ArduPilot", "ArduPilot46")
 
 STABILIZE = apm.COPTER_MODE_STABILIZE
 GUIDED = apm.COPTER_MODE_GUIDED
@@ -91,7 +92,10 @@ class ArduPilot(Autopilot):
         "idle_disarm": "Disarming motors",
         "landed_disarm": "Disarming motors",
     }
+    gcs_sysid_param: ClassVar[str] = "MAV_GCS_SYSID"
+    """The parameter naming the ground station whose heartbeat counts for the GCS failsafe."""
     pre_takeoff_disarm_param = "DISARM_DELAY"
+    sitl_layout = "ardupilot"
     initial_mode = (STABILIZE, 0)
     mode_hold = (BRAKE, 0)
     hold_modes = frozenset({(LOITER, 0), (BRAKE, 0)})
@@ -146,7 +150,7 @@ class ArduPilot(Autopilot):
 
     def counts_gcs_heartbeat(self, msg: Any) -> bool:
         # only its own GCS (MAV_GCS_SYSID, 0 = any) feeds the failsafe
-        mygcs = int(self.params.get("MAV_GCS_SYSID", 255))
+        mygcs = int(self.params.get(self.gcs_sysid_param, 255))
         return mygcs == 0 or msg.get_srcSystem() == mygcs
 
     def datalink_timeout_s(self) -> float:
@@ -174,3 +178,17 @@ class ArduPilot(Autopilot):
         self.announcing = False  # once: the EKF's origin
         self._text(_m.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS")
         return [self._gps_origin(now)]
+
+
+_RENAMED_IN_4_7 = {"MAV_SYSID": "SYSID_THISMAV", "MAV_GCS_SYSID": "SYSID_MYGCS"}
+"""ArduPilot 4.7's parameter names -> the names of 4.6 and older."""
+
+
+@register("ardupilot-4.6")
+class ArduPilot46(ArduPilot):
+    """An ArduCopter 4.6 (or older): the same rules under the parameter names before 4.7."""
+
+    default_params = {_RENAMED_IN_4_7.get(k, k): v for k, v in PARAMS.items()}
+    sysid_param = "SYSID_THISMAV"
+    gcs_sysid_param = "SYSID_MYGCS"
+    flight_sw_version = (4 << 24) | (6 << 16) | 0

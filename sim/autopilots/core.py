@@ -155,6 +155,8 @@ class Autopilot:
     mode_takeoff: ClassVar[Mode | None] = None
     """A mode of its own for the take-off climb, if the autopilot has one."""
     mode_names: ClassVar[dict[Mode, str]] = {}
+    sitl_layout: ClassVar[str] = "udp-server"
+    """The port layout of this autopilot's SITL, which ``sim`` copies by default (sim.server)."""
 
     def __init__(
         self,

@@ -107,6 +107,7 @@ class PX4(Autopilot):
         "landed_disarm": "Disarmed after landing",
     }
     pre_takeoff_disarm_param = "COM_DISARM_PRFLT"
+    sitl_layout = "px4"
     initial_mode = HOLD
     mode_hold = HOLD
     hold_modes = frozenset({HOLD})
