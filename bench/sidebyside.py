@@ -11,9 +11,9 @@ each from its own tree (a git worktree of the base revision, imported through PY
 both arms see the same machine load. The spread over the repetitions is what a difference has
 to beat.
 
-    python bench/sidebyside.py --base fdb01c1 [--reps 3]
+    python bench/sidebyside.py --base fdb01c1 [--reps 3] [--only simulator,streaming,dry-run] [--name NAME]
 
-Writes bench/results/sidebyside.json.
+Writes bench/results/sidebyside.json (or NAME.json).
 """
 
 from __future__ import annotations
@@ -73,7 +73,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--base", required=True, help="the revision to compare with (a commit, tag or branch)")
     ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--only", default="simulator,streaming,dry-run", help="which benchmarks (comma-separated)")
+    ap.add_argument("--name", default="sidebyside", help="results file name (bench/results/NAME.json)")
     args = ap.parse_args()
+    only = set(args.only.split(","))
+    if not only <= {"simulator", "streaming", "dry-run"}:
+        ap.error(f"--only: unknown benchmark(s) {sorted(only - {'simulator', 'streaming', 'dry-run'})}")
     base_rev = subprocess.run(["git", "rev-parse", "--short", args.base], cwd=HERE, capture_output=True, text=True,
                               check=True).stdout.strip()
     with tempfile.TemporaryDirectory() as tmp:
@@ -84,9 +89,12 @@ def main() -> None:
             for k in range(args.reps):
                 for arm, tree in (("base", base), ("this", HERE)):
                     row: dict[str, Any] = {}
-                    row.update(simulator(tree))
-                    row.update(streaming(tree, str(Path(tmp) / f"streaming-{arm}-{k}")))
-                    row.update(dry_run(tree, Path(tmp) / f"logs-{arm}-{k}"))
+                    if "simulator" in only:
+                        row.update(simulator(tree))
+                    if "streaming" in only:
+                        row.update(streaming(tree, str(Path(tmp) / f"streaming-{arm}-{k}")))
+                    if "dry-run" in only:
+                        row.update(dry_run(tree, Path(tmp) / f"logs-{arm}-{k}"))
                     arms[arm].append(row)
                     print(f"{arm} #{k + 1}: {row}", flush=True)
         finally:
@@ -103,7 +111,7 @@ def main() -> None:
             table[key] = vals
     for key, v in table.items():
         print(f"{key}: {v}")
-    print(write("sidebyside", {"base": base_rev, "reps": args.reps, "runs": arms, "summary": table}))
+    print(write(args.name, {"base": base_rev, "reps": args.reps, "benchmarks": sorted(only), "runs": arms, "summary": table}))
 
 
 if __name__ == "__main__":
