@@ -21,13 +21,15 @@ from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
-from .link import Link, LinkError, MavCodec, create_link
+from .link import GCS_COMPID, Link, LinkError, MavCodec, create_link
+from .protocol import mavlink
 
 __all__ = ("Forwarder",)
 
 log = logging.getLogger("mbc_gcs").getChild("forward")
 
-_MODE_COMMANDS = frozenset({176, 20, 21, 400})
+_MODE_COMMANDS = frozenset({mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, mavlink.MAV_CMD_NAV_LAND,
+                            mavlink.MAV_CMD_COMPONENT_ARM_DISARM})
 """DO_SET_MODE, NAV_RTL, NAV_LAND, ARM_DISARM: a watcher taking a vehicle."""
 
 
@@ -68,7 +70,7 @@ class Forwarder:
         """
         lines = []
         for url in self.urls:
-            link = create_link(url, MavCodec(self.gcs_sysid, 190), self._from_watcher(url))
+            link = create_link(url, MavCodec(self.gcs_sysid, GCS_COMPID), self._from_watcher(url))
             await link.open()
             self.links.append(link)
             lines.append(f"forward {url}: {link.describe()}{' (read-only)' if self.readonly else ''}")

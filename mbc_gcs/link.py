@@ -43,6 +43,9 @@ __all__ = ("Link", "LinkError", "MavCodec", "TcpLink", "UdpLink", "create_link",
 
 log = logging.getLogger("mbc_gcs").getChild("link")
 
+GCS_COMPID: int = mavlink.MAV_COMP_ID_MISSIONPLANNER
+"""The component id a ground station speaks as (190)."""
+
 OnMessage = Callable[[Any, float], None]
 """Called with each decoded message and its receive time (monotonic seconds)."""
 
@@ -60,7 +63,7 @@ class MavCodec:
             signed from the vehicles.
     """
 
-    def __init__(self, sysid: int = 255, compid: int = 190, signing_key: bytes | None = None) -> None:
+    def __init__(self, sysid: int = 255, compid: int = GCS_COMPID, signing_key: bytes | None = None) -> None:
         self._mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._mav.robust_parsing = True
         self.sysid = sysid

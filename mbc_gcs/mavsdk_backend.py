@@ -26,7 +26,7 @@ from typing import Any
 from sim.udp import UdpSocket
 
 from .frames import Geodetic
-from .link import Link, LinkError, MavCodec, create_link, split_frames
+from .link import GCS_COMPID, Link, LinkError, MavCodec, create_link, split_frames
 from .protocol import mavlink
 from .telemetry import VehicleTelemetry
 from .tlog import TlogWriter
@@ -73,7 +73,7 @@ class Relay:
         self.dropped = 0
 
     async def open(self) -> None:
-        self._vehicle = create_link(self.url, MavCodec(255, 190), lambda msg, now: None, self.tlog)
+        self._vehicle = create_link(self.url, MavCodec(255, GCS_COMPID), lambda msg, now: None, self.tlog)
         self._vehicle.on_raw = self._from_vehicle
         self._vehicle.decode = False  # logged frame by frame; MAVSDK decodes
         await self._vehicle.open()
@@ -260,7 +260,8 @@ class MavsdkVehicle:
         if armed != self.tel.armed or not self.tel.arm_changes:
             self.tel.armed = armed
             self.tel.arm_changes.append((now, armed))
-        self.tel.base_mode = (self.tel.base_mode & ~128) | (128 if armed else 0) | 1
+        armed_flag = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        self.tel.base_mode = (self.tel.base_mode & ~armed_flag) | (armed_flag if armed else 0) | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 
     def _on_mode(self, mode: Any, now: float) -> None:
         name = _MODES.get(getattr(mode, "name", str(mode)), str(mode))

@@ -22,7 +22,7 @@ import time
 from typing import Any
 
 from .ingest import Bindings
-from .link import Link, LinkError, MavCodec, create_link
+from .link import GCS_COMPID, Link, LinkError, MavCodec, create_link
 from .mission import Mission
 from .protocol import GCS_HEARTBEAT, mavlink
 from .telemetry import TelemetryCache
@@ -43,7 +43,7 @@ async def command_all(mission: Mission, action: str, timeout_s: float = 10.0, si
         raise ValueError(f"unknown action {action!r}")
     clock = Clock(1.0)
     cache = TelemetryCache(gcs_sysid=255)
-    codec = MavCodec(255, 190, signing_key)
+    codec = MavCodec(255, GCS_COMPID, signing_key)
     bindings = Bindings(accept=frozenset(a.id for a in mission.agent_list()))
     links: dict[str, Link] = {}
     vehicles: dict[int, MavlinkVehicle] = {}
@@ -166,10 +166,10 @@ async def setup_signing(mission: Mission, key: bytes, timeout_s: float = 10.0) -
             link.send(("setup_signing", {"target_system": a.id, "target_component": mavlink.MAV_COMP_ID_AUTOPILOT1, "secret_key": key,
                                          "initial_timestamp": stamp}), sysid=a.id)
 
-    seen = await session(MavCodec(255, 190), timeout_s, provision)
+    seen = await session(MavCodec(255, GCS_COMPID), timeout_s, provision)
     await asyncio.sleep(0.5)
     # a signing codec drops every unsigned packet: a heartbeat heard now was signed with our key
-    signed = await session(MavCodec(255, 190, key), timeout_s, lambda link, a: None)
+    signed = await session(MavCodec(255, GCS_COMPID, key), timeout_s, lambda link, a: None)
     for a in agents:
         if a.id in out:
             continue

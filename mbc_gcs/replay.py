@@ -479,7 +479,7 @@ async def rebroadcast(tlog: str | Path, url: str, speed: float = 1.0, start_s: f
     import asyncio
     import time
 
-    from .link import MavCodec, create_link
+    from .link import GCS_COMPID, MavCodec, create_link
 
     data = Path(tlog).read_bytes()
     frames = [(t, raw) for t, sysid, _, raw in iter_tlog(data) if include_gcs or sysid != gcs_sysid]
@@ -489,7 +489,7 @@ async def rebroadcast(tlog: str | Path, url: str, speed: float = 1.0, start_s: f
     lo = -math.inf if start_s is None else start_s
     hi = math.inf if end_s is None else end_s
     frames = [(t - t_first, raw) for t, raw in frames if lo <= t - t_first <= hi]
-    link = create_link(url, MavCodec(gcs_sysid, 190), lambda msg, now: None)
+    link = create_link(url, MavCodec(gcs_sysid, GCS_COMPID), lambda msg, now: None)
     await link.open()
     sent = 0
     try:

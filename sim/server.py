@@ -229,7 +229,7 @@ class FleetServer:
         # signing timestamps: 10 us units since 2015-01-01, from the wall clock (they must
         # not go back across restarts, and peers reject new streams far behind their own clock)
         stamp = int((time.time() - 1420070400) * 1e5)
-        self.codecs = [Codec(v.sysid, 1, signing_key, initial_timestamp=stamp) for v in cfg.vehicles]
+        self.codecs = [Codec(v.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, signing_key, initial_timestamp=stamp) for v in cfg.vehicles]
         self.faults = faults or {}
         if gcs_port == "default":
             gcs_port = GCS_PORT if layout == "px4" and base_port is None else None

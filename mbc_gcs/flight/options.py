@@ -7,9 +7,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..link import GCS_COMPID
 from ..protocol import mavlink
 
-__all__ = ("FlightError", "FlightOptions")
+__all__ = ("GCS_COMPID", "FlightError", "FlightOptions")
 
 LOST_AFTER_S = 3.0
 """A vehicle silent this long [mission s; at least a wall second] is lost and leaves the MBC set."""
@@ -34,8 +35,6 @@ REJECTED_TLOG_MAX_BYTES = 50_000_000
 
 GCS_SYSID = 255
 """The ground station's system id (ArduPilot's MAV_GCS_SYSID default)."""
-GCS_COMPID = mavlink.MAV_COMP_ID_MISSIONPLANNER
-"""The ground station's component id (190)."""
 
 GCS_SYSID_PARAMS = ("MAV_GCS_SYSID", "SYSID_MYGCS")
 """ArduPilot's ground-station id: 4.7 and later, and the name before (only one exists on a vehicle)."""
