@@ -16,6 +16,8 @@ import logging
 import math
 import signal
 import time
+from collections.abc import Coroutine
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -61,11 +63,11 @@ class Flight:
         else:
             log.info("%s", line)
 
-    def heartbeat(self) -> Any:
+    def heartbeat(self) -> Coroutine[Any, Any, None]:
         """The GCS heartbeat task's coroutine."""
         return heartbeat(self.links.all_outputs, self.supervisor.watchdog, self.clock)
 
-    def setpoints(self) -> Any:
+    def setpoints(self) -> Coroutine[Any, Any, None]:
         """The set-point stream task's coroutine."""
         return setpoints(self.fleet, self.targets, self.supervisor.watchdog, self.clock, self.m.timing.setpoint_rate_hz)
 
@@ -176,7 +178,7 @@ async def _fly_mbc(f: Flight, flying: list[int]) -> dict[str, Any] | None:
     return res
 
 
-async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], Any]:
+async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], Path]:
     """Fly a mission; returns its summary and the log directory.
 
     Raises:
