@@ -62,6 +62,9 @@ def test_a_mission_file_flies_unchanged_against_sim_mission_and_land_all_is_an_o
         try:
             assert sim.stdout is not None
             head = [sim.stdout.readline() for _ in range(5)]
+            if not any(head):  # the simulator exited: say why (its stderr), not an empty assertion
+                sim.wait(10)
+                pytest.fail(f"sim --mission exited with {sim.returncode}: {sim.stderr.read() if sim.stderr else ''}")
             assert all(f"udp 127.0.0.1:{14540 + i}" in head[1 + i] for i in range(4)), "".join(head)
             assert all("-> 127.0.0.1:14550" in line for line in head[1:])  # the second, ground-station port
             with subprocess.Popen(_cli("fly", mission, "--no-tui", "--iterations", "40", "--logs", str(logs)), stdout=subprocess.PIPE,
