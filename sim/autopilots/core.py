@@ -336,25 +336,10 @@ class Autopilot:
             return
         self._enter_mode(main, sub)
         self.rtl_phase = 0
-        if self._is_hold_like():
+        if self._holding:
             p = self.pos_ned
             self.hold_ned = (float(p[0]), float(p[1]), float(p[2]))
         self._text(mavlink.MAV_SEVERITY_INFO, f"{reason}{self.mode_name()}" if reason else f"Mode: {self.mode_name()}")
-
-    def _is_hold_like(self) -> bool:
-        return self._holding
-
-    def _in_offboard(self) -> bool:
-        return self._offboard
-
-    def _is_landing(self) -> bool:
-        return self._landing
-
-    def _is_rtl(self) -> bool:
-        return self._returning
-
-    def _is_taking_off(self) -> bool:
-        return self._taking_off
 
     def _hold(self, reason: str = "") -> None:
         self._set_mode(*self.mode_hold, reason=reason)
@@ -836,9 +821,9 @@ class Autopilot:
     def landed_state(self) -> int:
         if not self.armed or self.on_ground:
             return int(mavlink.MAV_LANDED_STATE_ON_GROUND)
-        if self._is_landing():
+        if self._landing:
             return int(mavlink.MAV_LANDED_STATE_LANDING)
-        if self._is_taking_off():
+        if self._taking_off:
             return int(mavlink.MAV_LANDED_STATE_TAKEOFF)
         return int(mavlink.MAV_LANDED_STATE_IN_AIR)
 
@@ -847,7 +832,7 @@ class Autopilot:
         base = m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | m.MAV_MODE_FLAG_STABILIZE_ENABLED
         if self.armed:
             base |= m.MAV_MODE_FLAG_SAFETY_ARMED
-        if self._in_offboard():
+        if self._offboard:
             base |= m.MAV_MODE_FLAG_GUIDED_ENABLED
         status = m.MAV_STATE_ACTIVE if self.armed else m.MAV_STATE_STANDBY
         if self.gcs_lost or self.offboard_lost or not self.gps_ok:

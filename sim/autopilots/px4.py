@@ -203,7 +203,7 @@ class PX4(Autopilot):
                                  "target_system": sysid, "target_component": compid})]
 
     def offboard_failsafe(self, now: float) -> None:
-        if not self._in_offboard() or now - self.target_time <= self.params["COM_OF_LOSS_T"]:
+        if now - self.target_time <= self.params["COM_OF_LOSS_T"]:
             return
         self.offboard_lost = True
         act = int(self.params["COM_OBL_RC_ACT"])
