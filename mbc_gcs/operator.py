@@ -116,6 +116,7 @@ async def setup_signing(mission: Mission, key: bytes, timeout_s: float = 10.0) -
     stamp = int((time.time() - 1420070400) * 1e5)  # 10 us units since 2015-01-01
     out: dict[int, str] = {}
     agents = [a for a in mission.agent_list() if a.url]
+    url_of = {a.id: a.url for a in agents if a.url}
     for a in mission.agent_list():
         if not a.url:
             out[a.id] = "no connection url"
@@ -134,25 +135,23 @@ async def setup_signing(mission: Mission, key: bytes, timeout_s: float = 10.0) -
 
         try:
             for a in agents:
-                if not a.url:
-                    out.setdefault(a.id, "no connection url in the mission")
-                    continue
-                if a.url not in links:
-                    link = create_link(a.url, codec, on_message)
+                url = url_of[a.id]
+                if url not in links:
+                    link = create_link(url, codec, on_message)
                     try:
                         await link.open()
                     except LinkError as e:
                         out.setdefault(a.id, str(e))
                         continue
-                    links[a.url] = link
+                    links[url] = link
             end = time.monotonic() + until_s
-            while time.monotonic() < end and not all(a.id in heard and a.id in done for a in agents if a.url in links):
+            while time.monotonic() < end and not all(a.id in heard and a.id in done for a in agents if url_of[a.id] in links):
                 for link in links.values():
                     with contextlib.suppress(LinkError, OSError):
                         link.send(hb)
                 for a in agents:
-                    if a.id in heard and a.id not in done and a.url in links:
-                        send(links[a.url], a)
+                    if a.id in heard and a.id not in done and url_of[a.id] in links:
+                        send(links[url_of[a.id]], a)
                         done.add(a.id)
                 await asyncio.sleep(0.2)
         finally:

@@ -17,8 +17,8 @@ from pymavlink.dialects.v20 import ardupilotmega as apm
 from pymavlink.dialects.v20 import common as mavlink
 
 __all__ = (
-    "COPTER_MODES", "COPTER_MODE_NAMES", "FORCE_MAGIC", "GCS_HEARTBEAT", "MessageSpec", "PX4_MODES", "PX4_MODE_NAMES", "RESULT_NAMES",
-    "TM_POSITION_IGNORE", "mavlink",
+    "COPTER_MODES", "COPTER_MODE_NAMES", "FORCE_MAGIC", "GCS_HEARTBEAT", "MessageSpec", "PX4_AUTO_NAMES", "PX4_MAIN_AUTO",
+    "PX4_MAIN_NAMES", "PX4_MODES", "RESULT_NAMES", "mavlink",
 )
 
 MessageSpec = tuple[str, dict[str, Any]]
@@ -48,8 +48,8 @@ PX4_AUTO_NAMES: dict[int, str] = {
     mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LOITER: "HOLD", mavutil.PX4_CUSTOM_SUB_MODE_AUTO_MISSION: "MISSION",
     mavutil.PX4_CUSTOM_SUB_MODE_AUTO_RTL: "RTL", mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LAND: "LAND",
 }
-PX4_MODE_NAMES = (PX4_MAIN_NAMES, PX4_AUTO_NAMES)
-"""Readable PX4 mode names: main mode -> name, and AUTO's sub mode -> name."""
+PX4_MAIN_AUTO: int = _AUTO
+"""PX4's AUTO main mode, whose sub modes :data:`PX4_AUTO_NAMES` names."""
 
 COPTER_MODES: dict[str, int] = {
     "GUIDED": apm.COPTER_MODE_GUIDED, "OFFBOARD": apm.COPTER_MODE_GUIDED, "HOLD": apm.COPTER_MODE_BRAKE,
@@ -69,11 +69,6 @@ RESULT_NAMES: dict[int, str] = {
     for value, entry in mavlink.enums["MAV_RESULT"].items() if not entry.name.endswith("_ENUM_END")
 }
 """MAV_RESULT value -> name (ACCEPTED, TEMPORARILY_REJECTED, DENIED, ...)."""
-
-TM_POSITION_IGNORE = (
-    mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
-)
 
 GCS_HEARTBEAT: MessageSpec = ("heartbeat", {
     "type": mavlink.MAV_TYPE_GCS, "autopilot": mavlink.MAV_AUTOPILOT_INVALID, "base_mode": 0, "custom_mode": 0,

@@ -14,10 +14,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from pymavlink import mavutil
 
 from .frames import Geodetic, geodetic_to_enu, origin_from_home
-from .protocol import COPTER_MODE_NAMES, PX4_MODE_NAMES, mavlink
+from .protocol import COPTER_MODE_NAMES, PX4_AUTO_NAMES, PX4_MAIN_AUTO, PX4_MAIN_NAMES, mavlink
 
 __all__ = ("TelemetryCache", "VehicleTelemetry", "mode_name")
 
@@ -34,10 +33,9 @@ def mode_name(autopilot: int | None, base_mode: int, custom_mode: int) -> str:
     if autopilot == mavlink.MAV_AUTOPILOT_PX4:
         main = (custom_mode >> 16) & 0xFF
         sub = (custom_mode >> 24) & 0xFF
-        names, auto_names = PX4_MODE_NAMES
-        if main == mavutil.PX4_CUSTOM_MAIN_MODE_AUTO:
-            return auto_names.get(sub, f"AUTO.{sub}")
-        return names.get(main, f"PX4.{main}")
+        if main == PX4_MAIN_AUTO:
+            return PX4_AUTO_NAMES.get(sub, f"AUTO.{sub}")
+        return PX4_MAIN_NAMES.get(main, f"PX4.{main}")
     if autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
         return COPTER_MODE_NAMES.get(custom_mode, f"MODE{custom_mode}")
     return f"CUSTOM{custom_mode}"

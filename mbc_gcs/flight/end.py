@@ -44,7 +44,7 @@ async def end_flight(ctx: FlightContext, supervisor: Supervisor, reason: str, ac
     async def one(aid: int) -> None:
         veh = fleet.vehicles[aid]
         v = fleet.cache.vehicles.get(aid)
-        if action != "hold" and v is not None and (v.mode in LANDING_MODES or (v.landed and not v.armed)):
+        if action != "hold" and v is not None and (v.mode in LANDING_MODES or fleet.on_ground(aid)):
             # already landing (a pilot, land-all, its failsafe) or down: supervised, not overridden
             targets.stop(aid)
             return

@@ -47,6 +47,7 @@ class Links:
         self.hub: Any = None
         """The MAVSDK instance, when an agent uses ``backend: mavsdk``."""
         self.forwarder: Any = None
+        self._ids = frozenset(ctx.fleet.ids)
         self.rejected: dict[str, Counter[str]] = {}
         """Frames dropped, per vehicle (or 'other' for ids outside the mission) and reason."""
         self.watcher_commands: dict[int, tuple[float, str]] = {}
@@ -104,7 +105,7 @@ class Links:
 
     def _on_reject(self, msg: Any, raw: bytes, reason: str) -> None:
         sysid = msg.get_srcSystem()
-        self.rejected.setdefault(str(sysid) if sysid in self.fleet.ids else "other", Counter())[reason] += 1
+        self.rejected.setdefault(str(sysid) if sysid in self._ids else "other", Counter())[reason] += 1
         self.flog.rejected(raw)
 
     def _on_message(self, msg: Any, now: float) -> None:
