@@ -10,7 +10,9 @@ metres, :meth:`SafetyFilter.apply` returns commanded positions that
 - keep every pair at least the minimum separation apart, at the commanded positions and all along
   the straight segments flown to them (pairs closer than that already may not get closer).
 
-The guarantee comes from a final check with a fallback: an agent whose command still breaks a
+Agents whose steps would still bring them too close move together (each group takes its mean
+step, so its inner distances do not change). The guarantee comes from a final check with a
+fallback: an agent whose command still breaks a
 rule is held at its current position, and the check repeats until nothing breaks. Holding every
 agent is always valid when the current positions are, so the loop ends with valid commands.
 Proposals are improved before that fallback (sliding along obstacles, pushing close pairs apart),
@@ -219,6 +221,44 @@ class SafetyFilter:
             pushed[j[share_j > 0]] = True
         return p, int(np.count_nonzero(pushed))
 
+    def _move_together(self, x: FloatArray, p: FloatArray) -> FloatArray:
+        """Agents whose steps would bring them too close (at the end or along the way) move
+        together instead: every group of such pairs takes the group's mean step, so the distances
+        inside the group stay as they are. Without this, two agents at the separation distance that
+        both need to climb could hold each other in place for good (each step, both held)."""
+        pairs = self._broken_pairs(x, p)
+        if pairs.size == 0:
+            return p
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        n = len(x)
+        graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+        _, label = connected_components(graph, directed=False)
+        members = np.unique(pairs)
+        step = p - x
+        q = p.copy()
+        for lab in np.unique(label[members]):
+            group = members[label[members] == lab]
+            q[group] = x[group] + step[group].mean(axis=0)
+        return q
+
+    def _broken_pairs(self, x: FloatArray, p: FloatArray) -> NDArray[np.intp]:
+        """Pairs (i < j) whose straight steps x -> p break the separation rule, shape (P, 2)."""
+        if self.d_s <= 0 or len(x) < 2:
+            return np.zeros((0, 2), dtype=np.intp)
+        step = np.sqrt(np.sum((p - x) ** 2, axis=1))
+        reach = self.d_s + 2.0 * float(step.max(initial=0.0)) + 1e-6
+        pairs = _pairs_within(x, reach)
+        if pairs.size == 0:
+            return pairs
+        i, j = pairs[:, 0], pairs[:, 1]
+        now = np.sqrt(np.sum((x[i] - x[j]) ** 2, axis=1))
+        swept = swept_min_distance(x, p, pairs)
+        floor = np.minimum(self.d_s, now) - 1e-9
+        broken: NDArray[np.intp] = pairs[swept < floor]
+        return broken
+
     # -- the check ---------------------------------------------------------------------------
     def violations(self, x: FloatArray, p: FloatArray) -> NDArray[np.bool_]:
         """Agents whose command x -> p breaks a rule (the fallback's test), shape (N,)."""
@@ -231,17 +271,9 @@ class SafetyFilter:
             # From inside, only a step that leaves is allowed.
             end_in = np.all((p > lo) & (p < hi), axis=1)
             bad |= hit | (inside & end_in & np.any(p != x, axis=1))
-        if self.d_s > 0 and len(x) > 1:
-            reach = self.d_s + 2.0 * float(step.max(initial=0.0)) + 1e-6
-            pairs = _pairs_within(x, reach)
-            if pairs.size:
-                i, j = pairs[:, 0], pairs[:, 1]
-                now = np.sqrt(np.sum((x[i] - x[j]) ** 2, axis=1))
-                swept = swept_min_distance(x, p, pairs)
-                floor = np.minimum(self.d_s, now) - 1e-9
-                broken = swept < floor
-                bad[i[broken]] = True
-                bad[j[broken]] = True
+        broken = self._broken_pairs(x, p)
+        bad[broken[:, 0]] = True
+        bad[broken[:, 1]] = True
         return bad
 
     def apply(self, x: FloatArray, p: FloatArray) -> tuple[FloatArray, SafetyReport]:
@@ -262,6 +294,7 @@ class SafetyFilter:
         p, _ = self._cap(x, p)
         p, _ = self._fence(p)
         p, _ = self._slide(x, p)
+        p = self._move_together(x, p)
         held = np.zeros(len(x), dtype=bool)
         held |= nonfinite
         for _ in range(len(x) + 1):

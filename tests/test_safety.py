@@ -101,3 +101,18 @@ def test_swept_min_distance_closed_form() -> None:
     p = np.array([[10.0, 0, 0], [0.0, 1.0, 0]])
     d = swept_min_distance(x, p, np.array([[0, 1]]))
     assert d[0] == pytest.approx(1.0)
+
+
+def test_a_pair_at_the_separation_distance_climbs_together_instead_of_holding_each_other() -> None:
+    # Two agents exactly min_separation_m apart at 5 m, each asked to climb 4 m and to swing
+    # sideways past the other: the ends are far enough apart, but the straight segments come
+    # within 4.85 m. Held in place, they would ask the same again next iteration, for good
+    # (seen with PBC on 16 agents: two agents stuck at 5 m for 500 iterations).
+    f = make_filter(min_separation_m=5.0, obstacles=[])
+    x = np.array([[10.0, 10.0, 5.0], [15.0, 10.0, 5.0]])
+    p = x + np.array([[0.5, 2.0, 4.0], [-0.5, -2.0, 4.0]])
+    assert swept_min_distance(x, p, np.array([[0, 1]]))[0] < 5.0
+    out, rep = f.apply(x, p)
+    check(f, x, out)
+    assert rep.held == []
+    np.testing.assert_allclose(out - x, [[0.0, 0.0, 4.0], [0.0, 0.0, 4.0]])
