@@ -43,6 +43,9 @@ __all__ = (
 
 FloatArray = NDArray[np.float64]
 
+NO_MOTION_WINDOW = 10
+"""Iterations of swallowed steps (far from the centroids) before the no-motion warning."""
+
 
 def lambda_weights(k: int, schedule: str, rho: float = 0.5) -> FloatArray:
     """Weights lambda^(0..K-1) of the virtual steps.
@@ -228,7 +231,7 @@ class Engine:
                 self.signs = c.perturbation
         self.lam = lambda_weights(self.k, c.lambda_.schedule, c.lambda_.rho)
         self.smoothing = c.smoothing if smoothing is None else smoothing
-        if self.variant in ("lloyd", "bc"):
+        if self.variant == "lloyd":
             self.smoothing = 0.0 if smoothing is None else smoothing
         self.anneal = c.anneal if anneal else None
         self.dom_lo = np.array(mission.domain.min)
@@ -241,6 +244,9 @@ class Engine:
         self._j_hist: list[float] = []
         self._last_anneal = 0
         self._bc: tuple[NDArray[np.float64], float] | None = None
+        self._still = 0
+        self.no_motion = False
+        """True once the no-motion warning was given (see :meth:`_watch_motion`)."""
 
     # -- pieces ------------------------------------------------------------------------------
     def a0(self, n_active: int) -> float:
@@ -337,6 +343,7 @@ class Engine:
         a, c = self.gains(t, na)
         sigma = np.zeros(0)
         u = np.zeros((na, self.nc))
+        probe = u
         if na == 0:
             raise ValueError("no active agent")
         if self.variant in ("mbc", "pbc"):
@@ -360,12 +367,13 @@ class Engine:
             if t % 2 == 0:
                 d = self.draw()[0][idx]
                 self._bc = (d, j)
-                u = c * d
+                probe = c * d
                 sigma = np.array([j])
             else:
                 assert self._bc is not None
                 d, j_before = self._bc
-                u = -c * d - a * (j - j_before) / c / d
+                probe = -c * d
+                u = -a * (j - j_before) / c / d
                 sigma = np.array([j - j_before])
         else:  # pragma: no cover - validated by the mission model
             raise ValueError(f"unknown variant {self.variant!r}")
@@ -374,33 +382,26 @@ class Engine:
         zt = self.z_targets(x)
         j_alt = float(np.sum(mass * (xa[:, 2] - zt[idx]) ** 2)) if self.planar else 0.0
 
-        # smoothing, deadband
-        s = self.smoothing
-        if s > 0 and self.mission.controller.smoothing_mode == "target" and self.variant in ("mbc", "pbc"):
-            # The goal this step implies: u = -a g_hat is a Lloyd step of size a / (N/2) towards
-            # x - (N/2) g_hat. Average that goal (it moves slowly) instead of the step itself.
-            lloyd = 0.5 * na
-            implied = xc + u * (lloyd / a)
-            prev = self._goal[idx]
-            fresh = ~np.all(np.isfinite(prev), axis=1)
-            prev[fresh] = implied[fresh]
-            goal = s * prev + (1.0 - s) * implied
-            self._goal[idx] = goal
-            v = (a / lloyd) * (goal - xc)
-        elif s > 0:
-            v = s * self.velocity[idx] + (1.0 - s) * u
-        else:
-            v = u
+        # smoothing and dead-band act on the gradient step; BC's physical probe always flies
+        probing = self.variant == "bc"
+        v = u if probing and t % 2 == 0 else self._smooth(u, idx, xc, a)
         dead = self.mission.controller.deadband_m
         if dead > 0:
             small = np.sqrt(np.sum(v * v, axis=1)) < dead
             v[small] = 0.0
+            if not probing or t % 2 == 1:
+                self._watch_motion(bool(small.all()), base.centroid - xc, dead, events)
+        if probing:
+            v = v + probe
         step3 = self._combine(xa, v, zt[idx])
         proposal = x.copy()
         proposal[idx] = np.clip(xa + step3, self.dom_lo, self.dom_hi)
         targets, rep = self.safety.apply(x, proposal)
         applied = targets[idx] - xa
-        self.velocity[idx] = applied[:, : self.nc]
+        if not probing:
+            self.velocity[idx] = applied[:, : self.nc]
+        elif t % 2 == 1:
+            self.velocity[idx] = applied[:, : self.nc] - probe
         if rep.held:
             events.append(f"safety held {len(rep.held)} agent(s)")
         # gain annealing on a stalled J
@@ -428,6 +429,42 @@ class Engine:
             active=idx,
             events=events,
         )
+
+    def _smooth(self, u: FloatArray, idx: NDArray[np.intp], xc: FloatArray, a: float) -> FloatArray:
+        """The gradient step after smoothing (controller.smoothing, smoothing_mode)."""
+        s = self.smoothing
+        if s <= 0:
+            return u
+        if self.mission.controller.smoothing_mode == "target" and self.variant != "lloyd":
+            # The goal this step implies: u = -a g_hat is a Lloyd step of size a / (N/2) towards
+            # x - (N/2) g_hat. Average that goal (it moves slowly) instead of the step itself.
+            lloyd = 0.5 * len(idx)
+            implied = xc + u * (lloyd / a)
+            prev = self._goal[idx]
+            fresh = ~np.all(np.isfinite(prev), axis=1)
+            prev[fresh] = implied[fresh]
+            goal = s * prev + (1.0 - s) * implied
+            self._goal[idx] = goal
+            out: FloatArray = (a / lloyd) * (goal - xc)
+            return out
+        smoothed: FloatArray = s * self.velocity[idx] + (1.0 - s) * u
+        return smoothed
+
+    def _watch_motion(self, swallowed: bool, to_centroid: FloatArray, dead: float, events: list[str]) -> None:
+        """Warn once when the dead-band swallows every step for a window of iterations while the
+        agents are still far from their cells' centroids (a configuration that cannot move)."""
+        far = float(np.sqrt(np.max(np.sum(to_centroid * to_centroid, axis=1)))) if len(to_centroid) else 0.0
+        if swallowed and far > max(1.0, 10.0 * dead):
+            self._still += 1
+        else:
+            self._still = 0
+        if self._still == NO_MOTION_WINDOW and not self.no_motion:
+            self.no_motion = True
+            events.append(
+                f"no motion: every {self.variant.upper()} step was under deadband_m {dead:g} m for "
+                f"{NO_MOTION_WINDOW} iterations while an agent is {far:.1f} m from its cell's centroid; "
+                "lower controller.deadband_m or raise the gains (docs/algorithm.md, 'Per-variant defaults')"
+            )
 
     def _combine(self, xa: FloatArray, v: FloatArray, zt: FloatArray) -> FloatArray:
         """The 3D step from the coverage step and the altitude policy, under the step cap."""

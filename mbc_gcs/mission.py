@@ -8,6 +8,7 @@ origin (x east, y north, z up). :func:`load_mission` returns a validated :class:
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import math
 from pathlib import Path
@@ -20,6 +21,8 @@ from pydantic import (
     ConfigDict,
     Discriminator,
     Field,
+    ModelWrapValidatorHandler,
+    PrivateAttr,
     Tag,
     ValidationError,
     field_validator,
@@ -42,6 +45,8 @@ __all__ = (
     "ObstacleSpec",
     "SafetySpec",
     "TimingSpec",
+    "VARIANT_DEFAULTS",
+    "derive",
     "load_mission",
     "mission_schema",
     "parse_mission",
@@ -93,7 +98,9 @@ class BoxSpec(_Model):
 
 
 class DensityBox(BoxSpec):
-    """A weighted box: an area of interest with more (or less) density than elsewhere."""
+    """A weighted box: an area of interest with more (or less) density than elsewhere. Under
+    altitude.policy target, J covers the ground plane and only the box's x, y footprint counts
+    (its z range is ignored); under policy free, J covers the volume and the z range counts."""
 
     weight: NonNegative = Field(description="Density inside the box (elsewhere: density.default).")
     name: str | None = None
@@ -234,8 +241,54 @@ class AnnealSpec(_Model):
     factor: Annotated[float, Field(gt=0, le=1)] = 0.8
 
 
+VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
+    "mbc": {"deadband_m": 0.1, "smoothing": 0.0, "anneal": {}, "gains": {"step_gain": 1.0, "c0": 0.05, "A": 200.0}},
+    "pbc": {"deadband_m": 0.1, "smoothing": 0.9, "anneal": None, "gains": {"step_gain": 1.0, "c0": 0.05, "A": 200.0}},
+    "bc": {"deadband_m": 0.1, "smoothing": 0.8, "anneal": None, "gains": {"step_gain": 1.0, "c0": 0.05, "A": 200.0}},
+    "lloyd": {"deadband_m": 0.1, "smoothing": 0.0, "anneal": {}, "gains": {"step_gain": 1.0, "c0": 0.05, "A": 200.0}},
+}
+"""What each variant uses for the controller fields a mission leaves out (the tuning of
+docs/algorithm.md, 'Per-variant defaults'). A field the file sets is used as set, for any variant."""
+
+
 class ControllerSpec(_Model):
-    """The coverage controller."""
+    """The coverage controller. deadband_m, smoothing, anneal and gains.step_gain, c0 and A default
+    per variant (VARIANT_DEFAULTS; docs/algorithm.md): a field the file sets is used as set."""
+
+    _defaulted: tuple[str, ...] = PrivateAttr(default=())
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _variant_defaults(cls, data: Any, handler: ModelWrapValidatorHandler[ControllerSpec]) -> ControllerSpec:
+        if not isinstance(data, dict):
+            return handler(data)
+        variant = data.get("variant", "mbc")
+        table = VARIANT_DEFAULTS.get(variant) if isinstance(variant, str) else None
+        if table is None:
+            return handler(data)
+        filled = dict(data)
+        taken: list[str] = []
+        for key, value in table.items():
+            if key == "gains":
+                gains = filled.get("gains", {})
+                if isinstance(gains, dict):
+                    gains = dict(gains)
+                    for gk, gv in value.items():
+                        if gk not in gains:
+                            gains[gk] = gv
+                            taken.append(f"gains.{gk}")
+                    filled["gains"] = gains
+            elif key not in filled:
+                filled[key] = copy.deepcopy(value)
+                taken.append(key)
+        spec = handler(filled)
+        spec._defaulted = tuple(taken)
+        return spec
+
+    @property
+    def defaulted(self) -> tuple[str, ...]:
+        """The per-variant fields the file left out (they hold the variant's defaults)."""
+        return self._defaulted
 
     variant: Literal["bc", "pbc", "mbc", "lloyd"] = "mbc"
     dimension: Literal[2, 3] = Field(
@@ -259,7 +312,8 @@ class ControllerSpec(_Model):
     iterations: int = Field(500, ge=1, le=1_000_000)
     seed: int = Field(1, ge=0)
     smoothing: Annotated[float, Field(ge=0, lt=1)] = Field(
-        0.0, description="Smoothing factor s of an exponential moving average (see smoothing_mode)."
+        0.0, description="Smoothing factor s of an exponential moving average of the gradient step (see "
+        "smoothing_mode). Default per variant."
     )
     smoothing_mode: Literal["target", "velocity"] = Field(
         "target",
@@ -268,9 +322,11 @@ class ControllerSpec(_Model):
     )
     step_cap_m: Positive = Field(5.0, description="Largest step per iteration [m].")
     grid_m: Positive = Field(2.0, description="Cell size of the grid J is evaluated on [m].")
-    anneal: AnnealSpec | None = Field(default_factory=AnnealSpec)
+    anneal: AnnealSpec | None = Field(
+        default_factory=AnnealSpec, description="Gain annealing when J stalls (null: off). Default per variant.")
     deadband_m: NonNegative = Field(
-        0.1, description="Steps shorter than this are not flown [m] (a stopping rule)."
+        0.1, description="Steps shorter than this are not flown [m] (a stopping rule; BC's probes always fly). "
+        "Default per variant."
     )
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
@@ -347,22 +403,28 @@ class OriginSpec(_Model):
 class Mission(_Model):
     """A coverage mission."""
 
-    fileversion: int
-    name: str | None = None
-    description: str | None = None
-    origin: OriginSpec = Field(default_factory=OriginSpec)
-    domain: BoxSpec
-    density: DensitySpec = Field(default_factory=DensitySpec)
-    obstacles: list[ObstacleSpec] = Field(default_factory=list)
+    fileversion: int = Field(description="The format's version: 1.")
+    name: str | None = Field(None, description="The mission's name (default: the file's name); names output folders.")
+    description: str | None = Field(None, description="Free text.")
+    origin: OriginSpec = Field(
+        default_factory=OriginSpec, description="Where ENU (0, 0, 0) is on Earth; each vehicle's NED frame is derived from it.")
+    domain: BoxSpec = Field(description="The covered box [m, ENU from the origin]: x east, y north, z up.")
+    density: DensitySpec = Field(
+        default_factory=DensitySpec, description="How much each place counts (uniform unless boxes weight some areas).")
+    obstacles: list[ObstacleSpec] = Field(
+        default_factory=list, description="Buildings and other no-go boxes [m, ENU]; agents never enter one (plus the margin).")
     agents: Annotated[
         Annotated[AgentsCount, Tag("count")] | Annotated[list[AgentSpec], Tag("list")],
         Discriminator(_agents_kind),
     ] = Field(description="A count with a start layout, or an explicit list of agents.")
-    controller: ControllerSpec = Field(default_factory=ControllerSpec)
-    altitude: AltitudeSpec = Field(default_factory=AltitudeSpec)
-    safety: SafetySpec = Field(default_factory=SafetySpec)
-    timing: TimingSpec = Field(default_factory=TimingSpec)
-    end_action: Literal["land", "hold", "rtl"] = "land"
+    controller: ControllerSpec = Field(
+        default_factory=ControllerSpec, description="The coverage controller (BC, PBC, MBC or Lloyd) and its settings.")
+    altitude: AltitudeSpec = Field(
+        default_factory=AltitudeSpec, description="How altitude enters: planar coverage from a target altitude, or volumetric.")
+    safety: SafetySpec = Field(
+        default_factory=SafetySpec, description="Hard limits on every commanded position: separation, geofence, obstacle margin.")
+    timing: TimingSpec = Field(default_factory=TimingSpec, description="The closed loop's timing when flying.")
+    end_action: Literal["land", "hold", "rtl"] = Field("land", description="What every vehicle does after the last iteration.")
     stop_action: Literal["land", "hold", "rtl"] = Field(
         "land", description="What every vehicle does on Ctrl-C / SIGTERM or a stalled controller (after braking).")
 
@@ -370,6 +432,13 @@ class Mission(_Model):
     """Path the mission was read from (not part of the file)."""
     sha256: str | None = Field(None, exclude=True)
     """Hash of the file's bytes (not part of the file)."""
+    _raw: dict[str, Any] = PrivateAttr(default_factory=dict)
+    _overrides: dict[str, Any] = PrivateAttr(default_factory=dict)
+
+    @property
+    def overrides(self) -> dict[str, Any]:
+        """The dotted-path changes :func:`derive` made to the file's mission (empty for the file)."""
+        return dict(self._overrides)
 
     @field_validator("fileversion")
     @classmethod
@@ -582,6 +651,32 @@ def parse_mission(raw: Any, source: str = "<mission>", sha256: str | None = None
         raise MissionError(source, problems)
     m.source = source
     m.sha256 = sha256
+    m._raw = copy.deepcopy(raw)
+    return m
+
+
+def derive(mission: Mission, overrides: dict[str, Any]) -> Mission:
+    """The mission with fields changed by dotted path (``{"controller.variant": "bc"}``),
+    validated again from the file's data, so per-variant defaults follow the new variant.
+
+    Raises:
+        MissionError: a path crosses a value that is not a section, or the result is invalid.
+    """
+    raw = copy.deepcopy(mission._raw) if mission._raw else mission.model_dump(by_alias=True)
+    src = mission.source or "<mission>"
+    for path, value in overrides.items():
+        obj: Any = raw
+        parts = path.split(".")
+        for k, part in enumerate(parts[:-1]):
+            nxt = obj.get(part) if isinstance(obj, dict) else None
+            if nxt is None and isinstance(obj, dict):
+                nxt = obj[part] = {}
+            if not isinstance(nxt, dict):
+                raise MissionError(src, [f"{'.'.join(parts[:k + 1])}: not a section, cannot set {path}"])
+            obj = nxt
+        obj[parts[-1]] = value
+    m = parse_mission(raw, src, mission.sha256)
+    m._overrides = {**mission._overrides, **overrides}
     return m
 
 
@@ -610,6 +705,8 @@ def load_mission(path: str | Path) -> Mission:
 def mission_schema() -> dict[str, Any]:
     """The JSON schema of mission files (for editors)."""
     schema = Mission.model_json_schema(by_alias=True)
+    for internal in ("source", "sha256"):  # set on load, not part of the file
+        schema["properties"].pop(internal, None)
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
     schema["title"] = "mbc-gcs mission (fileversion 1)"
     return schema

@@ -30,7 +30,8 @@ from .metrics import (
 )
 from .mission import Mission
 
-__all__ = ("PlanResult", "RunTrace", "final_j", "history_metrics", "metrics_table", "run_plan", "run_trace", "summary")
+__all__ = ("PlanResult", "RunTrace", "final_j", "history_metrics", "metrics_table", "run_plan", "run_trace", "summary",
+           "tuning")
 
 FloatArray = NDArray[np.float64]
 Progress = Callable[[str, int, int], None]
@@ -61,6 +62,8 @@ class RunTrace:
     signs: str = "rademacher"
     """The signs actually used (foldover, hadamard, rademacher; none for Lloyd)."""
     final_mass: FloatArray = field(default_factory=lambda: np.zeros(0))
+    warnings: list[str] = field(default_factory=list)
+    """Warnings the engine gave (a configuration that cannot move), with their iteration."""
 
 
 def _climb(mission: Mission, x: FloatArray) -> list[FloatArray]:
@@ -102,6 +105,7 @@ def run_trace(
     a_s: list[float] = []
     c_s: list[float] = []
     held = 0
+    warnings: list[str] = []
     mass = np.zeros(0)
     every = max(1, iters // 100)
     t0 = time.perf_counter()
@@ -113,6 +117,7 @@ def run_trace(
         a_s.append(r.a)
         c_s.append(r.c)
         held += len(r.safety.held)
+        warnings.extend(f"iteration {it}: {e}" for e in r.events if e.startswith("no motion"))
         x = r.targets
         hist.append(x)
         if progress and (it + 1) % every == 0:
@@ -136,6 +141,7 @@ def run_trace(
         k_effective=eng.k,
         signs=eng.signs,
         final_mass=mass,
+        warnings=warnings,
     )
 
 
@@ -271,9 +277,32 @@ def summary(result: PlanResult) -> dict[str, Any]:
         "j_opt_restarts": result.jopt.restarts,
         "grid_m": c.grid_m,
         "version": __version__,
+        "overrides": m.overrides,
+        "tuning": tuning(m),
     }
     head.update(result.metrics)
+    head["warnings"] = list(result.run.warnings)
+    ids = [a.id for a in m.agent_list()]
+    head["final_positions_enu"] = {str(aid): [round(float(v), 4) for v in p] for aid, p in zip(ids, result.run.history[-1])}
     return head
+
+
+TUNED = ("deadband_m", "smoothing", "anneal", "gains.step_gain", "gains.c0", "gains.A")
+"""The controller fields whose defaults depend on the variant (mission.VARIANT_DEFAULTS)."""
+
+
+def tuning(mission: Mission) -> dict[str, Any]:
+    """The per-variant controller settings a run used, and where each came from:
+    ``{"deadband_m": {"value": 0.1, "from": "variant default"}, ...}`` (or ``"from": "mission"``)."""
+    c = mission.controller
+    out: dict[str, Any] = {}
+    for key in TUNED:
+        obj: Any = c
+        for part in key.split("."):
+            obj = getattr(obj, part)
+        value = obj.model_dump() if hasattr(obj, "model_dump") else obj
+        out[key] = {"value": value, "from": "variant default" if key in c.defaulted else "mission"}
+    return out
 
 
 PLAN_TABLE = (

@@ -27,16 +27,16 @@ controller:
   dimension: 2          # 2: climb first, then planar MBC; 3: climb and cover at once
   K: 20                 # virtual steps per iteration (foldover sets it: 2 x the code length)
   lambda: {schedule: flat}            # flat | geometric (rho) | linear
-  gains: {a0: auto, step_gain: 1.0, c0: 0.05, A: 200, alpha: 0.602, gamma: 0.101}
+  gains: {a0: auto, alpha: 0.602, gamma: 0.101}   # step_gain, c0, A: per variant (below)
   iterations: 500
   seed: 1
   perturbation: foldover   # orthogonal sign codes, each virtual step then its reverse (rademacher: random signs)
-  smoothing: 0.0        # exponential smoothing of the step (useful with rademacher signs)
   smoothing_mode: target
-  deadband_m: 0.1       # steps shorter than 10 cm are not flown
   step_cap_m: 5.0       # largest step per iteration [m]
   grid_m: 2.0           # J is evaluated on a 2 m grid
-  anneal: {window: 10, threshold: 0.005, factor: 0.8}
+  # Left out, so each variant uses its own tuning (docs/algorithm.md, "Per-variant defaults"):
+  # deadband_m, smoothing, anneal and gains.step_gain / c0 / A. MBC: deadband_m 0.1, smoothing 0,
+  # anneal {window: 10, threshold: 0.005, factor: 0.8}, step_gain 1, c0 0.05, A 200.
 
 altitude:
   policy: target        # target: planar coverage from a target altitude; free: volumetric

@@ -38,7 +38,7 @@ class MbcLoop:
 
     def __init__(self, ctx: FlightContext, flog: FlightRecorder, supervisor: Supervisor) -> None:
         self.m, self.opts, self.fleet, self.clock, self.events = ctx.mission, ctx.opts, ctx.fleet, ctx.clock, ctx.events
-        self.targets, self.outcome = ctx.targets, ctx.outcome
+        self.targets, self.outcome, self.say = ctx.targets, ctx.outcome, ctx.say
         self.flog = flog
         self.supervisor = supervisor
         fleet = ctx.fleet
@@ -119,6 +119,10 @@ class MbcLoop:
                 if active[k]:
                     self.targets.ned[aid] = fleet.ned(aid, r.targets[k])
                     self.commanded[aid] = r.targets[k]
+            for e in r.events:
+                if e.startswith("no motion"):
+                    self.events("no_motion", iteration=it, text=e)
+                    self.say(f"warning: iteration {it}: {e}")
             started, caught = self.lag.update(pos, r.targets, active)
             for k in started:
                 self.events("lagging", vehicle=ids[k], error_m=round(float(self.lag.error_m[k]), 2), iteration=it)
@@ -134,7 +138,8 @@ class MbcLoop:
                               "commanded_enu": r.targets.tolist(), "j": r.j, "j_alt": r.j_alt, "sigma": r.sigma.tolist(),
                               "a": r.a, "c": r.c, "active": [ids[k] for k in np.flatnonzero(active)], "events": r.events})
             if self.opts.progress:
-                ret = self.opts.progress(it + 1, iters, {"j": r.j_total, "active": int(active.sum())})
+                ratio = r.j_total / self.j_opt_n if self.j_opt_n else None
+                ret = self.opts.progress(it + 1, iters, {"j": r.j_total, "j_ratio": ratio, "active": int(active.sum())})
                 if asyncio.iscoroutine(ret) or isinstance(ret, asyncio.Future):
                     await ret
             t_next += period

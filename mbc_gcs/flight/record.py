@@ -15,7 +15,7 @@ from ..console import fmt
 from ..engine import Engine
 from ..metrics import j_opt
 from ..mission import Mission
-from ..planner import final_j, history_metrics
+from ..planner import final_j, history_metrics, tuning
 from ..tlog import TlogWriter
 from .context import Events, Fleet, Outcome
 from .options import REJECTED_TLOG_MAX_BYTES
@@ -100,6 +100,8 @@ def summary(mission: Mission, res: dict[str, Any] | None, *, dry_run: bool, flee
                     {"source": v.origin_source, "lat_deg": round(v.origin.lat_deg, 7), "lon_deg": round(v.origin.lon_deg, 7),
                      "alt_m": round(v.origin.alt_m, 2)} for aid in fleet.ids},
         "events": events.items, "source": "telemetry",
+        "tuning": tuning(mission),
+        "warnings": [f"iteration {e['iteration']}: {e['text']}" for e in events.items if e["event"] == "no_motion"],
     })
     return out
 
