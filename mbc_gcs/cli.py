@@ -51,8 +51,12 @@ def _parser() -> argparse.ArgumentParser:
         "with Voronoi cells, path lengths) to the output folder.",
     )
     plan.add_argument("mission", help="mission file (YAML)")
-    plan.add_argument("--out", metavar="DIR", help="output folder (default: plans/<mission name>)")
+    plan.add_argument("--out", metavar="DIR", help="output folder (default: plans/<mission>-<variant>-seed<seed>, "
+                      "with -it<N> when --iterations is given)")
     plan.add_argument("--seed", type=int, help="random seed (default: controller.seed)")
+    plan.add_argument("--variant", choices=("bc", "pbc", "mbc", "lloyd"),
+                      help="the controller (default: controller.variant); fields the file leaves out take this variant's defaults")
+    plan.add_argument("--iterations", type=int, metavar="N", help="iterations (default: controller.iterations)")
     plan.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     plan.add_argument("--no-reference", action="store_true", help="skip the Lloyd reference run")
     plan.add_argument("--json", action="store_true", help="print summary.json to stdout instead of a table")
@@ -64,14 +68,20 @@ def _parser() -> argparse.ArgumentParser:
 
     cmp_ = sub.add_parser(
         "compare",
-        help="reproduce the thesis's Tables 4.2 and 4.3 side by side",
-        description="Run the thesis setup for N = 4, 9, 16 agents in 2D and 3D over several seeds "
-        "and write a markdown table and a plot beside the thesis's numbers.",
+        help="compare the variants on a mission (--mission), or reproduce the thesis's Tables 4.2 and 4.3",
+        description="With --mission: plan the mission with each variant (each with its own defaults for the "
+        "fields the file leaves out) over several seeds, and write a table and a J/J_opt-over-iterations plot. "
+        "Without: run the thesis setup for N = 4, 9, 16 agents in 2D and 3D and write a table and a plot beside "
+        "the thesis's numbers.",
     )
-    cmp_.add_argument("--agents", type=int, nargs="+", default=[4, 9, 16], metavar="N")
-    cmp_.add_argument("--seeds", type=int, default=5, help="seeds per case (medians reported)")
-    cmp_.add_argument("--out", metavar="DIR", default="plans/compare", help="output folder")
-    cmp_.add_argument("--base", metavar="MISSION", help="mission to take settings from (default: built-in thesis setup)")
+    cmp_.add_argument("--mission", metavar="FILE", help="compare the variants on this mission")
+    cmp_.add_argument("--variants", nargs="+", choices=("bc", "pbc", "mbc", "lloyd"), default=None, metavar="VARIANT",
+                      help="--mission: the variants (default: bc pbc mbc lloyd)")
+    cmp_.add_argument("--iterations", type=int, metavar="N", help="--mission: iterations (default: the mission's)")
+    cmp_.add_argument("--agents", type=int, nargs="+", default=[4, 9, 16], metavar="N", help="thesis tables: team sizes")
+    cmp_.add_argument("--seeds", type=int, default=5, help="seeds per case, 0..N-1 (medians reported; default 5)")
+    cmp_.add_argument("--out", metavar="DIR", help="output folder (default: plans/compare-<mission>, or plans/compare)")
+    cmp_.add_argument("--base", metavar="MISSION", help="thesis tables: mission to take settings from (default: built-in thesis setup)")
     fly = sub.add_parser(
         "fly",
         help="fly a mission (real vehicles, or simulated ones with --dry-run)",
@@ -181,23 +191,44 @@ def _report_mission_error(err: Any) -> int:
     return EXIT_USAGE
 
 
+def _derived(mission: Any, variant: str | None = None, iterations: int | None = None) -> Any:
+    """The mission with the command line's --variant / --iterations (MissionError if invalid)."""
+    from .mission import derive
+
+    changes: dict[str, Any] = {}
+    if variant:
+        changes["controller.variant"] = variant
+    if iterations is not None:
+        changes["controller.iterations"] = iterations
+    return derive(mission, changes) if changes else mission
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     from .mission import MissionError
 
+    if args.iterations is not None and args.iterations < 1:
+        print("error: --iterations must be at least 1", file=sys.stderr)
+        return EXIT_USAGE
     try:
-        mission = _load(args.mission)
+        mission = _derived(_load(args.mission), args.variant, args.iterations)
     except MissionError as err:
         return _report_mission_error(err)
+    from .export import plan_rows, write_trajectories
     from .planner import metrics_table, run_plan, summary
 
-    out = Path(args.out) if args.out else Path("plans") / mission.display_name
+    seed = mission.controller.seed if args.seed is None else args.seed
+    if args.out:
+        out = Path(args.out)
+    else:
+        name = f"{mission.display_name}-{mission.controller.variant}-seed{seed}"
+        out = Path("plans") / (name + (f"-it{args.iterations}" if args.iterations is not None else ""))
     with Progress() as prog:
-        result = run_plan(mission, seed=args.seed, reference=not args.no_reference, progress=prog)
+        result = run_plan(mission, seed=seed, reference=not args.no_reference, progress=prog)
     summ = summary(result)
     try:
         out.mkdir(parents=True, exist_ok=True)
         (out / "summary.json").write_text(json.dumps(summ, indent=2) + "\n")
-        written = [out / "summary.json"]
+        written = [out / "summary.json", write_trajectories(out / "trajectories.csv", plan_rows(result))]
         if not args.no_plots:
             from .plots import plot_all
 
@@ -205,6 +236,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
     except OSError as e:
         print(f"error: cannot write to {out}: {e.strerror or e}", file=sys.stderr)
         return EXIT_FAILED
+    for w in summ["warnings"]:
+        print(f"warning: {w}", file=sys.stderr)
     if args.json:
         print(json.dumps(summ, indent=2))
     else:
@@ -230,12 +263,40 @@ def cmd_validate(args: argparse.Namespace) -> int:
         except MissionError as err:
             code = _report_mission_error(err)
             continue
-        c = m.controller
-        print(
-            f"{path}: ok ({m.display_name}: {m.n_agents} agents, {c.variant} {c.dimension}D, "
-            f"altitude {m.altitude.policy}, {c.iterations} iterations)"
-        )
+        print(f"{path}: ok ({describe_mission(m)})")
     return code
+
+
+def _count(n: int, what: str, plural: str | None = None) -> str:
+    return f"{n} {what if n == 1 else plural or what + 's'}"
+
+
+def describe_mission(m: Any) -> str:
+    """What ``validate`` read, in one line: agents, controller, field, altitude, obstacles, weighted
+    areas, caps, geofence, step cap, separation."""
+    c = m.controller
+    d = m.domain
+    size = " x ".join(f"{hi - lo:g}" for lo, hi in zip(d.min, d.max))
+    kinds = sorted({a.autopilot for a in m.agent_list()})
+    alt = m.altitude
+    altitude = f"altitude target {alt.target_m:g} m" if alt.policy == "target" else "altitude free (volumetric)"
+    f = m.geofence_box()
+    fence = ("geofence = the field" if m.safety.geofence is None else
+             "geofence " + " x ".join(f"{lo:g}..{hi:g}" for lo, hi in zip(f.min, f.max)) + " m")
+    parts = [
+        f"{m.display_name}: {_count(m.n_agents, 'agent')} ({', '.join(kinds)})",
+        f"{c.variant.upper()} {c.dimension}D, {c.iterations} iterations, seed {c.seed}",
+        f"field {size} m",
+        altitude,
+        _count(len(m.obstacles), "obstacle"),
+        _count(len(m.density.boxes), "density box", "density boxes"),
+        _count(len(alt.aoi_caps), "altitude cap over an area", "altitude caps over areas"),
+        _count(len(alt.id_caps), "altitude cap by id", "altitude caps by id"),
+        f"{fence} (margin {m.safety.geofence_margin_m:g} m)",
+        f"step cap {c.step_cap_m:g} m",
+        f"separation {m.safety.min_separation_m:g} m",
+    ]
+    return ", ".join(parts)
 
 
 def cmd_schema(args: argparse.Namespace) -> int:
@@ -276,7 +337,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
     def progress(it: int, total: int, info: dict[str, Any]) -> None:
         if it == total or it - every[0] >= max(1, total // 20):
             every[0] = it
-            print(f"iteration {it}/{total}: J {info['j']:.1f} m^2, {info['active']} vehicles", file=sys.stderr, flush=True)
+            ratio = f", J/J_opt {info['j_ratio']:.4f}" if info.get("j_ratio") else ""
+            print(f"iteration {it}/{total}: J {info['j']:.1f} m^2{ratio}, {info['active']} vehicles", file=sys.stderr, flush=True)
 
     tui = sys.stdout.isatty() and not args.no_tui
     dash: Any = None
@@ -368,20 +430,37 @@ def cmd_kill(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from .compare import run_compare
+    from .compare import VARIANTS, run_compare, run_mission_compare
     from .mission import MissionError
 
+    if args.seeds < 1 or any(n < 1 for n in args.agents) or (args.iterations is not None and args.iterations < 1):
+        print("error: --seeds, --agents and --iterations must be positive", file=sys.stderr)
+        return EXIT_USAGE
+    if args.mission:
+        if args.base:
+            print("error: --base is for the thesis tables; with --mission the mission is the base", file=sys.stderr)
+            return EXIT_USAGE
+        try:
+            mission = _derived(_load(args.mission), None, args.iterations)
+        except MissionError as err:
+            return _report_mission_error(err)
+        out = Path(args.out) if args.out else Path("plans") / f"compare-{mission.display_name}"
+        with Progress() as prog:
+            md, files, rows = run_mission_compare(mission, args.variants or list(VARIANTS), args.seeds, out, progress=prog)
+        print(md)
+        print(f"wrote {', '.join(str(f) for f in files)}")
+        return EXIT_OK
+    if args.variants or args.iterations is not None:
+        print("error: --variants and --iterations need --mission", file=sys.stderr)
+        return EXIT_USAGE
     base = None
     if args.base:
         try:
             base = _load(args.base)
         except MissionError as err:
             return _report_mission_error(err)
-    if args.seeds < 1 or any(n < 1 for n in args.agents):
-        print("error: --seeds and --agents must be positive", file=sys.stderr)
-        return EXIT_USAGE
     with Progress() as prog:
-        md, files = run_compare(args.agents, args.seeds, Path(args.out), base=base, progress=prog)
+        md, files = run_compare(args.agents, args.seeds, Path(args.out or "plans/compare"), base=base, progress=prog)
     print(md)
     print(f"wrote {', '.join(str(f) for f in files)}")
     return EXIT_OK
@@ -465,6 +544,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
             files = plot_report(flog, rep, out)
         (out / "report.json").write_text(json.dumps(rep, indent=1, default=float) + "\n")
         files.append(out / "report.json")
+        if flog.records:
+            from .export import flight_rows, write_trajectories
+
+            m = rep.get("metrics") or {}
+            files.append(write_trajectories(out / "trajectories.csv", flight_rows(flog, m.get("j_opt"), m.get("j_final"))))
     except OSError as e:
         print(f"error: cannot write the report to {out}: {e.strerror or e}", file=sys.stderr)
         return EXIT_FAILED
@@ -557,7 +641,12 @@ def cmd_logs(args: argparse.Namespace) -> int:
     if not rows:
         print(f"no runs in {args.dir}")
         return EXIT_OK
-    Console().print(runs_table(rows, args.dir))
+    table = runs_table(rows, args.dir)
+    con = Console()
+    need = con.measure(table, options=con.options.update_width(10_000)).maximum
+    if need > con.width:  # never cut a run name: a narrow terminal wraps the line instead
+        con = Console(width=need)
+    con.print(table)
     return EXIT_OK
 
 

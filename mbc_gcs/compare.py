@@ -1,4 +1,5 @@
-"""``mbc-gcs compare``: the thesis's Tables 4.2 and 4.3 reproduced side by side.
+"""``mbc-gcs compare``: the thesis's Tables 4.2 and 4.3 reproduced side by side, and the variants
+compared on any mission (``compare --mission``).
 
 The thesis setup: a 200 m box, agents start on the ground on a grid over x 75-125 m and
 y 0-25 m, target altitude 200 m, 500 iterations. 2D is the thesis's baseline (climb first, then
@@ -17,7 +18,7 @@ from typing import Any
 from .mission import Mission, parse_mission
 from .planner import run_plan
 
-__all__ = ("THESIS", "run_compare", "thesis_mission")
+__all__ = ("THESIS", "VARIANTS", "fig_mission_compare", "fig_thesis_compare", "run_compare", "run_mission_compare", "thesis_mission")
 
 THESIS: dict[tuple[int, int], dict[str, float]] = {
     # (N, dimension): wall time [s], convergence [iterations], mean path [m]  (Tables 4.2, 4.3)
@@ -144,37 +145,198 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
 
 
 def _plot(rows: list[dict[str, Any]], path: Path) -> None:
-    import matplotlib
+    from .style import save
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    save(fig_thesis_compare(rows), path)
+
+
+def fig_thesis_compare(rows: list[dict[str, Any]]) -> Any:
+    """Wall time, convergence and path against the thesis's, per case."""
     import numpy as np
 
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4), dpi=110)
+    from . import style
+    from .style import tag
+
+    plt = style.plt()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.2), dpi=110)
     labels = [f"{r['dimension']}D N={r['agents']}" for r in rows]
     xs = np.arange(len(rows))
     w = 0.38
-    th_t = [r["thesis"]["time_s"] if r["thesis"] else np.nan for r in rows]
-    axes[0].bar(xs - w / 2, th_t, w, label="thesis (MATLAB)")
-    axes[0].bar(xs + w / 2, [r["wall_s"] for r in rows], w, label="mbc-gcs")
-    axes[0].set_yscale("log")
-    axes[0].set_ylabel("wall time [s]")
-    th_c = [r["thesis"]["convergence"] if r["thesis"] else np.nan for r in rows]
-    axes[1].bar(xs - w / 2, th_c, w, label="thesis")
-    axes[1].bar(xs + w / 2, [r["convergence_5pct"] for r in rows], w, label="mbc-gcs (5 %)")
-    axes[1].scatter(xs + w / 2, [r["lloyd_convergence_5pct"] for r in rows], color="k", marker="_", s=200,
-                    label="Lloyd, same caps", zorder=3)
-    axes[1].set_ylabel("convergence [iterations]")
-    th_p = [r["thesis"]["path_m"] if r["thesis"] else np.nan for r in rows]
-    axes[2].bar(xs - w / 2, th_p, w, label="thesis")
-    axes[2].bar(xs + w / 2, [r["mean_path_m"] for r in rows], w, label="mbc-gcs")
-    axes[2].set_ylabel("mean path per agent [m]")
-    for ax in axes:
+
+    def bars(ax: Any, values: list[float], offset: float, kind: str, label: str, seen: set[str], color: str) -> None:
+        for b in ax.bar(xs + offset, values, w, color=color):
+            tag(b, kind, label, seen)
+
+    th = [r["thesis"] or {} for r in rows]
+    panels = (("time_s", "wall_s", "wall time [s] (log)", "thesis (MATLAB)", "mbc-gcs"),
+              ("convergence", "convergence_5pct", "convergence [iterations]", "thesis", "mbc-gcs (within 5 %)"),
+              ("path_m", "mean_path_m", "mean path per agent [m]", "thesis", "mbc-gcs"))
+    for ax, (tk, ok, ylabel, tl, ol) in zip(axes, panels):
+        seen: set[str] = set()
+        bars(ax, [t.get(tk, np.nan) for t in th], -w / 2, "thesis", tl, seen, "tab:gray")
+        bars(ax, [r[ok] for r in rows], w / 2, "ours", ol, seen, "tab:blue")
+        if tk == "convergence":
+            tag(ax.scatter(xs + w / 2, [r["lloyd_convergence_5pct"] for r in rows], color="k", marker="_", s=200, zorder=3),
+                "lloyd", "Lloyd, same caps", seen)
+        if tk == "time_s":
+            ax.set_yscale("log")
+        ax.set_ylabel(ylabel)
+        ax.set_xlabel("case (dimension, agents)")
         ax.set_xticks(xs)
         ax.set_xticklabels(labels, rotation=30, fontsize=8)
-        ax.legend(fontsize=7)
+        style.legend(ax)
         ax.grid(True, axis="y", alpha=0.3)
     fig.suptitle("Thesis Tables 4.2 / 4.3 vs mbc-gcs (medians over seeds)")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    return fig
+
+
+# -- any mission: the variants side by side ---------------------------------------------------
+VARIANTS = ("bc", "pbc", "mbc", "lloyd")
+
+
+def run_mission_compare(
+    mission: Mission,
+    variants: Sequence[str],
+    seeds: int,
+    out: Path,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> tuple[str, list[Path], list[dict[str, Any]]]:
+    """Plan ``mission`` with every variant over seeds 0..seeds-1, each with its own defaults for
+    the fields the file leaves out; one J_opt for the whole table (the best of the restarted
+    Lloyd runs and every run's end). Writes ``compare.md``, ``compare.json`` and ``compare.png``
+    (J/J_opt - 1 over iterations: median and range per variant) to ``out``.
+
+    Returns the markdown table, the files written and the rows.
+    """
+    import numpy as np
+
+    from .engine import build_grid
+    from .metrics import j_opt
+    from .mission import derive
+    from .planner import history_metrics, run_trace, tuning
+
+    grid = build_grid(mission)
+    traces: dict[str, list[Any]] = {}
+    missions: dict[str, Mission] = {}
+    total = len(variants) * seeds
+    done = 0
+    for v in variants:
+        mv = derive(mission, {"controller.variant": v})
+        missions[v] = mv
+        traces[v] = []
+        for seed in range(seeds):
+            traces[v].append(run_trace(mv, seed=seed, grid=grid, label=v))
+            done += 1
+            if progress:
+                progress("compare", done, total)
+    nc = grid.n
+    finals = [tr.history[-1][:, :nc] for v in variants for tr in traces[v]]
+    jo = j_opt(grid, mission.n_agents, extra_starts=finals).value
+    rows: list[dict[str, Any]] = []
+    for v in variants:
+        mv = missions[v]
+        iters = mv.controller.iterations
+        runs = []
+        for seed, tr in enumerate(traces[v]):
+            met = history_metrics(mv, tr.history, tr.j, jo)
+            runs.append({"seed": seed, **met, "safety_holds": tr.held, "per_iteration_ms": 1e3 * tr.wall_s / iters,
+                         "k_effective": tr.k_effective, "warnings": tr.warnings})
+        ratios = [r["j_ratio"] for r in runs]
+        rows.append({
+            "variant": v, "seeds": seeds, "iterations": iters,
+            "j_ratio": _median(ratios, 0.0), "j_ratio_min": min(ratios), "j_ratio_max": max(ratios),
+            "convergence_5pct": _median([r["converged_iteration_5pct"] for r in runs], iters + 1),
+            "convergence_1pct": _median([r["converged_iteration_1pct"] for r in runs], iters + 1),
+            "reached_5pct": sum(r["converged_iteration_5pct"] is not None for r in runs),
+            "mean_path_m": _median([r["mean_path_m"] for r in runs], 0.0),
+            "path_ratio": _median([r["path_ratio"] or 0.0 for r in runs], 0.0),
+            "safety_holds": _median([r["safety_holds"] for r in runs], 0.0),
+            "violations": sum(r["separation_violations"] + r["obstacle_violations"] + r["geofence_violations"] for r in runs),
+            "per_iteration_ms": _median([r["per_iteration_ms"] for r in runs], 0.0),
+            "k_effective": runs[0]["k_effective"],
+            "warnings": sum(len(r["warnings"]) for r in runs),
+            "tuning": tuning(mv),
+            "runs": runs,
+            "j_ratio_series": [[float(x) for x in np.asarray(tr.j) / jo] for tr in traces[v]],
+        })
+    md = _mission_markdown(mission, rows, jo)
+    out.mkdir(parents=True, exist_ok=True)
+    files = [out / "compare.md", out / "compare.json", out / "compare.png"]
+    files[0].write_text(md + "\n")
+    files[1].write_text(json.dumps({"mission": mission.display_name, "mission_file": mission.source, "j_opt": jo,
+                                    "rows": rows}, indent=1) + "\n")
+    from .style import save
+
+    save(fig_mission_compare(mission, rows), files[2])
+    return md, files, rows
+
+
+def _tuning_text(t: dict[str, Any]) -> str:
+    parts = []
+    for key, short in (("deadband_m", "dead-band"), ("smoothing", "s"), ("gains.step_gain", "step_gain"),
+                       ("gains.c0", "c0"), ("anneal", "anneal")):
+        v = t[key]["value"]
+        text = "off" if v is None else ("on" if isinstance(v, dict) else f"{v:g}")
+        parts.append(f"{short} {text}" + ("*" if t[key]["from"] == "mission" else ""))
+    return ", ".join(parts)
+
+
+def _mission_markdown(mission: Mission, rows: list[dict[str, Any]], jo: float) -> str:
+    lines = [
+        f"{mission.display_name}: {mission.n_agents} agents, {rows[0]['iterations'] if rows else 0} iterations, "
+        f"J_opt = {jo:.5g} m^2",
+        "",
+        "| variant | seeds | J / J_opt median [min - max] | within 5 % at [it] (seeds that got there) | within 1 % at [it] "
+        "| mean path [m] | path / bound | safety holds | violations | per iteration [ms] | settings |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        big = r["iterations"] + 1
+
+        def it(v: float, big: int = big) -> str:
+            return "not reached" if v >= big else f"{v:.0f}"
+
+        lines.append(
+            f"| {r['variant'].upper()} | {r['seeds']} | {r['j_ratio']:.4f} [{r['j_ratio_min']:.4f} - {r['j_ratio_max']:.4f}] "
+            f"| {it(r['convergence_5pct'])} ({r['reached_5pct']}/{r['seeds']}) | {it(r['convergence_1pct'])} "
+            f"| {r['mean_path_m']:.1f} | {r['path_ratio']:.3f} | {r['safety_holds']:.0f} | {r['violations']} "
+            f"| {r['per_iteration_ms']:.2f} | {_tuning_text(r['tuning'])} |"
+        )
+    lines.append("")
+    lines.append(
+        "Medians over seeds 0..n-1. Convergence: first iteration after which J stays within 5 % (1 %) of J_opt, the "
+        "median counting seeds that never got there as not reached. Path / bound: mean distance flown over the mean "
+        "straight line under the best start-to-end assignment. Safety holds: (iteration, agent) events where the "
+        "safety filter held an agent. Settings: each variant's own defaults (docs/algorithm.md, 'Per-variant "
+        "defaults'); * marks a value the mission file sets, used for every variant."
+    )
+    if any(r["warnings"] for r in rows):
+        lines.append("")
+        lines.append("Warnings (a configuration that cannot move): " + ", ".join(
+            f"{r['variant'].upper()} {r['warnings']}" for r in rows if r["warnings"]) + " (see compare.json).")
+    return "\n".join(lines)
+
+
+def fig_mission_compare(mission: Mission, rows: list[dict[str, Any]]) -> Any:
+    """J / J_opt - 1 against the iteration per variant: the median over seeds and the range."""
+    import numpy as np
+
+    from . import style
+    from .style import tag
+
+    plt = style.plt()
+    fig, ax = plt.subplots(figsize=(8, 4.8), dpi=110)
+    seen: set[str] = set()
+    for r in rows:
+        series = np.array(r["j_ratio_series"], dtype=float)
+        color = style.VARIANT_COLORS.get(r["variant"])
+        x = np.arange(series.shape[1])
+        band = ax.fill_between(x, style.excess(series.min(axis=0)), style.excess(series.max(axis=0)), color=color, alpha=0.18,
+                               linewidth=0)
+        tag(band, f"{r['variant']} range", f"{r['variant'].upper()}: range over {r['seeds']} seeds", seen)
+        (ln,) = ax.plot(x, style.excess(np.median(series, axis=0)), color=color, linewidth=1.5)
+        tag(ln, f"{r['variant']} median", f"{r['variant'].upper()}: median (final {r['j_ratio']:.4f})", seen)
+    style.convergence_axis(ax, seen, "iteration t")
+    ax.set_title(f"{mission.display_name}: {mission.n_agents} agents, variants compared (each with its own defaults)")
+    style.legend(ax, loc="upper right", ncol=2)
+    return fig

@@ -1,175 +1,251 @@
-"""PNG plots of a planned run: convergence, 3D trajectories, top view with Voronoi cells, paths.
+"""PNG figures of a planned run: convergence, 3D trajectories, altitude over time, top view with
+Voronoi cells, path per agent.
 
-matplotlib with the Agg backend (no screen needed). Each function writes one file and returns
-its path.
+Each ``fig_*`` function builds a matplotlib figure (tests inspect it); :func:`plot_all` writes
+them. The look, the site drawing and the legends come from :mod:`mbc_gcs.style`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from . import style
+from .style import tag
+
 if TYPE_CHECKING:  # pragma: no cover
+    from .mission import Mission
     from .planner import PlanResult
 
-__all__ = ("plot_all", "plot_convergence", "plot_paths", "plot_topview", "plot_trajectories")
+__all__ = ("FIGURES", "draw_cells", "fig_altitude", "fig_convergence", "fig_paths", "fig_topview", "fig_trajectories",
+           "k_label", "plot_all")
 
 
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def save_figure(fig: Any, path: Path) -> Path:
-    """Lay out, write and close a figure; returns ``path``."""
-    fig.tight_layout()
-    fig.savefig(path)
-    _plt().close(fig)
-    return path
+def k_label(variant: str, k_effective: int, k_file: int, signs: str) -> str:
+    """What the legend says about the virtual steps (foldover and hadamard replace the file's K)."""
+    v = variant.upper()
+    if variant == "lloyd":
+        return "Lloyd (full information)"
+    if variant in ("bc", "pbc"):
+        return f"{v} (one probe per iteration)"
+    if signs in ("foldover", "hadamard") and k_effective != k_file:
+        return f"{v} (K = {k_effective} virtual steps: {signs} codes for this team; the file's K = {k_file} is not used)"
+    return f"{v} (K = {k_effective} virtual steps)"
 
 
-def plot_convergence(result: PlanResult, path: Path) -> Path:
-    """J / J_opt against the iteration (log scale), with the Lloyd reference and 5 % / 1 % lines."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
+def fig_convergence(result: PlanResult) -> Any:
+    """J / J_opt - 1 against the iteration (log), with the Lloyd reference and the 5 % / 1 % lines."""
+    plt = style.plt()
+    fig, ax = plt.subplots(figsize=(7.5, 4.4), dpi=110)
+    seen: set[str] = set()
     jo = result.jopt.value
-    ax.semilogy(result.run.j / jo, label=f"{result.run.variant.upper()} (K = {result.run.k_effective})")
-    if result.reference is not None and result.reference is not result.run:
-        ax.semilogy(result.reference.j / jo, "--", label="Lloyd, same caps (reference)")
-    for tol, style in ((0.05, ":"), (0.01, "-.")):
-        ax.axhline(1 + tol, color="grey", linestyle=style, linewidth=0.8, label=f"J_opt + {tol:.0%}")
-    ax.set_xlabel("iteration t")
-    ax.set_ylabel("J / J_opt")
-    ax.set_title(f"{result.mission.display_name}: convergence")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    return save_figure(fig, path)
+    run = result.run
+    label = k_label(run.variant, run.k_effective, result.mission.controller.K, run.signs)
+    (line,) = ax.plot(style.excess(run.j / jo), color=style.VARIANT_COLORS.get(run.variant), linewidth=1.4)
+    tag(line, "run", label, seen)
+    if result.reference is not None and result.reference is not run:
+        (ref,) = ax.plot(style.excess(result.reference.j / jo), "--", color=style.VARIANT_COLORS["lloyd"], linewidth=1.0)
+        tag(ref, "reference", "Lloyd, same caps (reference)", seen)
+    style.convergence_axis(ax, seen, "iteration t")
+    ratio = float(run.j[-1] / jo)
+    ax.set_title(f"{result.mission.display_name}: convergence (final J/J_opt = {ratio:.4f}; J_opt = {jo:.4g} m^2)")
+    style.legend(ax, loc="upper right")
+    return fig
 
 
-def _box_edges(lo: list[float], hi: list[float]) -> list[tuple[list[float], list[float], list[float]]]:
-    xs = [lo[0], hi[0]]
-    ys = [lo[1], hi[1]]
-    zs = [lo[2], hi[2]]
-    edges = []
-    for y in ys:
-        for z in zs:
-            edges.append((xs, [y, y], [z, z]))
-    for x in xs:
-        for z in zs:
-            edges.append(([x, x], ys, [z, z]))
-    for x in xs:
-        for y in ys:
-            edges.append(([x, x], [y, y], zs))
+def _box_edges(lo: Sequence[float], hi: Sequence[float]) -> list[tuple[list[float], list[float], list[float]]]:
+    xs, ys, zs = [lo[0], hi[0]], [lo[1], hi[1]], [lo[2], hi[2]]
+    edges = [(xs, [y, y], [z, z]) for y in ys for z in zs]
+    edges += [([x, x], ys, [z, z]) for x in xs for z in zs]
+    edges += [([x, x], [y, y], zs) for x in xs for y in ys]
     return edges
 
 
-def plot_trajectories(result: PlanResult, path: Path) -> Path:
-    """3D trajectories with starts, ends and obstacles."""
-    plt = _plt()
-    fig = plt.figure(figsize=(7, 6), dpi=110)
+def _agent_lines(n: int) -> bool:
+    """Whether a legend entry per agent fits (otherwise ids are written beside the end points)."""
+    return n <= 20
+
+
+def fig_trajectories(result: PlanResult) -> Any:
+    """3D trajectories at true scale (equal metres on every axis), with starts, ends and agent ids,
+    obstacles and the field."""
+    plt = style.plt()
+    m = result.mission
+    fig = plt.figure(figsize=(8, 6.5), dpi=110)
     ax = fig.add_subplot(111, projection="3d")
+    seen: set[str] = set()
     h = result.run.history
-    for i in range(h.shape[1]):
-        ax.plot(h[:, i, 0], h[:, i, 1], h[:, i, 2], linewidth=0.9)
-    ax.scatter(h[0, :, 0], h[0, :, 1], h[0, :, 2], marker="o", s=12, color="k", label="start")
-    ax.scatter(h[-1, :, 0], h[-1, :, 1], h[-1, :, 2], marker="^", s=24, color="r", label="end")
-    for o in result.mission.obstacles:
+    ids = [a.id for a in m.agent_list()]
+    colors = style.agent_colors(len(ids))
+    per_agent = _agent_lines(len(ids))
+    for i, aid in enumerate(ids):
+        (ln,) = ax.plot(h[:, i, 0], h[:, i, 1], h[:, i, 2], linewidth=0.9, color=colors[i])
+        if per_agent:
+            tag(ln, f"agent {aid}", f"agent {aid}", seen)
+        else:
+            tag(ln, "agent path", "agent paths (colour per id)", seen)
+        ax.text(h[-1, i, 0], h[-1, i, 1], h[-1, i, 2], f" {aid}", fontsize=7, color=colors[i])
+    tag(ax.scatter(h[0, :, 0], h[0, :, 1], h[0, :, 2], marker="o", s=12, color="k"), "start", "start", seen)
+    tag(ax.scatter(h[-1, :, 0], h[-1, :, 1], h[-1, :, 2], marker="^", s=24, color="r"), "end", "end", seen)
+    for o in m.obstacles:
         for ex, ey, ez in _box_edges(o.min, o.max):
-            ax.plot(ex, ey, ez, color="tab:blue", linewidth=0.8)
-    d = result.mission.domain
+            (ln,) = ax.plot(ex, ey, ez, color="dimgray", linewidth=0.8)
+            tag(ln, "obstacle", "obstacle", seen)
+    d = m.domain
+    for ex, ey, ez in _box_edges(d.min, d.max):
+        (ln,) = ax.plot(ex, ey, ez, color="black", linewidth=0.4, alpha=0.5)
+        tag(ln, "domain", "field (domain)", seen)
+    if m.altitude.policy == "target":
+        z = m.altitude.target_m
+        xs = [d.min[0], d.max[0], d.max[0], d.min[0], d.min[0]]
+        ys = [d.min[1], d.min[1], d.max[1], d.max[1], d.min[1]]
+        (ln,) = ax.plot(xs, ys, [z] * 5, color="tab:green", linestyle="--", linewidth=0.9)
+        tag(ln, "target", f"target altitude ({z:g} m)", seen)
     ax.set_xlim(d.min[0], d.max[0])
     ax.set_ylim(d.min[1], d.max[1])
     ax.set_zlim(d.min[2], d.max[2])
+    ax.set_box_aspect((d.max[0] - d.min[0], d.max[1] - d.min[1], d.max[2] - d.min[2]))
     ax.set_xlabel("x east [m]")
     ax.set_ylabel("y north [m]")
     ax.set_zlabel("z up [m]")
-    ax.set_title(f"{result.mission.display_name}: trajectories")
-    ax.legend(fontsize=8, loc="upper left")
-    return save_figure(fig, path)
+    ax.set_title(f"{m.display_name}: trajectories (true scale; altitudes over time in altitude.png)")
+    style.legend(ax, loc="upper left", ncol=2 if per_agent and len(ids) > 8 else 1)
+    return fig
 
 
-def plot_topview(result: PlanResult, path: Path) -> Path:
-    """Top view: final positions, their Voronoi cells (nearest-agent regions of the coverage
-    grid's ground plane), trajectories, obstacles and areas of interest."""
-    plt = _plt()
-    from matplotlib.patches import Rectangle
-
+def fig_altitude(result: PlanResult) -> Any:
+    """Each agent's altitude against the iteration, with the target altitude and the caps."""
+    plt = style.plt()
     m = result.mission
-    d = m.domain
-    final = result.run.history[-1]
-    # Voronoi cells on a fine raster of the ground plane (exact nearest-agent regions).
+    fig, ax = plt.subplots(figsize=(7.5, 4.4), dpi=110)
+    seen: set[str] = set()
+    h = result.run.history
+    ids = [a.id for a in m.agent_list()]
+    colors = style.agent_colors(len(ids))
+    steps = np.arange(len(h)) - result.run.climb_steps
+    for i, aid in enumerate(ids):
+        (ln,) = ax.plot(steps, h[:, i, 2], color=colors[i], linewidth=1.0)
+        if _agent_lines(len(ids)):
+            tag(ln, f"agent {aid}", f"agent {aid}", seen)
+        else:
+            tag(ln, "agent path", "agents (colour per id)", seen)
+    if m.altitude.policy == "target":
+        tag(ax.axhline(m.altitude.target_m, color="k", linestyle="--", linewidth=0.9), "target", "target altitude", seen)
+        for cap in m.altitude.aoi_caps:
+            tag(ax.axhline(cap.cap_m, color="tab:green", linestyle=":", linewidth=0.9), "aoi cap",
+                "altitude cap over an area", seen)
+        for idc in m.altitude.id_caps:
+            tag(ax.axhline(idc.cap_m, color="tab:purple", linestyle=":", linewidth=0.9), "id cap",
+                "altitude cap for some ids", seen)
+    else:
+        for z in (m.domain.min[2], m.domain.max[2]):
+            tag(ax.axhline(z, color="k", linestyle=":", linewidth=0.8), "domain", "domain floor / ceiling", seen)
+    if result.run.climb_steps:
+        tag(ax.axvline(0, color="grey", linewidth=0.8), "climb end", "end of the climb (dimension 2)", seen)
+    ax.set_xlabel("iteration t" + (" (negative: the climb)" if result.run.climb_steps else ""))
+    ax.set_ylabel("altitude z [m]")
+    ax.grid(True, alpha=0.3)
+    ax.set_title(f"{m.display_name}: altitude over time")
+    style.legend(ax, loc="lower right", ncol=2 if len(ids) > 8 else 1)
+    return fig
+
+
+def draw_cells(ax: Any, mission: Mission, final_xy: Any, seen: set[str]) -> list[Any]:
+    """The Voronoi cells of ``final_xy`` (shape (N, 2)) over the domain's ground plane, shaded and
+    outlined; returns legend proxies for them (images and contours have no legend entry)."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+    from scipy.spatial import cKDTree
+
+    d = mission.domain
     nx = ny = 400
     gx = np.linspace(d.min[0], d.max[0], nx)
     gy = np.linspace(d.min[1], d.max[1], ny)
     xx, yy = np.meshgrid(gx, gy, indexing="xy")
-    from scipy.spatial import cKDTree
+    owner = cKDTree(final_xy).query(np.stack([xx.ravel(), yy.ravel()], axis=1))[1].reshape(xx.shape)
+    img = ax.imshow(owner, origin="lower", extent=(d.min[0], d.max[0], d.min[1], d.max[1]), cmap="tab20", alpha=0.3,
+                    interpolation="nearest", zorder=0)
+    tag(img, "cell", "Voronoi cell of an agent (shaded)", seen)
+    if len(final_xy) > 1:
+        cs = ax.contour(gx, gy, owner, levels=np.arange(len(final_xy)) + 0.5, colors="k", linewidths=0.6, zorder=0.5)
+        tag(cs, "cell boundary", "Voronoi cell boundary", seen)
+    return [Patch(facecolor="tab:blue", alpha=0.3, label="Voronoi cell of an agent (shaded)"),
+            Line2D([], [], color="k", linewidth=0.6, label="Voronoi cell boundary")]
 
-    owner = cKDTree(final[:, :2]).query(np.stack([xx.ravel(), yy.ravel()], axis=1))[1].reshape(xx.shape)
-    fig, ax = plt.subplots(figsize=(6.4, 6.2), dpi=110)
-    ax.imshow(
-        owner,
-        origin="lower",
-        extent=(d.min[0], d.max[0], d.min[1], d.max[1]),
-        cmap="tab20",
-        alpha=0.35,
-        interpolation="nearest",
-    )
-    ax.contour(gx, gy, owner, levels=np.arange(final.shape[0]) + 0.5, colors="k", linewidths=0.6)
+
+def fig_topview(result: PlanResult) -> Any:
+    """Top view: the site (field, geofence, obstacles, weighted and capped areas), the final
+    positions with their ids and Voronoi cells, the trajectories."""
+    plt = style.plt()
+    m = result.mission
+    fence = m.geofence_box()
+    aspect = (max(m.domain.max[1], fence.max[1]) - min(m.domain.min[1], fence.min[1])) / max(
+        1e-9, max(m.domain.max[0], fence.max[0]) - min(m.domain.min[0], fence.min[0]))
+    fig, ax = plt.subplots(figsize=(9.6, float(np.clip(6.2 * aspect + 1.0, 3.6, 8.0))), dpi=110)
+    seen: set[str] = set()
     h = result.run.history
+    ids = [a.id for a in m.agent_list()]
+    final = h[-1]
+    proxies = draw_cells(ax, m, final[:, :2], seen)
+    style.draw_site(ax, m, seen)
     for i in range(h.shape[1]):
-        ax.plot(h[:, i, 0], h[:, i, 1], linewidth=0.6, color="grey", alpha=0.7)
-    ax.scatter(h[0, :, 0], h[0, :, 1], s=10, color="k", label="start")
-    ax.scatter(final[:, 0], final[:, 1], s=30, color="r", marker="^", label="end", zorder=3)
-    for o in m.obstacles:
-        ax.add_patch(Rectangle((o.min[0], o.min[1]), o.max[0] - o.min[0], o.max[1] - o.min[1],
-                               facecolor="tab:blue", alpha=0.5, label=None))
-    for b in m.density.boxes:
-        ax.add_patch(Rectangle((b.min[0], b.min[1]), b.max[0] - b.min[0], b.max[1] - b.min[1],
-                               fill=False, edgecolor="tab:orange", linestyle="--"))
-    for cap in m.altitude.aoi_caps:
-        ax.add_patch(Rectangle((cap.min[0], cap.min[1]), cap.max[0] - cap.min[0], cap.max[1] - cap.min[1],
-                               fill=False, edgecolor="tab:green", linestyle="--"))
-    ax.set_xlim(d.min[0], d.max[0])
-    ax.set_ylim(d.min[1], d.max[1])
-    ax.set_aspect("equal")
-    ax.set_xlabel("x east [m]")
-    ax.set_ylabel("y north [m]")
+        (ln,) = ax.plot(h[:, i, 0], h[:, i, 1], linewidth=0.6, color="grey", alpha=0.8)
+        tag(ln, "path", "trajectory", seen)
+    tag(ax.scatter(h[0, :, 0], h[0, :, 1], s=10, color="k", zorder=3), "start", "start", seen)
+    tag(ax.scatter(final[:, 0], final[:, 1], s=30, color="r", marker="^", zorder=3), "end", "end (agent id beside it)", seen)
+    for i, aid in enumerate(ids):
+        ax.annotate(str(aid), (final[i, 0], final[i, 1]), xytext=(3, 3), textcoords="offset points", fontsize=7)
     ratio = result.metrics.get("j_ratio")
     ax.set_title(f"{m.display_name}: top view, Voronoi cells (J/J_opt = {ratio:.4f})")
-    ax.legend(fontsize=8, loc="upper right")
-    return save_figure(fig, path)
+    ax.legend(handles=style.handles(ax) + proxies, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
+    return fig
 
 
-def plot_paths(result: PlanResult, path: Path) -> Path:
-    """Histogram of the distance flown per agent, with the mean and the straight-line bound."""
-    plt = _plt()
-    from .metrics import path_lengths
-
-    lengths = path_lengths(result.run.history)
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
-    ax.hist(lengths, bins=max(5, min(30, len(lengths))), color="tab:blue", alpha=0.8)
-    ax.axvline(lengths.mean(), color="k", label=f"mean {lengths.mean():.1f} m")
+def fig_paths(result: PlanResult) -> Any:
+    """Distance flown by each agent beside its own straight line from start to end."""
+    plt = style.plt()
+    m = result.mission
+    h = result.run.history
+    ids = [a.id for a in m.agent_list()]
+    lengths = np.linalg.norm(np.diff(h, axis=0), axis=2).sum(axis=0)
+    own = np.linalg.norm(h[-1] - h[0], axis=1)
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.35 * len(ids) + 2), 4.2), dpi=110)
+    seen: set[str] = set()
+    xs = np.arange(len(ids))
+    colors = style.agent_colors(len(ids))
+    bars = ax.bar(xs, lengths, color=colors, alpha=0.85)
+    for b in bars:
+        tag(b, "path", "distance flown", seen)
+    (mk,) = ax.plot(xs, own, linestyle="none", marker="_", markersize=18, markeredgewidth=2, color="k")
+    tag(mk, "own bound", "its straight line, start to end", seen)
     bound = result.metrics["path_lower_bound_m"]
-    ax.axvline(bound, color="tab:green", linestyle="--", label=f"straight-line bound {bound:.1f} m")
-    ax.set_xlabel("distance flown per agent [m]")
-    ax.set_ylabel("agents")
-    ax.set_title(f"{result.mission.display_name}: path lengths")
-    ax.legend(fontsize=8)
-    return save_figure(fig, path)
+    tag(ax.axhline(bound, color="tab:green", linestyle="--", linewidth=0.9), "team bound",
+        f"team bound (mean straight line, best assignment) {bound:.1f} m", seen)
+    ax.set_xticks(xs)
+    ax.set_xticklabels([str(a) for a in ids], fontsize=7 if len(ids) > 20 else 9)
+    ax.set_xlabel("agent id")
+    ax.set_ylabel("distance [m]")
+    ax.set_title(f"{m.display_name}: path per agent (mean {lengths.mean():.1f} m, {lengths.mean() / bound:.3f} x the team bound)"
+                 if bound > 0 else f"{m.display_name}: path per agent")
+    ax.set_ylim(0, 1.35 * float(max(lengths.max(), own.max(), bound)))
+    style.legend(ax, loc="upper left", ncol=2)
+    return fig
+
+
+FIGURES = (
+    ("convergence.png", fig_convergence),
+    ("trajectories.png", fig_trajectories),
+    ("altitude.png", fig_altitude),
+    ("topview.png", fig_topview),
+    ("paths.png", fig_paths),
+)
+"""Every figure of a plan: (file name, builder)."""
 
 
 def plot_all(result: PlanResult, out_dir: Path) -> list[Path]:
-    """Write every plot of a plan into ``out_dir``."""
+    """Write every figure of a plan into ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    return [
-        plot_convergence(result, out_dir / "convergence.png"),
-        plot_trajectories(result, out_dir / "trajectories.png"),
-        plot_topview(result, out_dir / "topview.png"),
-        plot_paths(result, out_dir / "paths.png"),
-    ]
+    return [style.save(build(result), out_dir / name) for name, build in FIGURES]

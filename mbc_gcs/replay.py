@@ -306,7 +306,7 @@ def list_runs(root: str | Path) -> list[dict[str, Any]]:
             continue
         stamp, _, name = d.name.partition("-")
         row: dict[str, Any] = {"run": d.name, "date": stamp, "mission": name, "agents": None, "iterations": None,
-                               "duration_s": None, "outcome": "incomplete (no summary.json)"}
+                               "duration_s": None, "mission_s": None, "outcome": "incomplete (no summary.json)"}
         summary = None
         try:
             summary = json.loads((d / "summary.json").read_text())
@@ -314,7 +314,7 @@ def list_runs(root: str | Path) -> list[dict[str, Any]]:
             pass
         if summary:
             row.update(mission=summary.get("mission", name), agents=summary.get("agents"), iterations=summary.get("iterations"),
-                       duration_s=summary.get("wall_s"))
+                       duration_s=summary.get("wall_s"), mission_s=summary.get("mission_s"))
             broken = sum(int(summary.get(k) or 0) for k in ("separation_violations", "obstacle_violations", "geofence_violations"))
             if summary.get("controller_stalled"):
                 outcome = "controller stalled"
@@ -347,7 +347,7 @@ def list_runs(root: str | Path) -> list[dict[str, Any]]:
                 if its:
                     row["iterations"] = len(its)
                     row["agents"] = len(its[-1].get("measured_enu", []))
-                    row["duration_s"] = None if not math.isfinite(float(its[-1].get("t", math.nan))) else its[-1]["t"]
+                    row["mission_s"] = None if not math.isfinite(float(its[-1].get("t", math.nan))) else its[-1]["t"]
             except OSError:
                 pass
         rows.append(row)
@@ -355,14 +355,17 @@ def list_runs(root: str | Path) -> list[dict[str, Any]]:
 
 
 # -- the report ----------------------------------------------------------------------------------
-def build_report(log: FlightLog, scan: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Everything the report shows, as plain data (JSON-ready)."""
+def build_report(log: FlightLog, scan: dict[str, Any] | None = None, plan: bool = True) -> dict[str, Any]:
+    """Everything the report shows, as plain data (JSON-ready); ``plan``: also plan the mission
+    offline and compare (:func:`plan_vs_flight`)."""
     rep: dict[str, Any] = {"log": str(log.path), "end": log.end_text(), "problems": list(log.problems),
                            "complete": log.complete, "iterations": len(log.records)}
     if log.mission is not None:
         rep["mission"] = log.mission.display_name
         rep["planned_iterations"] = (log.start or {}).get("iterations", log.mission.controller.iterations)
     rep["metrics"] = log_metrics(log)
+    if plan:
+        rep["plan_vs_flight"] = plan_vs_flight(log, rep["metrics"])
     if log.records:
         meas, cmd, t = log.measured(), log.commanded(), log.times()
         ids = log.ids
@@ -405,64 +408,173 @@ def build_report(log: FlightLog, scan: dict[str, Any] | None = None) -> dict[str
     return rep
 
 
-def plot_report(log: FlightLog, rep: dict[str, Any], out: Path) -> list[Path]:
-    """Trajectories (measured beside commanded), J and J/J_opt, separation, tracking error."""
-    from .plots import _plt, save_figure
+def plan_vs_flight(log: FlightLog, metrics: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The same mission planned offline (perfect tracking, same seed and iterations) beside the
+    flight, and what the log shows of why they differ: where the coverage started (height after
+    take-off), how fast the vehicles climbed against the step the plan assumes, and how far they
+    trailed their targets. None without mission, records or metrics."""
+    from .mission import derive
+    from .planner import run_plan
 
-    plt = _plt()
+    if log.mission is None or not log.records or not metrics:
+        return None
+    planned = int((log.start or {}).get("iterations") or log.mission.controller.iterations)
+    mission = log.mission if planned == log.mission.controller.iterations else derive(log.mission, {"controller.iterations": planned})
+    seed = (log.start or {}).get("seed")
+    plan = run_plan(mission, seed=seed, reference=False)
+    meas, cmd, t = log.measured(), log.commanded(), log.times()
+    starts = np.array([a.start for a in mission.agent_list()], dtype=float)
+    flight_z0 = float(meas[0, :, 2].mean())
+    plan_z0 = float(starts[:, 2].mean())
+    # climb rate: vertical speed over the iterations where a vehicle was still more than 1 m below its target
+    dz = np.diff(meas[:, :, 2], axis=0)
+    dt = np.diff(t)[:, None]
+    climbing = (cmd[:-1, :, 2] - meas[:-1, :, 2]) > 1.0
+    rates = (dz / np.where(dt > 0, dt, np.nan))[climbing & (dt > 0)]
+    rates = rates[np.isfinite(rates)]
+    c = mission.controller
+    period = mission.timing.iteration_period_s
+    trk = np.linalg.norm(meas[1:] - cmd[:-1], axis=2) if len(meas) > 1 else np.zeros((0, 1))
+    out: dict[str, Any] = {
+        "plan_j": [float(v) for v in plan.run.j],
+        "plan_j_opt": plan.jopt.value,
+        "plan_converged_iteration_5pct": plan.metrics["converged_iteration_5pct"],
+        "flight_converged_iteration_5pct": metrics.get("converged_iteration_5pct"),
+        "plan_j_ratio": plan.metrics["j_ratio"],
+        "flight_j_ratio": metrics.get("j_ratio"),
+        "start_height_m": {"plan": plan_z0, "flight": flight_z0},
+        "climb_rate_m_s": {"plan_max": c.step_cap_m / period,
+                           "flight_median": float(np.median(rates)) if rates.size else None,
+                           "flight_p95": float(np.percentile(rates, 95)) if rates.size else None},
+        "tracking_m": {"mean": float(np.mean(trk)) if trk.size else None, "p95": float(np.percentile(trk, 95)) if trk.size else None},
+    }
+    out["lines"] = _explain(out, mission)
+    return out
+
+
+def _explain(d: dict[str, Any], mission: Mission) -> list[str]:
+    """plan_vs_flight in words (what ``replay`` prints)."""
+    lines = []
+    pc, fc = d["plan_converged_iteration_5pct"], d["flight_converged_iteration_5pct"]
+    lines.append(f"within 5 % of J_opt: the plan at iteration {fmt(pc)}, the flight at {fmt(fc)}"
+                 + (f" ({fc - pc:+d} iterations)" if pc is not None and fc is not None else "")
+                 + f"; final J/J_opt {fmt(d['plan_j_ratio'])} planned, {fmt(d['flight_j_ratio'])} flown")
+    sh = d["start_height_m"]
+    if abs(sh["flight"] - sh["plan"]) > 0.5:
+        lines.append(f"start height: the flight's coverage began at z = {sh['flight']:.1f} m (mean, after take-off), "
+                     f"the plan's at z = {sh['plan']:.1f} m (the mission's starts)")
+    cr = d["climb_rate_m_s"]
+    if cr["flight_median"] is not None:
+        lines.append(f"climb rate: the vehicles climbed at {cr['flight_median']:.2f} m/s (median; p95 {cr['flight_p95']:.2f}) "
+                     f"while the plan climbs up to {cr['plan_max']:.2f} m/s (step_cap_m {mission.controller.step_cap_m:g} m "
+                     f"per {mission.timing.iteration_period_s:g} s iteration)"
+                     + (": the climb is slower than the plan assumes" if cr["flight_p95"] < 0.9 * cr["plan_max"] else ""))
+    tr = d["tracking_m"]
+    if tr["mean"] is not None:
+        lines.append(f"lag: one iteration after each target, the vehicles were {tr['mean']:.2f} m from it (mean; p95 "
+                     f"{tr['p95']:.2f} m); the plan assumes 0 (perfect tracking)")
+    return lines
+
+
+def plot_report(log: FlightLog, rep: dict[str, Any], out: Path) -> list[Path]:
+    """Write the report's figures (:func:`report_figures`) into ``out``."""
+    from . import style
+
     out.mkdir(parents=True, exist_ok=True)
-    files: list[Path] = []
+    return [style.save(fig, out / name) for name, fig in report_figures(log, rep)]
+
+
+def report_figures(log: FlightLog, rep: dict[str, Any]) -> list[tuple[str, Any]]:
+    """Top view (site, cells, measured beside commanded) and altitude, J / J_opt beside the plan,
+    separation and tracking error: one entry per vehicle in every legend. (file name, figure) pairs."""
+    from . import style
+    from .plots import draw_cells
+    from .style import tag
+
+    plt = style.plt()
+    files: list[tuple[str, Any]] = []
     if not log.records:
         return files
     meas, cmd, t = log.measured(), log.commanded(), log.times()
     ids = log.ids
-    colors = plt.get_cmap("tab10" if len(ids) <= 10 else "tab20")
-    fig, ax = plt.subplots(1, 2, figsize=(12, 5.2), dpi=100)
+    colors = style.agent_colors(len(ids))
+    per = len(ids) <= 20
+    fig, ax = plt.subplots(1, 2, figsize=(13.5, 5.6), dpi=100)
+    seen: set[str] = set()
+    seen_z: set[str] = set()
+    proxies: list[Any] = []
+    if log.mission is not None:
+        proxies = draw_cells(ax[0], log.mission, meas[-1, :, :2], seen)
+        style.draw_site(ax[0], log.mission, seen)
     for k, aid in enumerate(ids):
-        c = colors(k % colors.N)
-        ax[0].plot(meas[:, k, 0], meas[:, k, 1], "-", color=c, lw=1.2, label=f"{aid}")
-        ax[0].plot(cmd[:, k, 0], cmd[:, k, 1], "--", color=c, lw=0.7)
-        ax[1].plot(t, meas[:, k, 2], "-", color=c, lw=1.2)
-        ax[1].plot(t, cmd[:, k, 2], "--", color=c, lw=0.7)
+        c = colors[k]
+        (ln,) = ax[0].plot(meas[:, k, 0], meas[:, k, 1], "-", color=c, lw=1.2)
+        tag(ln, f"vehicle {aid}" if per else "vehicle", f"vehicle {aid}" if per else "vehicles (colour per id)", seen)
+        (ln,) = ax[0].plot(cmd[:, k, 0], cmd[:, k, 1], "--", color=c, lw=0.7)
+        tag(ln, "commanded", "commanded (dashed)", seen)
+        ax[0].annotate(str(aid), (meas[-1, k, 0], meas[-1, k, 1]), xytext=(3, 3), textcoords="offset points", fontsize=7)
+        (ln,) = ax[1].plot(t, meas[:, k, 2], "-", color=c, lw=1.2)
+        tag(ln, f"vehicle {aid}" if per else "vehicle", f"vehicle {aid}" if per else "vehicles (colour per id)", seen_z)
+        (ln,) = ax[1].plot(t, cmd[:, k, 2], "--", color=c, lw=0.7)
+        tag(ln, "commanded", "commanded (dashed)", seen_z)
     ax[0].set_xlabel("x east [m]")
     ax[0].set_ylabel("y north [m]")
-    ax[0].set_aspect("equal", adjustable="datalim")
-    ax[0].set_title("top view: measured (solid), commanded (dashed)")
-    ax[0].legend(fontsize=7, ncol=2, title="vehicle")
+    ax[0].set_title("top view: measured (solid), commanded (dashed), cells at the end")
+    ax[0].legend(handles=style.handles(ax[0]) + proxies, fontsize=7, ncol=2, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
+    if log.mission is not None and log.mission.altitude.policy == "target":
+        tag(ax[1].axhline(log.mission.altitude.target_m, color="k", ls=":", lw=0.9), "target", "target altitude", seen_z)
     ax[1].set_xlabel("mission time [s]")
     ax[1].set_ylabel("altitude z [m]")
     ax[1].set_title("altitude")
-    files.append(save_figure(fig, out / "trajectories.png"))
+    ax[1].grid(True, alpha=0.3)
+    style.legend(ax[1], loc="lower right", ncol=2 if len(ids) > 8 else 1)
+    files.append(("trajectories.png", fig))
 
     m = rep.get("metrics") or {}
-    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=100)
+    fig, ax = plt.subplots(figsize=(7.5, 4.4), dpi=100)
+    seen = set()
     j = np.array(rep["j"])
     if m.get("j_opt"):
-        ax.semilogy(t, j / m["j_opt"], label="J / J_opt")
-        ax.axhline(1.05, color="grey", ls=":", lw=0.8, label="J_opt + 5 %")
-        ax.set_ylabel("J / J_opt")
+        (ln,) = ax.plot(np.arange(len(j)), style.excess(j / m["j_opt"]), color="tab:blue", lw=1.3)
+        tag(ln, "flight", "flight (from telemetry)", seen)
+        pvf = rep.get("plan_vs_flight")
+        if pvf:
+            pj = np.array(pvf["plan_j"]) / pvf["plan_j_opt"]
+            (ln,) = ax.plot(np.arange(len(pj)), style.excess(pj), "--", color="tab:gray", lw=1.0)
+            tag(ln, "plan", "plan (perfect tracking, same seed)", seen)
+        style.convergence_axis(ax, seen, "iteration")
+        ax.set_title(f"coverage cost from telemetry (J_opt = {m['j_opt']:.4g} m^2)")
     else:
-        ax.semilogy(t, j, label="J")
+        (ln,) = ax.semilogy(np.arange(len(j)), j, color="tab:blue")
+        tag(ln, "flight", "J (no mission: no J_opt)", seen)
         ax.set_ylabel("J [m^2]")
-    ax.set_xlabel("mission time [s]")
-    ax.legend()
-    ax.set_title("coverage cost from telemetry")
-    files.append(save_figure(fig, out / "j.png"))
+        ax.set_xlabel("iteration")
+        ax.set_title("coverage cost from telemetry")
+    style.legend(ax, loc="upper right")
+    files.append(("j.png", fig))
 
-    fig, ax = plt.subplots(2, 1, figsize=(8, 6.5), dpi=100, sharex=True)
-    ax[0].plot(t, rep["separation_m"], "-", lw=1.0)
+    fig, ax = plt.subplots(2, 1, figsize=(8.5, 6.8), dpi=100, sharex=True)
+    seen = set()
+    (ln,) = ax[0].plot(t, rep["separation_m"], "-", lw=1.0, color="tab:blue")
+    tag(ln, "separation", "closest pair", seen)
     if log.mission is not None:
-        ax[0].axhline(log.mission.safety.min_separation_m, color="red", ls="--", lw=0.8, label="min_separation_m")
-        ax[0].legend()
+        tag(ax[0].axhline(log.mission.safety.min_separation_m, color="red", ls="--", lw=0.8), "limit",
+            f"min_separation_m ({log.mission.safety.min_separation_m:g} m)", seen)
     ax[0].set_ylabel("min separation [m]")
+    ax[0].set_xlabel("mission time [s]")
     ax[0].set_title("separation and tracking over time")
+    style.legend(ax[0], loc="upper right")
     trk = np.array([[np.nan if x is None else x for x in row] for row in rep["tracking_m"]], dtype=float)
+    seen = set()
     for k, aid in enumerate(ids):
         if len(trk):
-            ax[1].plot(t[1:], trk[:, k], lw=0.8, color=colors(k % colors.N), label=f"{aid}")
+            (ln,) = ax[1].plot(t[1:], trk[:, k], lw=0.8, color=colors[k])
+            tag(ln, f"vehicle {aid}" if per else "vehicle", f"vehicle {aid}" if per else "vehicles (colour per id)", seen)
     ax[1].set_ylabel("tracking error [m]")
     ax[1].set_xlabel("mission time [s]")
-    files.append(save_figure(fig, out / "separation_tracking.png"))
+    if ax[1].lines:
+        style.legend(ax[1], loc="upper right", ncol=2 if len(ids) > 8 else 1)
+    files.append(("separation_tracking.png", fig))
     return files
 
 
@@ -630,16 +742,20 @@ def print_report(flog: FlightLog, rep: dict[str, Any], files: list[Path]) -> Non
         t = Table(title="metrics rebuilt from the log")
         t.add_column("metric")
         t.add_column("value", justify="right")
-        for k in ("j_ratio", "converged_iteration_5pct", "converged_iteration_1pct", "mean_path_m", "path_ratio",
-                  "min_separation_m", "separation_violations", "obstacle_violations", "geofence_violations"):
-            t.add_row(k, fmt(m.get(k)))
+        for label, k in REPORT_ROWS:
+            t.add_row(label, fmt(m.get(k)))
         con.print(t)
         if flog.summary:
             differ = [k for k, v in m.items() if k in flog.summary and flog.summary[k] != v]
             con.print("identical to summary.json" if not differ else f"[yellow]differs from summary.json:[/yellow] {', '.join(differ)}")
+    pvf = rep.get("plan_vs_flight")
+    if pvf:
+        con.print("[bold]plan vs flight[/bold] (the mission planned offline, same seed):")
+        for line in pvf["lines"]:
+            con.print(f"  {line}")
     if rep.get("vehicles"):
         t = Table(title="per vehicle")
-        for c in ("id", "tracking mean [m]", "p95", "max", "path [m]", "active at end", "final state"):
+        for c in ("id", "tracking mean [m]", "tracking p95 [m]", "tracking max [m]", "path [m]", "active at end", "final state"):
             t.add_column(c, justify="right")
         for v in rep["vehicles"]:
             t.add_row(str(v["id"]), fmt(v["tracking_mean_m"], 3), fmt(v["tracking_p95_m"], 3), fmt(v["tracking_max_m"], 3),
@@ -653,11 +769,35 @@ def print_report(flog: FlightLog, rep: dict[str, Any], files: list[Path]) -> Non
         if len(events) > 12:
             con.print(f"  ... {len(events) - 12} more in report.json")
     if rep.get("tlog"):
-        tl = rep["tlog"]
-        con.print(f"flight.tlog: {sum(tl['packets_by_sysid'].values())} packets, by system id {tl['packets_by_sysid']}"
-                  + (f", {tl['bad_frames']} bad frames" if tl["bad_frames"] else ""))
+        con.print(tlog_table(rep["tlog"], flog.ids))
     if files:
         con.print("wrote " + ", ".join(str(f) for f in files))
+
+
+REPORT_ROWS = (
+    ("J final / J_opt", "j_ratio"), ("J final [m^2]", "j_final"), ("J_opt [m^2]", "j_opt"),
+    ("converged within 5 % at iteration", "converged_iteration_5pct"),
+    ("converged within 1 % at iteration", "converged_iteration_1pct"), ("mean path per vehicle [m]", "mean_path_m"),
+    ("straight-line bound [m]", "path_lower_bound_m"), ("path / bound", "path_ratio"),
+    ("min separation [m]", "min_separation_m"), ("separation violations", "separation_violations"),
+    ("obstacle violations", "obstacle_violations"), ("geofence violations", "geofence_violations"),
+)
+"""The metrics ``replay`` prints: (label with units, key)."""
+
+
+def tlog_table(tl: dict[str, Any], ids: list[int], gcs_sysid: int = 255) -> Any:
+    """flight.tlog's packet counts as a table: one row per MAVLink system id, who it is."""
+    from rich.table import Table
+
+    counts = tl["packets_by_sysid"]
+    total = sum(counts.values())
+    t = Table(title=f"flight.tlog: {total} packets, {tl['bytes']} bytes" + (f", {tl['bad_frames']} bad frames" if tl["bad_frames"] else ""))
+    for c in ("system id", "who", "packets", "share"):
+        t.add_column(c, justify="right" if c != "who" else "left")
+    for sid, n in sorted(counts.items(), key=lambda kv: int(kv[0])):
+        who = "ground station" if int(sid) == gcs_sysid else f"vehicle {sid}" if int(sid) in ids else "other"
+        t.add_row(str(sid), who, str(n), f"{100.0 * n / total:.1f} %" if total else "-")
+    return t
 
 
 def refly_table(res: dict[str, Any], wind_ned: Any, model: dict[str, float]) -> Any:
@@ -675,13 +815,29 @@ def refly_table(res: dict[str, Any], wind_ned: Any, model: dict[str, float]) -> 
 
 
 def runs_table(rows: list[dict[str, Any]], folder: str) -> Any:
-    """``mbc-gcs logs``: the runs of a folder (:func:`list_runs`) as a rich table."""
+    """``mbc-gcs logs``: the runs of a folder (:func:`list_runs`) as a rich table; run names are
+    never cut (they are what ``replay`` takes)."""
     from rich.table import Table
 
     t = Table(title=f"runs in {folder}")
-    for c in ("run", "mission", "agents", "iterations", "duration [s]", "outcome"):
-        t.add_column(c)
+    width = max([len(r["run"]) for r in rows] + [3])
+    t.add_column("run", no_wrap=True, min_width=width)
+    t.add_column("mission", no_wrap=True)
+    for c in ("agents", "iterations", "wall time", "mission time"):
+        t.add_column(c, justify="right", no_wrap=True)
+    t.add_column("outcome")
     for r in rows:
         t.add_row(r["run"], str(r["mission"]), str(r["agents"] or "-"), str(r["iterations"] or "-"),
-                  "-" if r["duration_s"] is None else f"{r['duration_s']:.1f}", r["outcome"])
+                  _duration(r["duration_s"]), _duration(r.get("mission_s")), r["outcome"])
     return t
+
+
+def _duration(s: float | None) -> str:
+    """A duration with its unit: '42.1 s', '3 min 05 s', '1 h 02 min'."""
+    if s is None or not math.isfinite(s):
+        return "-"
+    if s < 60:
+        return f"{s:.1f} s"
+    if s < 3600:
+        return f"{int(s // 60)} min {int(s % 60):02d} s"
+    return f"{int(s // 3600)} h {int(s % 3600 // 60):02d} min"

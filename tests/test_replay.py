@@ -62,7 +62,14 @@ def test_the_report_writes_plots_and_a_summary_screen(flown: Path, tmp_path: Pat
     assert proc.returncode == 0, proc.stderr
     for name in ("trajectories.png", "j.png", "separation_tracking.png", "report.json"):
         assert (tmp_path / "rep" / name).stat().st_size > 1000 or name == "report.json"
-    assert "complete" in proc.stdout and "identical to summary.json" in proc.stdout and "j_ratio" in proc.stdout
+    assert "complete" in proc.stdout and "identical to summary.json" in proc.stdout and "J final / J_opt" in proc.stdout
+    # why the flight converged later than its plan, in numbers the log holds
+    assert "plan vs flight" in proc.stdout and "start height" in proc.stdout and "climb rate" in proc.stdout
+    pvf = json.loads((tmp_path / "rep" / "report.json").read_text())["plan_vs_flight"]
+    assert pvf["start_height_m"]["flight"] > 2.0 and pvf["start_height_m"]["plan"] == 0.0  # after take-off vs the ground
+    assert 0.5 < pvf["climb_rate_m_s"]["flight_median"] < pvf["climb_rate_m_s"]["plan_max"] == 5.0
+    # the tlog counts as a table: a row per system id, who it is
+    assert "ground station" in proc.stdout and "vehicle 4" in proc.stdout and "{" not in proc.stdout
     rep = json.loads((tmp_path / "rep" / "report.json").read_text())
     assert [v["id"] for v in rep["vehicles"]] == [1, 2, 3, 4]
     assert all(v["final_state"] == "landed" for v in rep["vehicles"])
@@ -129,7 +136,7 @@ def test_a_truncated_and_corrupted_log_reports_what_is_there(flown: Path, tmp_pa
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stdout + proc.stderr
     assert "cut short: ends at iteration 24" in proc.stdout and "no summary.json" in proc.stdout
-    assert "j_ratio" in proc.stdout  # the metrics of what is there
+    assert "J final / J_opt" in proc.stdout  # the metrics of what is there
     assert _cli("replay", str(cut), "--verify").returncode == 0  # the 25 iterations there re-run identically
     # a line of garbage in the middle is skipped with a note; a folder that is no log is a clear error
     lines = (cut / "iterations.jsonl").read_bytes().split(b"\n")
@@ -138,6 +145,65 @@ def test_a_truncated_and_corrupted_log_reports_what_is_there(flown: Path, tmp_pa
     assert len(log.records) == 25 and any("line 11 is not a JSON record; skipped" in p for p in log.problems)
     proc = _cli("replay", str(tmp_path))
     assert proc.returncode == 2 and "not a flight log" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_replay_writes_trajectories_csv_from_iterations_jsonl(flown: Path, tmp_path: Path) -> None:
+    import csv
+
+    proc = _cli("replay", str(flown), "--out", str(tmp_path / "rep"), "--no-plots")
+    assert proc.returncode == 0, proc.stderr
+    with (tmp_path / "rep" / "trajectories.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    records = [json.loads(line) for line in (flown / "iterations.jsonl").read_text().splitlines()]
+    its = [r for r in records if r.get("kind", "iteration") == "iteration"]
+    final = next(r for r in records if r.get("kind") == "final")
+    assert len(rows) == 4 * (len(its) + 1)
+    summary = json.loads((flown / "summary.json").read_text())
+    for r in rows:
+        k, i = int(r["step"]), int(r["id"]) - 1
+        pos = [float(r[c]) for c in ("x_m", "y_m", "z_m")]
+        if r["phase"] == "final":
+            assert k == len(its) and pos == pytest.approx(final["measured_enu"][i], abs=1e-4) and r["target_x_m"] == ""
+            assert float(r["j_ratio"]) == pytest.approx(summary["j_ratio"], rel=1e-12)
+            continue
+        rec = its[k]
+        assert int(r["iteration"]) == rec["iteration"] and float(r["t_s"]) == pytest.approx(rec["t"], abs=1e-3)
+        assert pos == pytest.approx(rec["measured_enu"][i], abs=1e-4)
+        assert [float(r[c]) for c in ("target_x_m", "target_y_m", "target_z_m")] == pytest.approx(rec["commanded_enu"][i], abs=1e-4)
+        assert float(r["j_m2"]) == rec["j"] + rec["j_alt"] and r["active"] == "1"
+
+
+def test_replay_figures_have_labelled_axes_and_a_legend_per_vehicle(flown: Path) -> None:
+    from test_research import assert_readable
+
+    from mbc_gcs.replay import build_report, report_figures
+    from mbc_gcs.style import plt
+
+    log = load_log(flown)
+    figs = report_figures(log, build_report(log, scan_tlog(flown / "flight.tlog")))
+    assert [n for n, _ in figs] == ["trajectories.png", "j.png", "separation_tracking.png"]
+    for name, fig in figs:
+        assert_readable(fig, name)
+        texts = {t.get_text() for ax in fig.axes if ax.get_legend() for t in ax.get_legend().get_texts()}
+        if name != "j.png":
+            assert {f"vehicle {v}" for v in (1, 2, 3, 4)} <= texts, name
+        plt().close(fig)
+    top = figs[0][1].axes[0]
+    kinds = {a.get_gid() for a in top.patches}
+    assert {"domain", "geofence"} <= kinds  # the field outline and the fence in the replay's top view
+
+
+def test_logs_prints_full_run_names_and_durations_with_units(flown: Path, tmp_path: Path) -> None:
+    import os
+
+    run = _copy(flown, tmp_path)
+    long = tmp_path / "logs" / (run.name + "-with-a-long-name-that-a-narrow-terminal-would-cut")
+    run.rename(long)
+    proc = subprocess.run([sys.executable, "-m", "mbc_gcs", "logs", str(tmp_path / "logs")], capture_output=True, text=True,
+                          cwd=ROOT, timeout=60, env={**os.environ, "COLUMNS": "70"})
+    assert proc.returncode == 0, proc.stderr
+    assert long.name in proc.stdout  # whole, on one line: it can be copied into `replay`
+    assert " s " in proc.stdout or " s\n" in proc.stdout or "min" in proc.stdout
 
 
 def test_logs_lists_the_runs(flown: Path, tmp_path: Path) -> None:
