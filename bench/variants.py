@@ -29,8 +29,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import apply_overrides, write  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-NOT_REACHED = 501
-"""What a convergence never reached counts as in a median (the missions run 500 iterations)."""
 
 
 def _run(job: tuple[str, str, int, int, list[str]]) -> dict[str, Any]:
@@ -52,7 +50,8 @@ def _run(job: tuple[str, str, int, int, list[str]]) -> dict[str, Any]:
             obj.pop(key[-1], None)
     mission = parse_mission(raw, source=mission_file)
     r = run_plan(mission, seed=seed, reference=False).metrics
-    return {"variant": variant, "agents": n, "seed": seed, "settings": sets, **{k: r[k] for k in (
+    return {"variant": variant, "agents": n, "seed": seed, "settings": sets, "iterations": mission.controller.iterations,
+            **{k: r[k] for k in (
         "j_ratio", "converged_iteration_5pct", "converged_iteration_1pct", "path_ratio", "safety_holds", "wall_s")}}
 
 
@@ -78,7 +77,7 @@ def main() -> None:
             for c in configs:
                 rs = [r for r in runs if r["variant"] == v and r["agents"] == n and r["settings"] == c]
                 def med(key: str, rs: list[dict[str, Any]] = rs) -> float:
-                    return float(statistics.median([NOT_REACHED if r[key] is None else r[key] for r in rs]))
+                    return float(statistics.median([r["iterations"] + 1 if r[key] is None else r[key] for r in rs]))
 
                 row = {"variant": v, "agents": n, "settings": c, "seeds": len(rs), "j_ratio": med("j_ratio"),
                        "j_ratio_max": max(r["j_ratio"] for r in rs), "above_5pct": sum(r["j_ratio"] > 1.05 for r in rs),

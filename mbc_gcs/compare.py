@@ -271,14 +271,20 @@ def run_mission_compare(
     return md, files, rows
 
 
-def _tuning_text(t: dict[str, Any]) -> str:
+def _tuning_text(t: dict[str, Any], variant: str = "mbc") -> str:
     parts = []
-    for key, short in (("deadband_m", "dead-band"), ("smoothing", "s"), ("gains.step_gain", "step_gain"),
-                       ("gains.c0", "c0"), ("anneal", "anneal")):
+    keys = (("deadband_m", "dead-band"), ("smoothing", "s"), ("gains.step_gain", "step_gain"), ("gains.c0", "c0"),
+            ("anneal", "anneal"))
+    if variant == "lloyd":  # Lloyd has no probe, no smoothing and no annealing
+        keys = (("deadband_m", "dead-band"), ("gains.step_gain", "step_gain"))
+    for key, short in keys:
         v = t[key]["value"]
         text = "off" if v is None else ("on" if isinstance(v, dict) else f"{v:g}")
         parts.append(f"{short} {text}" + ("*" if t[key]["from"] == "mission" else ""))
     return ", ".join(parts)
+
+
+_NAMES = {"bc": "BC", "pbc": "PBC", "mbc": "MBC", "lloyd": "Lloyd"}
 
 
 def _mission_markdown(mission: Mission, rows: list[dict[str, Any]], jo: float) -> str:
@@ -297,10 +303,11 @@ def _mission_markdown(mission: Mission, rows: list[dict[str, Any]], jo: float) -
             return "not reached" if v >= big else f"{v:.0f}"
 
         lines.append(
-            f"| {r['variant'].upper()} | {r['seeds']} | {r['j_ratio']:.4f} [{r['j_ratio_min']:.4f} - {r['j_ratio_max']:.4f}] "
+            f"| {_NAMES.get(r['variant'], r['variant'])} | {r['seeds']} "
+            f"| {r['j_ratio']:.4f} [{r['j_ratio_min']:.4f} - {r['j_ratio_max']:.4f}] "
             f"| {it(r['convergence_5pct'])} ({r['reached_5pct']}/{r['seeds']}) | {it(r['convergence_1pct'])} "
             f"| {r['mean_path_m']:.1f} | {r['path_ratio']:.3f} | {r['safety_holds']:.0f} | {r['violations']} "
-            f"| {r['per_iteration_ms']:.2f} | {_tuning_text(r['tuning'])} |"
+            f"| {r['per_iteration_ms']:.2f} | {_tuning_text(r['tuning'], r['variant'])} |"
         )
     lines.append("")
     lines.append(
@@ -313,7 +320,7 @@ def _mission_markdown(mission: Mission, rows: list[dict[str, Any]], jo: float) -
     if any(r["warnings"] for r in rows):
         lines.append("")
         lines.append("Warnings (a configuration that cannot move): " + ", ".join(
-            f"{r['variant'].upper()} {r['warnings']}" for r in rows if r["warnings"]) + " (see compare.json).")
+            f"{_NAMES.get(r['variant'], r['variant'])} {r['warnings']}" for r in rows if r["warnings"]) + " (see compare.json).")
     return "\n".join(lines)
 
 
@@ -333,9 +340,9 @@ def fig_mission_compare(mission: Mission, rows: list[dict[str, Any]]) -> Any:
         x = np.arange(series.shape[1])
         band = ax.fill_between(x, style.excess(series.min(axis=0)), style.excess(series.max(axis=0)), color=color, alpha=0.18,
                                linewidth=0)
-        tag(band, f"{r['variant']} range", f"{r['variant'].upper()}: range over {r['seeds']} seeds", seen)
+        tag(band, f"{r['variant']} range", f"{_NAMES.get(r['variant'], r['variant'])}: range over {r['seeds']} seeds", seen)
         (ln,) = ax.plot(x, style.excess(np.median(series, axis=0)), color=color, linewidth=1.5)
-        tag(ln, f"{r['variant']} median", f"{r['variant'].upper()}: median (final {r['j_ratio']:.4f})", seen)
+        tag(ln, f"{r['variant']} median", f"{_NAMES.get(r['variant'], r['variant'])}: median (final {r['j_ratio']:.4f})", seen)
     style.convergence_axis(ax, seen, "iteration t")
     ax.set_title(f"{mission.display_name}: {mission.n_agents} agents, variants compared (each with its own defaults)")
     style.legend(ax, loc="upper right", ncol=2)

@@ -102,5 +102,8 @@ def test_fly_into_a_pipe_prints_plain_lines(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "iteration 15/15: J" in proc.stderr
+    import re
+
+    assert re.search(r"iteration 15/15: J [\d.]+ m\^2, J/J_opt \d+\.\d{4}, 4 vehicles", proc.stderr), proc.stderr[-600:]
     assert "┃" not in proc.stdout + proc.stderr and "\x1b[" not in proc.stdout
     assert "landed_all: True" in proc.stdout

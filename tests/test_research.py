@@ -141,8 +141,8 @@ def test_trajectories_csv_holds_every_step_of_the_plan_and_the_summary_its_final
 
 # -- compare --mission --------------------------------------------------------------------------
 def test_compare_on_a_mission_makes_one_table_and_one_plot(tmp_path: Path) -> None:
-    (tmp_path / "m.yaml").write_text(yaml.safe_dump(small_raw(iterations=80)))
-    proc = _cli("compare", "--mission", str(tmp_path / "m.yaml"), "--variants", "bc", "pbc", "mbc", "--seeds", "2",
+    # The case: 6 agents, a tower and a weighted corner, BC, PBC and MBC over 3 seeds.
+    proc = _cli("compare", "--mission", str(MISSIONS / "tower.yaml"), "--variants", "bc", "pbc", "mbc", "--seeds", "3",
                 "--out", str(tmp_path / "cmp"))
     assert proc.returncode == 0, proc.stderr
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("| ")]
@@ -150,9 +150,13 @@ def test_compare_on_a_mission_makes_one_table_and_one_plot(tmp_path: Path) -> No
     data = json.loads((tmp_path / "cmp" / "compare.json").read_text())
     assert [r["variant"] for r in data["rows"]] == ["bc", "pbc", "mbc"]
     for r in data["rows"]:
-        assert r["seeds"] == 2 and len(r["runs"]) == 2 and len(r["j_ratio_series"][0]) == 81
-        assert r["violations"] == 0 and r["j_ratio"] < 1.5  # everyone moves
+        assert r["seeds"] == 3 and len(r["runs"]) == 3 and len(r["j_ratio_series"][0]) == 301
+        assert r["violations"] == 0 and r["warnings"] == 0
+        # every variant moves and ends where docs/missions.md says (within 5 % on every seed)
+        assert r["j_ratio_max"] < 1.05 and r["reached_5pct"] == 3, r["variant"]
         assert r["tuning"]["deadband_m"]["from"] == "variant default"
+    by = {r["variant"]: r for r in data["rows"]}
+    assert by["mbc"]["convergence_5pct"] < by["pbc"]["convergence_5pct"] and by["mbc"]["path_ratio"] < by["bc"]["path_ratio"]
     assert (tmp_path / "cmp" / "compare.png").stat().st_size > 10_000
     assert _cli("compare", "--variants", "bc").returncode == 2  # --variants needs --mission
 
