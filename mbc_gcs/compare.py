@@ -273,8 +273,8 @@ def run_mission_compare(
 
 def _tuning_text(t: dict[str, Any], variant: str = "mbc") -> str:
     parts = []
-    keys = (("deadband_m", "dead-band"), ("smoothing", "s"), ("gains.step_gain", "step_gain"), ("gains.c0", "c0"),
-            ("anneal", "anneal"))
+    keys: tuple[tuple[str, str], ...] = (("deadband_m", "dead-band"), ("smoothing", "s"), ("gains.step_gain", "step_gain"),
+                                         ("gains.c0", "c0"), ("anneal", "anneal"))
     if variant == "lloyd":  # Lloyd has no probe, no smoothing and no annealing
         keys = (("deadband_m", "dead-band"), ("gains.step_gain", "step_gain"))
     for key, short in keys:
