@@ -1,0 +1,142 @@
+"""Geodesic distances among box obstacles (mbc_gcs/geodesic.py): exact against hand-computed paths,
+against scipy's Dijkstra on a fine grid, and the anchor form the coverage chain will use."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from mbc_gcs.geodesic import PlanarGeodesic, segments_free
+
+WALL = [((47.0, -1.0), (53.0, 18.0)), ((47.0, 22.0), (53.0, 41.0))]  # a wall across x = 50, gap y 18-22
+FIELD = ((0.0, 0.0), (100.0, 40.0))
+U = [((25.0, 20.0), (75.0, 27.0)), ((25.0, 27.0), (32.0, 65.0)), ((68.0, 27.0), (75.0, 65.0))]  # opens north
+U_FIELD = ((0.0, 0.0), (100.0, 90.0))
+
+
+def cells(lo: tuple[float, float], hi: tuple[float, float], h: float) -> np.ndarray:
+    xs = np.arange(lo[0] + h / 2, hi[0], h)
+    ys = np.arange(lo[1] + h / 2, hi[1], h)
+    return np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+
+
+def test_without_obstacles_it_is_the_straight_line() -> None:
+    pts = cells(*FIELD, 2.0)
+    g = PlanarGeodesic([], pts, bounds=FIELD)
+    x = np.array([12.3, 7.7])
+    np.testing.assert_allclose(g.distance(x), np.linalg.norm(pts - x, axis=1), rtol=0, atol=1e-12)
+
+
+def test_the_way_through_the_gap_bends_at_its_corners() -> None:
+    pts = cells(*FIELD, 1.0)
+    g = PlanarGeodesic(WALL, pts, bounds=FIELD)
+    assert len(g.corners) == 4  # the wall's ends at the field's edges have no way round
+    x = np.array([20.0, 5.0])
+    q = np.array([80.5, 5.5])
+    k = int(np.argmin(np.linalg.norm(pts - q, axis=1)))
+    by_hand = np.linalg.norm(np.array([47.0, 18.0]) - x) + 6.0 + np.linalg.norm(q - np.array([53.0, 18.0]))
+    assert g.distance(x)[k] == pytest.approx(by_hand, abs=1e-5)
+    # a point x sees: the straight line
+    k2 = int(np.argmin(np.linalg.norm(pts - np.array([30.5, 30.5]), axis=1)))
+    assert g.distance(x)[k2] == pytest.approx(np.linalg.norm(pts[k2] - x), abs=1e-12)
+
+
+def _grid_dijkstra(free_fn, lo, hi, h, source):  # type: ignore[no-untyped-def]
+    pts = cells(lo, hi, h)
+    nx, ny = len(np.arange(lo[0] + h / 2, hi[0], h)), len(np.arange(lo[1] + h / 2, hi[1], h))
+    free = free_fn(pts).reshape(nx, ny)
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    rows, cols, w = [], [], []
+    for dx, dy in ((1, 0), (0, 1), (1, 1), (1, -1), (2, 1), (1, 2), (2, -1), (1, -2)):
+        a = idx[max(0, -dx):nx - max(0, dx), max(0, -dy):ny - max(0, dy)]
+        b = idx[max(0, dx):nx + min(0, dx), max(0, dy):ny + min(0, dy)]
+        # both ends and the midpoint free (the grid is fine against the obstacles)
+        mid = 0.5 * (pts[a.ravel()] + pts[b.ravel()])
+        ok = free.ravel()[a.ravel()] & free.ravel()[b.ravel()] & free_fn(mid)
+        rows += list(a.ravel()[ok])
+        cols += list(b.ravel()[ok])
+        w += [h * float(np.hypot(dx, dy))] * int(ok.sum())
+    graph = coo_matrix((w, (rows, cols)), shape=(nx * ny, nx * ny)).tocsr()
+    src = int(np.argmin(np.linalg.norm(pts - source, axis=1)))
+    return pts, pts[src], dijkstra(graph, directed=False, indices=src)
+
+
+@pytest.mark.parametrize("boxes,field", [(WALL, FIELD), (U, U_FIELD)], ids=["wall", "u-building"])
+def test_it_agrees_with_scipy_dijkstra_on_a_fine_grid(boxes, field) -> None:  # type: ignore[no-untyped-def]
+    g0 = PlanarGeodesic(boxes, np.zeros((0, 2)), bounds=field)
+    start = np.array([50.0, 80.0]) if boxes is U else np.array([20.0, 5.0])
+    pts, src, ref = _grid_dijkstra(g0.free, *field, 0.5, start)
+    g = PlanarGeodesic(boxes, pts, bounds=field)
+    d = g.distance(src)
+    reached = np.isfinite(ref)
+    assert reached.mean() > 0.8
+    assert np.all(np.isfinite(d[reached]))
+    ratio = ref[reached] / np.maximum(d[reached], 1e-9)
+    far = d[reached] > 5.0
+    # the 16-neighbour grid path is never shorter than the true one, and at most ~3 % longer
+    assert ratio[far].min() > 0.999 and ratio[far].max() < 1.03
+    if boxes is U:  # behind the U's base, from its open side: the way round is far longer than straight
+        k = int(np.argmin(np.linalg.norm(pts - np.array([50.0, 10.0]), axis=1)))
+        assert d[k] > 1.4 * np.linalg.norm(pts[k] - src)
+
+
+def test_the_anchor_form_gives_the_distance_near_the_agent() -> None:
+    pts = cells(*FIELD, 1.0)
+    g = PlanarGeodesic(WALL, pts, bounds=FIELD)
+    x = np.array([20.0, 5.0])
+    anchor, rest = g.anchors(x)
+    ok = np.isfinite(rest)  # the cells inside the wall are reached by no path
+    assert np.any(rest[ok] > 0) and ok.mean() > 0.9  # some points are behind the wall
+    for delta in ([0.05, 0.0], [0.0, -0.05], [0.03, 0.04]):
+        x2 = x + np.array(delta)
+        err = np.abs(np.linalg.norm(anchor[ok] - x2, axis=1) + rest[ok] - g.distance(x2)[ok])
+        # exact wherever the best route keeps its corner; where two routes nearly tie, the switch
+        # costs only second order in the step (5 cm: below 1e-4 m)
+        assert np.mean(err < 1e-9) > 0.99 and err.max() < 1e-4
+
+
+def test_a_closed_courtyard_cannot_be_reached() -> None:
+    ring = [((20.0, 20.0), (60.0, 24.0)), ((20.0, 56.0), (60.0, 60.0)), ((20.0, 24.0), (24.0, 56.0)), ((56.0, 24.0), (60.0, 56.0))]
+    pts = cells((0.0, 0.0), (80.0, 80.0), 2.0)
+    g = PlanarGeodesic(ring, pts, bounds=((0.0, 0.0), (80.0, 80.0)))
+    d = g.distance(np.array([5.0, 5.0]))
+    inside = np.all((pts > 24.0) & (pts < 56.0), axis=1)
+    assert np.all(np.isinf(d[inside])) and np.all(np.isfinite(d[~inside & g.free(pts)]))
+
+
+def test_segments_may_touch_a_face_but_not_cross() -> None:
+    box = [(np.array([0.0, 0.0]), np.array([10.0, 10.0]))]
+    a = np.array([[-5.0, 0.0], [-5.0, 5.0], [-5.0, -5.0], [5.0, 15.0]])
+    b = np.array([[15.0, 0.0], [15.0, 5.0], [15.0, 15.0], [15.0, 5.0]])
+    assert segments_free(a, b, box).tolist() == [True, False, False, True]
+
+
+def test_the_geodesic_lloyd_step_is_the_centroid_in_the_open_and_heads_for_the_gap_behind_a_wall() -> None:
+    from mbc_gcs.coverage import Box, CoverageGrid
+    from mbc_gcs.geodesic import coverage_cost, lloyd_step
+
+    open_grid = CoverageGrid((0.0, 0.0), (100.0, 40.0), 1.0)
+    x = np.array([[20.0, 10.0], [70.0, 30.0], [40.0, 35.0]])
+    g = PlanarGeodesic([], open_grid.points, bounds=FIELD)
+    np.testing.assert_allclose(lloyd_step(g, open_grid.weights, x), open_grid.full_pass(x).centroid, atol=1e-9)
+    j, _, _ = coverage_cost(g, open_grid.weights, x)
+    assert j == pytest.approx(open_grid.full_pass(x).j / open_grid.total_mass - open_grid.cell_second_moment, rel=1e-9)
+
+    # the wall: one agent west of it owns the whole field; its step heads for the gap (y 18-22),
+    # where the straight-line centroid would pull it into the wall
+    holes = [Box((48.0, 0.0), (52.0, 17.0)), Box((48.0, 23.0), (52.0, 40.0))]
+    grid = CoverageGrid((0.0, 0.0), (100.0, 40.0), 1.0, density_boxes=[(Box((52.0, 0.0), (100.0, 40.0)), 4.0)], holes=holes)
+    geo = PlanarGeodesic(WALL, grid.points, bounds=FIELD)
+    one = np.array([[30.0, 5.0]])
+    step = lloyd_step(geo, grid.weights, one)[0]
+    straight = grid.full_pass(one).centroid[0]
+    assert not segments_free(one[0], straight[None], geo.boxes)[0]  # straight to it runs into the wall
+
+    def angle_to_gap(p: np.ndarray) -> float:
+        u, v = p - one[0], np.array([47.0, 18.0]) - one[0]
+        return float(np.degrees(np.arccos(u @ v / np.linalg.norm(u) / np.linalg.norm(v))))
+
+    # the geodesic step turns towards the gap's corner: far closer to its direction than the straight one
+    assert angle_to_gap(step) < 5.0 and angle_to_gap(straight) > 3 * angle_to_gap(step)
