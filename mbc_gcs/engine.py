@@ -77,6 +77,8 @@ def build_grid(mission: Mission, cell_m: float | None = None) -> CoverageGrid:
 
     Obstacles remove density where they are solid: in the volume, their inside; on the ground
     plane, the footprint of those that reach the target altitude (an agent cannot hover there).
+    Under the geodesic metric (:attr:`Mission.metric`) the grid measures distance along paths
+    round those obstacles grown by the obstacle margin (:class:`mbc_gcs.geodesic.GeodesicGrid`).
     """
     cell = cell_m if cell_m is not None else mission.controller.grid_m
     dom = mission.domain
@@ -85,10 +87,15 @@ def build_grid(mission: Mission, cell_m: float | None = None) -> CoverageGrid:
     dens = [(Box(tuple(b.min[:n]), tuple(b.max[:n])), b.weight / mission.density.default)
             for b in mission.density.boxes]
     if planar:
-        top = mission.altitude.target_m
-        holes = [Box(tuple(o.min[:2]), tuple(o.max[:2])) for o in mission.obstacles if o.max[2] >= top]
+        holes = [Box(tuple(o.min[:2]), tuple(o.max[:2])) for o in mission.blocking_obstacles()]
     else:
         holes = [Box(tuple(o.min), tuple(o.max)) for o in mission.obstacles]
+    if mission.metric == "geodesic":
+        from .geodesic import GeodesicGrid
+
+        g = mission.safety.obstacle_margin_m
+        blocked = [([o.min[0] - g, o.min[1] - g], [o.max[0] + g, o.max[1] + g]) for o in mission.blocking_obstacles()]
+        return GeodesicGrid(dom.min[:2], dom.max[:2], cell, density_boxes=dens, holes=holes, blocked=blocked)
     return CoverageGrid(dom.min[:n], dom.max[:n], cell, density_boxes=dens, holes=holes)
 
 

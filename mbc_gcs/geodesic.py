@@ -27,7 +27,9 @@ from numpy.typing import NDArray
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
-__all__ = ("PlanarGeodesic", "coverage_cost", "lloyd_step", "segments_free")
+from .coverage import Box, CoverageGrid, PassResult
+
+__all__ = ("GeodesicGrid", "PlanarGeodesic", "coverage_cost", "lloyd_step", "segments_free")
 
 FloatArray = NDArray[np.float64]
 
@@ -38,28 +40,34 @@ _NUDGE_M = 1e-6
 def segments_free(a: FloatArray, b: FloatArray, boxes: Sequence[tuple[FloatArray, FloatArray]]) -> NDArray[np.bool_]:
     """Whether each segment a[k] -> b[k] (shape (M, 2), or a single (2,) start for all) misses
     the open interior of every box (slab test; touching a face or a corner is free)."""
-    a = np.broadcast_to(np.asarray(a, dtype=float), np.shape(b))
-    b = np.asarray(b, dtype=float)
+    b = np.asarray(b, dtype=float).reshape(-1, 2)
+    a = np.broadcast_to(np.asarray(a, dtype=float), b.shape)
     free = np.ones(len(b), dtype=bool)
-    d = b - a
+    if not len(b):
+        return free
+    seg_lo = np.minimum(a, b)
+    seg_hi = np.maximum(a, b)
     for lo, hi in boxes:
-        t0 = np.zeros(len(b))
-        t1 = np.ones(len(b))
-        inside = np.ones(len(b), dtype=bool)
+        # only segments whose bounding box overlaps the box's interior can enter it
+        cand = np.flatnonzero((seg_lo[:, 0] < hi[0]) & (seg_hi[:, 0] > lo[0]) & (seg_lo[:, 1] < hi[1]) & (seg_hi[:, 1] > lo[1]))
+        if cand.size == 0:
+            continue
+        ac, d = a[cand], b[cand] - a[cand]
+        t0 = np.zeros(cand.size)
+        t1 = np.ones(cand.size)
+        inside = np.ones(cand.size, dtype=bool)
         for k in range(2):
             dk = d[:, k]
             par = np.abs(dk) < 1e-15
             # parallel to the slab: inside it (strictly) or never
-            inside &= ~par | ((a[:, k] > lo[k]) & (a[:, k] < hi[k]))
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ta = (lo[k] - a[:, k]) / dk
-                tb = (hi[k] - a[:, k]) / dk
-            lo_t = np.where(par, -np.inf, np.minimum(ta, tb))
-            hi_t = np.where(par, np.inf, np.maximum(ta, tb))
-            t0 = np.maximum(t0, lo_t)
-            t1 = np.minimum(t1, hi_t)
+            inside &= ~par | ((ac[:, k] > lo[k]) & (ac[:, k] < hi[k]))
+            inv = 1.0 / np.where(par, 1.0, dk)
+            ta = (lo[k] - ac[:, k]) * inv
+            tb = (hi[k] - ac[:, k]) * inv
+            t0 = np.maximum(t0, np.where(par, -np.inf, np.minimum(ta, tb)))
+            t1 = np.minimum(t1, np.where(par, np.inf, np.maximum(ta, tb)))
         # the segment enters the open box when the overlap interval has positive length
-        free &= ~(inside & (t1 - t0 > 1e-12))
+        free[cand[inside & (t1 - t0 > 1e-12)]] = False
     return free
 
 
@@ -190,3 +198,150 @@ def lloyd_step(geo: PlanarGeodesic, weights: FloatArray, x: FloatArray) -> Float
         grad = np.sum((weights[mine] * dist[i, mine])[:, None] * u, axis=0)
         out[i] = x[i] - grad / m
     return out
+
+
+class GeodesicGrid(CoverageGrid):
+    """A planar coverage grid whose J measures geodesic distance (paths around the blocked boxes):
+    the same interface as :class:`~mbc_gcs.coverage.CoverageGrid`, so the engine, the metrics and
+    J_opt use it unchanged. ``full_pass`` gives, per agent, its cell (nearest by geodesic
+    distance), its mass and, as ``centroid``, the geodesic Lloyd target (see :func:`lloyd_step`);
+    ``chain_values`` evaluates the virtual chain with the anchors of the base positions.
+
+    Args:
+        blocked: the boxes paths go round, (lo, hi) footprints already grown by the margin [m].
+        bounds: the region paths stay in (default: the grid's box).
+        (the rest as for CoverageGrid)
+    """
+
+    def __init__(self, lo: Sequence[float], hi: Sequence[float], cell_m: float,
+                 density_boxes: Sequence[tuple[Box, float]] = (), holes: Sequence[Box] = (),
+                 blocked: Sequence[tuple[Sequence[float], Sequence[float]]] = (),
+                 bounds: tuple[Sequence[float], Sequence[float]] | None = None) -> None:
+        super().__init__(lo, hi, cell_m, density_boxes=density_boxes, holes=holes)
+        if self.n != 2:
+            raise ValueError("the geodesic metric is planar (altitude policy target)")
+        box = bounds if bounds is not None else (list(self.lo), list(self.hi))
+        self.geo = PlanarGeodesic(blocked, np.zeros((0, 2)), bounds=box)
+        # cells inside a blocked box (the margin ring round an obstacle keeps its density) count
+        # as seen from the box's nearest face: every cell has a finite distance
+        self.geo = PlanarGeodesic(blocked, self._outside(self.points), bounds=box)
+        self.cache_tag = "geodesic:" + ";".join(f"{float(a):.6g}" for lo_, hi_ in self.geo.boxes for a in (*lo_, *hi_))
+        self._use = self.weights > 0
+
+    def _outside(self, x: FloatArray) -> FloatArray:
+        """Positions inside a blocked box moved to its nearest face (J_opt's uncapped Lloyd can
+        put an agent there; real agents are kept out by the safety filter)."""
+        x = np.array(x, dtype=float)
+        for lo, hi in self.geo.boxes:
+            inside = np.all((x > lo) & (x < hi), axis=1)
+            if not inside.any():
+                continue
+            p = x[inside]
+            dist = np.concatenate([p - lo, hi - p], axis=1)
+            k = np.argmin(dist, axis=1)
+            rows = np.arange(len(p))
+            ax = k % 2
+            p[rows, ax] = np.where(k < 2, lo[ax], hi[ax])
+            x[inside] = p
+        return x
+
+    def _anchors(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Anchors (N, M, 2) and rests (N, M) of every agent."""
+        pairs = [self.geo.anchors(xi) for xi in x]
+        return np.stack([a for a, _ in pairs]), np.stack([r for _, r in pairs])
+
+    def full_pass(self, x: FloatArray) -> PassResult:
+        if not self.geo.boxes:  # nothing in the way: the geodesic is the straight line
+            return super().full_pass(x)
+        x = self._outside(np.asarray(x, dtype=float))
+        anchor, rest = self._anchors(x)
+        if not rest.any():  # every agent sees every cell: straight lines, exactly
+            return super().full_pass(x)
+        return self._pass(x, anchor, rest)
+
+    def _pass(self, x: FloatArray, anchor: FloatArray, rest: FloatArray) -> PassResult:
+        n_ag = len(x)
+        vec = x[:, None, :] - anchor  # (N, M, 2)
+        leg = np.sqrt(np.sum(vec * vec, axis=2))
+        dist = leg + rest
+        owner = np.argmin(dist, axis=0)
+        cols = np.arange(dist.shape[1])
+        best = dist[owner, cols]
+        second = np.partition(dist, 1, axis=0)[1] if n_ag > 1 else np.full(dist.shape[1], np.inf)
+        reach = np.isfinite(best)
+        worst = float(best[self._use & reach].max()) if np.any(self._use & reach) else 0.0
+        d = np.where(reach, best, worst)
+        w = self.weights
+        mass: FloatArray = np.bincount(owner, weights=w, minlength=n_ag).astype(float)
+        spread: FloatArray = np.bincount(owner, weights=w * d * d, minlength=n_ag).astype(float)
+        moment = np.empty((n_ag, 2))
+        for k in range(2):
+            moment[:, k] = np.bincount(owner, weights=self._wpoints[:, k], minlength=n_ag)
+        # the geodesic Lloyd target: x_i - (1 / m_i) sum_q w_q d_q u_q (u_q: unit, anchor -> x_i)
+        u = vec[owner, cols] / np.maximum(leg[owner, cols], 1e-12)[:, None]
+        pull = (w * np.where(reach, d, 0.0))[:, None] * u
+        grad = np.stack([np.bincount(owner, weights=pull[:, k], minlength=n_ag) for k in range(2)], axis=1)
+        centroid = x.copy()
+        ok = mass > 0
+        centroid[ok] = x[ok] - grad[ok] / mass[ok, None]
+        j = float(spread.sum()) + self.total_mass * self.cell_second_moment
+        gap = np.full(len(best), np.inf)
+        both = np.isfinite(second) & np.isfinite(best)
+        gap[both] = second[both] - best[both]
+        return PassResult(j=j, mass=mass, centroid=centroid, owner=owner, best_d2=(d * d).astype(np.float32),
+                          gap_d=gap, moment=moment, spread=spread)
+
+    def chain_values(self, x: FloatArray, disp: FloatArray, base: PassResult | None = None) -> tuple[FloatArray, PassResult]:
+        """J at ``x + disp[k]`` for every k, with the anchors of ``x`` (exact while no path
+        changes the corner it leaves by; the chain's steps are centimetres)."""
+        if not self.geo.boxes:
+            return super().chain_values(x, disp, base)
+        x = self._outside(np.asarray(x, dtype=float))
+        disp = np.asarray(disp, dtype=float)
+        anchor, rest = self._anchors(x)
+        if not rest.any():  # every agent sees every cell (visibility is kept along the chain, as the anchors are)
+            return super().chain_values(x, disp, None)
+        if base is None:
+            base = self._pass(x, anchor, rest)
+        w = self.weights
+        reach = np.isfinite(rest)
+        rest0 = np.where(reach, rest, 0.0)
+        worst = float(np.sqrt(base.best_d2[self._use].max())) if np.any(self._use) else 0.0
+        d_max = float(np.sqrt(np.max(np.sum(disp**2, axis=2)))) if disp.size else 0.0
+        use = np.flatnonzero(self._use)
+        near = base.gap_d[use] <= 2.0 * d_max + 1e-9
+        unsafe, safe = use[near], use[~near]
+        own_all = base.owner[safe]
+        # cells their owner sees: straight lines, summed in closed form from per-agent moments
+        seen = reach[own_all, safe] & (rest0[own_all, safe] == 0.0)
+        vis, own_v = safe[seen], own_all[seen]
+        n_ag = len(x)
+        wv = w[vis]
+        mass_v = np.bincount(own_v, weights=wv, minlength=n_ag)
+        q = self.geo.points[vis]  # the cells as the paths see them (margin-ring cells on the box's face)
+        mom_v = np.stack([np.bincount(own_v, weights=wv * q[:, k], minlength=n_ag) for k in range(2)], axis=1)
+        sq_v = np.bincount(own_v, weights=wv * np.sum(q**2, axis=1), minlength=n_ag)
+        # the rest of the safe cells: behind an obstacle from their owner, |anchor - x'| + rest
+        hid = safe[~seen]
+        own = own_all[~seen]
+        a_own, r_own, ok_own, w_own = anchor[own, hid], rest0[own, hid], reach[own, hid], w[hid]
+        const = self.total_mass * self.cell_second_moment
+        # the distinct configurations (a foldover chain is back at x every second step)
+        moved = np.flatnonzero(np.any(disp.reshape(len(disp), -1) != 0, axis=1))
+        out = np.full(len(disp), base.j)
+        chunk = max(1, int(2_000_000 // max(1, len(hid) + len(unsafe) * len(x))))
+        for start in range(0, len(moved), chunk):
+            ks = moved[start:start + chunk]
+            p = x[None, :, :] + disp[ks]  # (C, N, 2)
+            total = sq_v.sum() - 2.0 * np.einsum("cnd,nd->c", p, mom_v) + np.einsum("cn,n->c", np.sum(p * p, axis=2), mass_v)
+            if hid.size:
+                leg = np.sqrt(np.sum((a_own[None] - p[:, own, :]) ** 2, axis=2))  # (C, M_hidden)
+                d = np.where(ok_own[None], leg + r_own[None], worst)
+                total = total + (d * d) @ w_own
+            if unsafe.size:
+                legs = np.sqrt(np.sum((anchor[None, :, unsafe, :] - p[:, :, None, :]) ** 2, axis=3))  # (C, N, M_u)
+                du = np.where(reach[None, :, unsafe], legs + rest0[None, :, unsafe], np.inf).min(axis=1)
+                du = np.where(np.isfinite(du), du, worst)
+                total = total + (du * du) @ w[unsafe]
+            out[ks] = total + const
+        return out, base

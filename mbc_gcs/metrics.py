@@ -127,12 +127,20 @@ def lloyd_polish(grid: CoverageGrid, x: FloatArray, max_iter: int = 400, tol_m: 
     Returns the final positions and their normalised J [m^2].
     """
     x = np.array(x, dtype=float)
+    # Under the geodesic metric the targets can circle a corner without settling: stop too when
+    # J has not improved by 1e-7 (relative) over 20 iterations.
+    stall = 20 if getattr(grid, "cache_tag", "") else 0
+    js: list[float] = []
     for _ in range(max_iter):
         res = grid.full_pass(x)
         move = np.max(np.sqrt(np.sum((res.centroid - x) ** 2, axis=1)))
         x = res.centroid
         if move < tol_m:
             break
+        if stall:
+            js.append(res.j)
+            if len(js) > stall and js[-1 - stall] - min(js[-stall:]) < 1e-7 * js[-1 - stall]:
+                break
     return x, grid.value(x) / grid.total_mass
 
 
@@ -170,7 +178,7 @@ def _grid_key(grid: CoverageGrid, n: int, restarts: int, seed: int) -> str:
     for arr in (grid.lo, grid.hi, grid.cell, np.asarray(grid.shape, float)):
         h.update(np.ascontiguousarray(arr, dtype=float).tobytes())
     h.update(hashlib.sha256(np.ascontiguousarray(grid.weights).tobytes()).digest())
-    h.update(f"{n}:{restarts}:{seed}:v1".encode())
+    h.update(f"{n}:{restarts}:{seed}:v1:{getattr(grid, 'cache_tag', '')}".encode())
     return h.hexdigest()[:24]
 
 

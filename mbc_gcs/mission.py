@@ -324,6 +324,12 @@ class ControllerSpec(_Model):
     grid_m: Positive = Field(2.0, description="Cell size of the grid J is evaluated on [m].")
     anneal: AnnealSpec | None = Field(
         default_factory=AnnealSpec, description="Gain annealing when J stalls (null: off). Default per variant.")
+    metric: Literal["auto", "euclidean", "geodesic"] = Field(
+        "auto",
+        description="How J measures distance: euclidean (straight lines, through walls) or geodesic (along "
+        "collision-free paths round the obstacles that reach the target altitude, with the obstacle margin; "
+        "altitude policy target only). auto: geodesic when such an obstacle exists, else euclidean.",
+    )
     deadband_m: NonNegative = Field(
         0.1, description="Steps shorter than this are not flown [m] (a stopping rule; BC's probes always fly). "
         "Default per variant."
@@ -466,6 +472,21 @@ class Mission(_Model):
         """Number of agents."""
         return len(self.agents) if isinstance(self.agents, list) else self.agents.count
 
+    def blocking_obstacles(self) -> list[ObstacleSpec]:
+        """The obstacles that reach the target altitude (policy target): no agent can hover over
+        them, so their footprint is not covered and, under the geodesic metric, paths go round."""
+        if self.altitude.policy != "target":
+            return []
+        return [o for o in self.obstacles if o.max[2] >= self.altitude.target_m]
+
+    @property
+    def metric(self) -> str:
+        """The distance J measures: ``controller.metric`` with ``auto`` resolved."""
+        want = self.controller.metric
+        if want == "auto":
+            return "geodesic" if self.blocking_obstacles() else "euclidean"
+        return want
+
     @property
     def display_name(self) -> str:
         """The mission's name, or its file's stem."""
@@ -562,6 +583,9 @@ _UNION_TAGS = {"count", "list"}
 def _semantic_problems(m: Mission) -> list[str]:
     """Checks that need the whole mission: geometry, ids, starts, caps."""
     p: list[str] = []
+    if m.controller.metric == "geodesic" and m.altitude.policy != "target":
+        p.append("controller.metric: geodesic is planar (altitude.policy: target); volumetric coverage "
+                 "(policy free) measures straight lines for now (use euclidean or auto)")
 
     def box_ok(path: str, b: BoxSpec | AoiCap) -> bool:
         bad = [i for i in range(len(b.min)) if not b.min[i] < b.max[i]]

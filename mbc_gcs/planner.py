@@ -268,6 +268,7 @@ def summary(result: PlanResult) -> dict[str, Any]:
         "mission_file": m.source,
         "mission_sha256": m.sha256,
         "variant": c.variant,
+        "metric": m.metric,
         "dimension": c.dimension,
         "altitude_policy": m.altitude.policy,
         "agents": m.n_agents,

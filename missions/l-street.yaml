@@ -33,7 +33,6 @@ controller:
   iterations: 300
   seed: 1
   step_cap_m: 5.0
-  grid_m: 1.0
 
 altitude: {policy: target, target_m: 20}
 

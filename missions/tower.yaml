@@ -36,7 +36,6 @@ controller:
   iterations: 300
   seed: 1
   step_cap_m: 5.0
-  grid_m: 1.0           # a 1 m grid: the field is small
 
 altitude:
   policy: target

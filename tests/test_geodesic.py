@@ -140,3 +140,75 @@ def test_the_geodesic_lloyd_step_is_the_centroid_in_the_open_and_heads_for_the_g
 
     # the geodesic step turns towards the gap's corner: far closer to its direction than the straight one
     assert angle_to_gap(step) < 5.0 and angle_to_gap(straight) > 3 * angle_to_gap(step)
+
+
+# -- the geodesic grid and the engine --------------------------------------------------------
+def _chain(rng: np.random.Generator, n: int, k: int) -> np.ndarray:
+    d = 0.05 * rng.choice([-1.0, 1.0], (k, n, 2))
+    steps = np.stack([d, -d], axis=1).reshape(2 * k, n, 2)  # a foldover chain
+    return np.concatenate([np.zeros((1, n, 2)), np.cumsum(steps, axis=0)])
+
+
+def test_the_geodesic_grid_is_the_straight_line_grid_when_nothing_blocks_and_exact_along_the_chain() -> None:
+    from mbc_gcs.coverage import Box, CoverageGrid
+    from mbc_gcs.geodesic import GeodesicGrid
+
+    dens = [(Box((52.0, 0.0), (100.0, 40.0)), 4.0)]
+    rng = np.random.default_rng(3)
+    x = rng.uniform((0.0, 0.0), (40.0, 40.0), (6, 2))
+    disp = _chain(rng, 6, 16)
+    e = CoverageGrid((0.0, 0.0), (100.0, 40.0), 1.0, density_boxes=dens)
+    g0 = GeodesicGrid((0.0, 0.0), (100.0, 40.0), 1.0, density_boxes=dens)
+    assert g0.full_pass(x).j == e.full_pass(x).j
+    np.testing.assert_array_equal(g0.chain_values(x, disp)[0], e.chain_values(x, disp)[0])
+    holes = [Box((48.0, 0.0), (52.0, 17.0)), Box((48.0, 23.0), (52.0, 40.0))]
+    g = GeodesicGrid((0.0, 0.0), (100.0, 40.0), 1.0, density_boxes=dens, holes=holes, blocked=WALL)
+    chain, _ = g.chain_values(x, disp)
+    brute = np.array([g.full_pass(x + d).j for d in disp])
+    sigma_chain, sigma_brute = np.diff(chain), np.diff(brute)
+    # what MBC broadcasts (the differences along the chain) matches a full evaluation per configuration
+    assert np.abs(sigma_chain - sigma_brute).max() < 1e-4 * np.abs(sigma_brute).max()
+    assert g.full_pass(x).j > e.full_pass(x).j  # the way round is longer than through the wall
+
+
+def test_the_metric_is_geodesic_where_an_obstacle_reaches_the_flight_altitude() -> None:
+    from conftest import MISSIONS
+
+    from mbc_gcs.engine import build_grid
+    from mbc_gcs.geodesic import GeodesicGrid
+    from mbc_gcs.mission import load_mission
+
+    want = {"wall-gap": "geodesic", "u-building": "geodesic", "l-street": "geodesic", "row": "geodesic", "tower": "geodesic",
+            "buildings": "euclidean", "9agents": "euclidean", "aoi-altitude": "euclidean", "volume": "euclidean",
+            "planar-2d": "euclidean", "id-altitude": "euclidean"}
+    for name, metric in want.items():
+        m = load_mission(MISSIONS / f"{name}.yaml")
+        assert m.metric == metric, name
+        assert isinstance(build_grid(m), GeodesicGrid) == (metric == "geodesic"), name
+
+
+def test_geodesic_coverage_of_a_volume_is_refused_with_a_clear_line() -> None:
+    from conftest import make_mission, thesis_raw
+
+    from mbc_gcs.mission import MissionError
+
+    raw = thesis_raw(4, metric="geodesic")
+    raw["altitude"] = {"policy": "free"}
+    with pytest.raises(MissionError) as err:
+        make_mission(raw)
+    assert any(p.startswith("controller.metric: geodesic is planar") for p in err.value.problems)
+
+
+def test_mbc_goes_through_the_gap_in_the_wall() -> None:
+    from conftest import MISSIONS
+
+    from mbc_gcs.mission import load_mission
+    from mbc_gcs.planner import run_plan
+
+    res = run_plan(load_mission(MISSIONS / "wall-gap.yaml"), reference=False)
+    final = res.run.history[-1]
+    assert np.count_nonzero(final[:, 0] > 53.0) >= 3  # half the team crossed to the weighted side
+    m = res.metrics
+    assert m["obstacle_violations"] == 0 and m["separation_violations"] == 0 and m["geofence_violations"] == 0
+    # straight-line MBC ends 13.6 times the geodesic optimum here (bench/geodesic.py)
+    assert m["j_ratio"] < 1.3
