@@ -140,13 +140,16 @@ async def test_twenty_percent_packet_loss_both_ways_the_mission_completes(tmp_pa
 
 
 async def test_mavsdk_backend_dry_run_full_mission(tmp_path: Path) -> None:
-    """The same checks as the pymavlink 4-agent run, flown through MAVSDK-Python 4."""
+    """The same checks as the pymavlink 4-agent run, flown through MAVSDK-Python 4 (200 iterations:
+    the 4-agent mission is within 1 % of J_opt long before; the suite's time goes to the 500 of the
+    pymavlink run)."""
     from mbc_gcs.flight import FlightOptions, fly
     from mbc_gcs.mission import load_mission
     from mbc_gcs.replay import load_log, verify
 
     raw = yaml.safe_load((MISSIONS / "4agents.yaml").read_text())
     raw["agents"]["backend"] = "mavsdk"
+    raw["controller"]["iterations"] = 200
     p = tmp_path / "m.yaml"
     p.write_text(yaml.safe_dump(raw))
     seen: list[dict] = []
@@ -155,7 +158,7 @@ async def test_mavsdk_backend_dry_run_full_mission(tmp_path: Path) -> None:
     assert summary["landed_all"] is True and summary["end_action_done"] is True
     assert summary["j_ratio"] <= 1.02
     assert summary["separation_violations"] == 0 and summary["geofence_violations"] == 0 and summary["obstacle_violations"] == 0
-    assert summary["iterations"] == 500 and summary["lost"] == [] and summary["failsafe"] == []
+    assert summary["iterations"] == 200 and summary["lost"] == [] and summary["failsafe"] == []
     # the dashboard's rows name the backend
     assert seen and {r["backend"] for r in seen[-1]["vehicles"]} == {"mavsdk"}
     # the relay kept the tlog complete: MAVSDK's set-points and the vehicles' telemetry are in it
