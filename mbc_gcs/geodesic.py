@@ -29,7 +29,7 @@ from scipy.sparse.csgraph import shortest_path
 
 from .coverage import Box, CoverageGrid, PassResult
 
-__all__ = ("GeodesicGrid", "PlanarGeodesic", "coverage_cost", "lloyd_step", "segments_free")
+__all__ = ("GeodesicGrid", "PlanarGeodesic", "segments_free")
 
 FloatArray = NDArray[np.float64]
 
@@ -162,49 +162,11 @@ class PlanarGeodesic:
         return out
 
 
-def coverage_cost(geo: PlanarGeodesic, weights: FloatArray, x: FloatArray) -> tuple[float, NDArray[np.intp], FloatArray]:
-    """The mass-normalised geodesic coverage cost at agent positions ``x`` (shape (N, 2)):
-    (J [m^2], owner of each point, geodesic distance to its owner [m]). ``weights`` are the
-    points' masses (zero inside obstacles); points no agent reaches count at the largest
-    reachable distance (a configuration that leaves a region cut off is never cheap)."""
-    dist = np.stack([geo.distance(xi) for xi in np.asarray(x, dtype=float)])
-    owner = np.argmin(dist, axis=0)
-    d = dist[owner, np.arange(dist.shape[1])]
-    use = weights > 0
-    reach = np.isfinite(d)
-    worst = float(d[use & reach].max()) if np.any(use & reach) else 0.0
-    d_used = np.where(reach, d, worst)
-    j = float(np.sum(weights[use] * d_used[use] ** 2) / weights[use].sum())
-    return j, owner, d
-
-
-def lloyd_step(geo: PlanarGeodesic, weights: FloatArray, x: FloatArray) -> FloatArray:
-    """One Lloyd step under the geodesic metric: each agent moves to x_i - grad_i / (2 m_i), where
-    grad_i = 2 sum_q w_q d_q (x_i - a_q) / |x_i - a_q| over its cell (a_q: the anchor the path to q
-    leaves x_i towards). With no obstacle in the way this is the cell's centroid."""
-    x = np.asarray(x, dtype=float)
-    anchors = [geo.anchors(xi) for xi in x]
-    dist = np.stack([np.linalg.norm(a - xi, axis=1) + r for (a, r), xi in zip(anchors, x)])
-    owner = np.argmin(dist, axis=0)
-    out = x.copy()
-    for i, (a, _) in enumerate(anchors):
-        mine = (owner == i) & (weights > 0) & np.isfinite(dist[i])
-        m = float(weights[mine].sum())
-        if m <= 0:
-            continue
-        v = x[i] - a[mine]
-        n = np.linalg.norm(v, axis=1)
-        u = v / np.maximum(n, 1e-12)[:, None]
-        grad = np.sum((weights[mine] * dist[i, mine])[:, None] * u, axis=0)
-        out[i] = x[i] - grad / m
-    return out
-
-
 class GeodesicGrid(CoverageGrid):
     """A planar coverage grid whose J measures geodesic distance (paths around the blocked boxes):
     the same interface as :class:`~mbc_gcs.coverage.CoverageGrid`, so the engine, the metrics and
     J_opt use it unchanged. ``full_pass`` gives, per agent, its cell (nearest by geodesic
-    distance), its mass and, as ``centroid``, the geodesic Lloyd target (see :func:`lloyd_step`);
+    distance), its mass and, as ``centroid``, the geodesic Lloyd target x_i - (1 / m_i) sum_q w_q d_q u_q;
     ``chain_values`` evaluates the virtual chain with the anchors of the base positions.
 
     Args:
@@ -221,7 +183,7 @@ class GeodesicGrid(CoverageGrid):
         if self.n != 2:
             raise ValueError("the geodesic metric is planar (altitude policy target)")
         box = bounds if bounds is not None else (list(self.lo), list(self.hi))
-        self.geo = PlanarGeodesic(blocked, np.zeros((0, 2)), bounds=box)
+        self._blocked = [(np.asarray(lo_, dtype=float)[:2], np.asarray(hi_, dtype=float)[:2]) for lo_, hi_ in blocked]
         # cells inside a blocked box (the margin ring round an obstacle keeps its density) count
         # as seen from the box's nearest face: every cell has a finite distance
         self.geo = PlanarGeodesic(blocked, self._outside(self.points), bounds=box)
@@ -232,7 +194,7 @@ class GeodesicGrid(CoverageGrid):
         """Positions inside a blocked box moved to its nearest face (J_opt's uncapped Lloyd can
         put an agent there; real agents are kept out by the safety filter)."""
         x = np.array(x, dtype=float)
-        for lo, hi in self.geo.boxes:
+        for lo, hi in self._blocked:
             inside = np.all((x > lo) & (x < hi), axis=1)
             if not inside.any():
                 continue

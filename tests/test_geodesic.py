@@ -115,22 +115,24 @@ def test_segments_may_touch_a_face_but_not_cross() -> None:
 
 def test_the_geodesic_lloyd_step_is_the_centroid_in_the_open_and_heads_for_the_gap_behind_a_wall() -> None:
     from mbc_gcs.coverage import Box, CoverageGrid
-    from mbc_gcs.geodesic import coverage_cost, lloyd_step
+    from mbc_gcs.geodesic import GeodesicGrid
 
     open_grid = CoverageGrid((0.0, 0.0), (100.0, 40.0), 1.0)
     x = np.array([[20.0, 10.0], [70.0, 30.0], [40.0, 35.0]])
-    g = PlanarGeodesic([], open_grid.points, bounds=FIELD)
-    np.testing.assert_allclose(lloyd_step(g, open_grid.weights, x), open_grid.full_pass(x).centroid, atol=1e-9)
-    j, _, _ = coverage_cost(g, open_grid.weights, x)
-    assert j == pytest.approx(open_grid.full_pass(x).j / open_grid.total_mass - open_grid.cell_second_moment, rel=1e-9)
+    g = GeodesicGrid((0.0, 0.0), (100.0, 40.0), 1.0)
+    own = g._pass(x, *g._anchors(x))  # the geodesic formulas themselves, not the straight-line fast path
+    np.testing.assert_allclose(own.centroid, open_grid.full_pass(x).centroid, atol=1e-9)
+    assert own.j == pytest.approx(open_grid.full_pass(x).j, rel=1e-9)
 
     # the wall: one agent west of it owns the whole field; its step heads for the gap (y 18-22),
     # where the straight-line centroid would pull it into the wall
     holes = [Box((48.0, 0.0), (52.0, 17.0)), Box((48.0, 23.0), (52.0, 40.0))]
     grid = CoverageGrid((0.0, 0.0), (100.0, 40.0), 1.0, density_boxes=[(Box((52.0, 0.0), (100.0, 40.0)), 4.0)], holes=holes)
-    geo = PlanarGeodesic(WALL, grid.points, bounds=FIELD)
+    gg = GeodesicGrid((0.0, 0.0), (100.0, 40.0), 1.0, density_boxes=[(Box((52.0, 0.0), (100.0, 40.0)), 4.0)], holes=holes,
+                      blocked=WALL, bounds=FIELD)
+    geo = gg.geo
     one = np.array([[30.0, 5.0]])
-    step = lloyd_step(geo, grid.weights, one)[0]
+    step = gg.full_pass(one).centroid[0]
     straight = grid.full_pass(one).centroid[0]
     assert not segments_free(one[0], straight[None], geo.boxes)[0]  # straight to it runs into the wall
 
