@@ -238,9 +238,15 @@ class SafetyFilter:
         members = np.unique(pairs)
         step = p - x
         q = p.copy()
-        for lab in np.unique(label[members]):
-            group = members[label[members] == lab]
+        groups = [members[label[members] == lab] for lab in np.unique(label[members])]
+        for group in groups:
             q[group] = x[group] + step[group].mean(axis=0)
+        # a group whose mean step would carry one of them into an obstacle (or out of the fence)
+        # keeps its own steps: the fallback then holds one of each broken pair
+        solo = self._solo_violations(x, q) & ~self._solo_violations(x, p)
+        for group in groups:
+            if np.any(solo[group]):
+                q[group] = p[group]
         return q
 
     def _broken_pairs(self, x: FloatArray, p: FloatArray) -> NDArray[np.intp]:
@@ -262,6 +268,14 @@ class SafetyFilter:
     # -- the check ---------------------------------------------------------------------------
     def violations(self, x: FloatArray, p: FloatArray) -> NDArray[np.bool_]:
         """Agents whose command x -> p breaks a rule (the fallback's test), shape (N,)."""
+        bad = self._solo_violations(x, p)
+        broken = self._broken_pairs(x, p)
+        bad[broken[:, 0]] = True
+        bad[broken[:, 1]] = True
+        return bad
+
+    def _solo_violations(self, x: FloatArray, p: FloatArray) -> NDArray[np.bool_]:
+        """Agents whose own command breaks the step cap, the geofence or an obstacle, shape (N,)."""
         bad = np.zeros(len(x), dtype=bool)
         step = np.sqrt(np.sum((p - x) ** 2, axis=1))
         bad |= step > self.cap * (1 + 1e-9) + 1e-9
@@ -271,9 +285,6 @@ class SafetyFilter:
             # From inside, only a step that leaves is allowed.
             end_in = np.all((p > lo) & (p < hi), axis=1)
             bad |= hit | (inside & end_in & np.any(p != x, axis=1))
-        broken = self._broken_pairs(x, p)
-        bad[broken[:, 0]] = True
-        bad[broken[:, 1]] = True
         return bad
 
     def apply(self, x: FloatArray, p: FloatArray) -> tuple[FloatArray, SafetyReport]:
@@ -298,11 +309,27 @@ class SafetyFilter:
         held = np.zeros(len(x), dtype=bool)
         held |= nonfinite
         for _ in range(len(x) + 1):
-            bad = self.violations(x, p) & ~held
-            if not np.any(bad):
+            solo = self._solo_violations(x, p) & ~held
+            if np.any(solo):  # these break a rule on their own: they hold
+                held |= solo
+                p[solo] = x[solo]
+                continue
+            pairs = self._broken_pairs(x, p)
+            if pairs.size == 0:
                 break
-            held |= bad
-            p[bad] = x[bad]
+            # Pairs only: one agent of a pair holds and the other may go on (both holding would
+            # leave two agents that need to pass each other, e.g. at a gap, stuck for good). An
+            # agent paired with a held one holds; otherwise the one in the most broken pairs holds
+            # (ties: the higher index), and the rest is checked again.
+            on_held = held[pairs[:, 0]] | held[pairs[:, 1]]
+            if np.any(on_held):
+                go = pairs[on_held].ravel()
+                go = go[~held[go]]
+            else:
+                count = np.bincount(pairs.ravel(), minlength=len(x))
+                go = np.array([int(np.lexsort((np.arange(len(x)), count))[-1])])
+            held[go] = True
+            p[go] = x[go]
         rep.held = [int(i) for i in np.flatnonzero(held)]
         return p, rep
 
