@@ -332,6 +332,16 @@ class CoverageGrid:
             fine[start : start + chunk] = d2.mean(axis=1) + sub_moment
         return float(base.j + np.dot(w, fine - mid))
 
+    def distance_from(self, p: FloatArray) -> FloatArray:
+        """Distance from the point ``p`` (length n) to every cell centre [m], shape (M,)."""
+        d: FloatArray = np.sqrt(np.sum((self.points - np.asarray(p, dtype=float)) ** 2, axis=1))
+        return d
+
+    def route(self, a: FloatArray, b: FloatArray) -> FloatArray | None:
+        """Waypoints of the way from ``a`` to ``b`` (length n) after ``a``: here the straight
+        line, so just ``b``, shape (1, n). The geodesic grid bends it round the obstacles."""
+        return np.asarray(b, dtype=float)[None, :].copy()
+
     def value(self, x: FloatArray) -> float:
         """J at ``x`` (shape (N, n)) [m^2 x mass]."""
         return self.full_pass(x).j

@@ -39,7 +39,7 @@ _NUDGE_M = 1e-6
 
 def segments_free(a: FloatArray, b: FloatArray, boxes: Sequence[tuple[FloatArray, FloatArray]]) -> NDArray[np.bool_]:
     """Whether each segment a[k] -> b[k] (shape (M, 2), or a single (2,) start for all) misses
-    the open interior of every box (slab test; touching a face or a corner is free)."""
+    the open interior of every box (separating-axis test; touching a face or a corner is free)."""
     b = np.asarray(b, dtype=float).reshape(-1, 2)
     a = np.broadcast_to(np.asarray(a, dtype=float), b.shape)
     free = np.ones(len(b), dtype=bool)
@@ -52,22 +52,16 @@ def segments_free(a: FloatArray, b: FloatArray, boxes: Sequence[tuple[FloatArray
         cand = np.flatnonzero((seg_lo[:, 0] < hi[0]) & (seg_hi[:, 0] > lo[0]) & (seg_lo[:, 1] < hi[1]) & (seg_hi[:, 1] > lo[1]))
         if cand.size == 0:
             continue
-        ac, d = a[cand], b[cand] - a[cand]
-        t0 = np.zeros(cand.size)
-        t1 = np.ones(cand.size)
-        inside = np.ones(cand.size, dtype=bool)
-        for k in range(2):
-            dk = d[:, k]
-            par = np.abs(dk) < 1e-15
-            # parallel to the slab: inside it (strictly) or never
-            inside &= ~par | ((ac[:, k] > lo[k]) & (ac[:, k] < hi[k]))
-            inv = 1.0 / np.where(par, 1.0, dk)
-            ta = (lo[k] - ac[:, k]) * inv
-            tb = (hi[k] - ac[:, k]) * inv
-            t0 = np.maximum(t0, np.where(par, -np.inf, np.minimum(ta, tb)))
-            t1 = np.minimum(t1, np.where(par, np.inf, np.maximum(ta, tb)))
-        # the segment enters the open box when the overlap interval has positive length
-        free[cand[inside & (t1 - t0 > 1e-12)]] = False
+        # separating axes: with the bounding boxes overlapping, the segment enters the open box
+        # exactly when the box's corners lie strictly on both sides of its line
+        ac = a[cand]
+        dx, dy = b[cand, 0] - ac[:, 0], b[cand, 1] - ac[:, 1]
+        ux0, ux1 = dy * (lo[0] - ac[:, 0]), dy * (hi[0] - ac[:, 0])
+        vy0, vy1 = dx * (lo[1] - ac[:, 1]), dx * (hi[1] - ac[:, 1])
+        s_min = np.minimum(vy0, vy1) - np.maximum(ux0, ux1)
+        s_max = np.maximum(vy0, vy1) - np.minimum(ux0, ux1)
+        eps = 1e-9 * np.sqrt(dx * dx + dy * dy)  # 1 nm from the line counts as touching
+        free[cand[(s_min < -eps) & (s_max > eps)]] = False
     return free
 
 
@@ -104,9 +98,10 @@ class PlanarGeodesic:
             ok = segments_free(self.corners[i], self.corners[j], self.boxes)
             length = np.linalg.norm(self.corners[i] - self.corners[j], axis=1)
             w = csr_matrix((length[ok], (i[ok], j[ok])), shape=(nc, nc))
-            self.corner_dist: FloatArray = shortest_path(w, method="D", directed=False)
+            self.corner_dist, self._pred = shortest_path(w, method="D", directed=False, return_predecessors=True)
         else:
             self.corner_dist = np.zeros((0, 0))
+            self._pred = np.zeros((0, 0), dtype=np.int32)
         # each corner's geodesic distance to every point
         self.sees = np.array([segments_free(w, self.points, self.boxes) for w in self.corners]).reshape(nc, len(self.points))
         euclid = np.linalg.norm(self.points[None, :, :] - self.corners[:, None, :], axis=2) if nc else np.zeros((0, len(self.points)))
@@ -132,28 +127,63 @@ class PlanarGeodesic:
         where x sees it, otherwise the corner the path leaves x towards and the path's length
         from there. A point no path reaches gets rest = inf.
         """
-        xa = np.asarray(x, dtype=float)[:2]
-        anchor = self.points.copy()
-        rest = np.zeros(len(self.points))
-        visible = segments_free(xa, self.points, self.boxes)
-        hidden = np.flatnonzero(~visible)
-        if hidden.size == 0:
+        a, r = self.anchors_many(np.asarray(x, dtype=float)[None, :2])
+        return a[0], r[0]
+
+    def anchors_many(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """:meth:`anchors` of several agents at once (``x`` shape (N, 2)): anchors (N, M, 2) and
+        rests (N, M), in one visibility test for all of them."""
+        xa = np.asarray(x, dtype=float)[:, :2]
+        n, m = len(xa), len(self.points)
+        anchor = np.broadcast_to(self.points, (n, m, 2)).copy()
+        rest = np.zeros((n, m))
+        starts = np.repeat(xa, m, axis=0)
+        visible = segments_free(starts, np.tile(self.points, (n, 1)), self.boxes).reshape(n, m)
+        if visible.all():
             return anchor, rest
-        if len(self.corners) == 0:
-            rest[hidden] = np.inf
+        nc = len(self.corners)
+        if nc == 0:
+            rest[~visible] = np.inf
             return anchor, rest
-        seen = segments_free(xa, self.corners, self.boxes)
-        if not seen.any():
-            rest[hidden] = np.inf
-            return anchor, rest
-        idx = np.flatnonzero(seen)
-        legs = np.linalg.norm(self.corners[idx] - xa, axis=1)
-        total = legs[:, None] + self.to_points[idx][:, hidden]
-        best = np.argmin(total, axis=0)
-        w = idx[best]
-        anchor[hidden] = self.corners[w]
-        rest[hidden] = self.to_points[w, hidden]
+        seen = segments_free(np.repeat(xa, nc, axis=0), np.tile(self.corners, (n, 1)), self.boxes).reshape(n, nc)
+        legs = np.where(seen, np.linalg.norm(self.corners[None, :, :] - xa[:, None, :], axis=2), np.inf)  # (N, C)
+        for i in np.flatnonzero(~visible.all(axis=1)):
+            hidden = np.flatnonzero(~visible[i])
+            if not seen[i].any():
+                rest[i, hidden] = np.inf
+                continue
+            total = legs[i][:, None] + self.to_points[:, hidden]
+            best = np.argmin(total, axis=0)
+            anchor[i, hidden] = self.corners[best]
+            rest[i, hidden] = np.where(np.isfinite(total[best, np.arange(hidden.size)]), self.to_points[best, hidden], np.inf)
         return anchor, rest
+
+    def route(self, a: Sequence[float] | FloatArray, b: Sequence[float] | FloatArray) -> FloatArray | None:
+        """The shortest free path from ``a`` to ``b`` (length-2 points outside the boxes) as its
+        waypoints after ``a``: the corners it bends at, then ``b``, shape (W, 2); None when no
+        path leads there."""
+        pa = np.asarray(a, dtype=float)[:2]
+        pb = np.asarray(b, dtype=float)[:2]
+        if segments_free(pa, pb[None, :], self.boxes)[0]:
+            return pb[None, :].copy()
+        nc = len(self.corners)
+        if nc == 0:
+            return None
+        from_a = np.flatnonzero(segments_free(pa, self.corners, self.boxes))
+        to_b = np.flatnonzero(segments_free(pb, self.corners, self.boxes))
+        if from_a.size == 0 or to_b.size == 0:
+            return None
+        leg_a = np.linalg.norm(self.corners[from_a] - pa, axis=1)
+        leg_b = np.linalg.norm(self.corners[to_b] - pb, axis=1)
+        total = leg_a[:, None] + self.corner_dist[np.ix_(from_a, to_b)] + leg_b[None, :]
+        k = int(np.argmin(total))
+        if not np.isfinite(total.flat[k]):
+            return None
+        w, v = int(from_a[k // to_b.size]), int(to_b[k % to_b.size])
+        chain = [v]
+        while chain[-1] != w:
+            chain.append(int(self._pred[w, chain[-1]]))
+        return np.vstack([self.corners[chain[::-1]], pb[None, :]])
 
     def distance(self, x: Sequence[float] | FloatArray) -> FloatArray:
         """Geodesic distance from ``x`` to every point [m], shape (M,)."""
@@ -207,10 +237,26 @@ class GeodesicGrid(CoverageGrid):
             x[inside] = p
         return x
 
+    def distance_from(self, p: FloatArray) -> FloatArray:
+        """Geodesic distance from ``p`` (length 2) to every cell [m], shape (M,); inf where no
+        path leads."""
+        if not self.geo.boxes:
+            return super().distance_from(p)
+        return self.geo.distance(self._outside(np.asarray(p, dtype=float)[None, :2])[0])
+
+    def route(self, a: FloatArray, b: FloatArray) -> FloatArray | None:
+        """Waypoints of the shortest free way from ``a`` to ``b`` after ``a``: the corners of the
+        grown boxes it bends at, then ``b`` (moved out of a blocked box), shape (W, 2); None when
+        no way leads there."""
+        pa, pb = self._outside(np.array([a[:2], b[:2]], dtype=float))
+        if not self.geo.boxes:
+            out: FloatArray = pb[None, :]
+            return out
+        return self.geo.route(pa, pb)
+
     def _anchors(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Anchors (N, M, 2) and rests (N, M) of every agent."""
-        pairs = [self.geo.anchors(xi) for xi in x]
-        return np.stack([a for a, _ in pairs]), np.stack([r for _, r in pairs])
+        return self.geo.anchors_many(x)
 
     def full_pass(self, x: FloatArray) -> PassResult:
         if not self.geo.boxes:  # nothing in the way: the geodesic is the straight line
