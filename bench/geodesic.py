@@ -49,6 +49,7 @@ def main() -> None:
                 "geodesic_conv5": g.metrics["converged_iteration_5pct"], "straight_j_ratio_geodesic": j_straight / jo,
                 "straight_j_ratio_own": s.metrics["j_ratio"], "geodesic_ms": g.metrics["per_iteration_ms"],
                 "straight_ms": s.metrics["per_iteration_ms"], "path_ratio": g.metrics["path_ratio"],
+                "relocations": len(g.run.relocations),
                 "violations": sum(g.metrics[k] for k in ("separation_violations", "obstacle_violations", "geofence_violations")),
             })
 

@@ -46,6 +46,25 @@ FloatArray = NDArray[np.float64]
 NO_MOTION_WINDOW = 10
 """Iterations of swallowed steps (far from the centroids) before the no-motion warning."""
 
+RELOCATION_WINDOW = 20
+"""Iterations over which J must have dropped less than RELOCATION_STALL before a relocation check."""
+RELOCATION_STALL = 0.01
+"""Relative drop of J over RELOCATION_WINDOW below which J counts as stalled."""
+RELOCATION_BACKOFF_MAX = 8
+"""A check that finds no move waits RELOCATION_WINDOW x 2^k iterations, k up to this."""
+
+
+@dataclass
+class Transit:
+    """An agent on its way to a relocation target."""
+
+    target: FloatArray
+    """Where it goes [m], the controlled coordinates."""
+    started: int
+    """Iteration it set off."""
+    deadline: int
+    """Iteration by which it gives up and rejoins its controller."""
+
 
 def lambda_weights(k: int, schedule: str, rho: float = 0.5) -> FloatArray:
     """Weights lambda^(0..K-1) of the virtual steps.
@@ -197,6 +216,8 @@ class Engine:
         smoothing: overrides ``controller.smoothing``.
         anneal: False disables gain annealing.
         grid: a prebuilt grid (shared between runs of the same mission).
+        iterations: the iterations the run will have (default ``controller.iterations``); a
+            relocation is only started with time left to fly it and settle again.
     """
 
     def __init__(
@@ -208,8 +229,11 @@ class Engine:
         smoothing: float | None = None,
         anneal: bool = True,
         grid: CoverageGrid | None = None,
+        iterations: int | None = None,
     ) -> None:
         self.mission = mission
+        self.horizon = int(iterations if iterations is not None else mission.controller.iterations)
+        """Iterations the run will have."""
         c = mission.controller
         self.variant = variant or c.variant
         self.seed = c.seed if seed is None else seed
@@ -254,6 +278,19 @@ class Engine:
         self._still = 0
         self.no_motion = False
         """True once the no-motion warning was given (see :meth:`_watch_motion`)."""
+        self.relocate = mission.relocation
+        """Whether stalled runs look for a relocation (:mod:`mbc_gcs.relocation`)."""
+        self._reloc_rng = np.random.default_rng([self.seed, 13])
+        self._next_check = RELOCATION_WINDOW
+        self._fails = 0
+        self._settle_t: int | None = None
+        self.transit: dict[int, Transit] = {}
+        """Agents (by index) on their way to a relocation target."""
+        self.relocations: list[dict[str, Any]] = []
+        """Every relocation started: iteration, agent id, from, to, polished J before and after."""
+        geo = getattr(self.grid, "geo", None)
+        self._bends = geo is not None and bool(geo.boxes)
+        """Whether steps can meet a blocked box (the geodesic metric with obstacles)."""
 
     # -- pieces ------------------------------------------------------------------------------
     def a0(self, n_active: int) -> float:
@@ -398,9 +435,13 @@ class Engine:
             v[small] = 0.0
             if not probing or t % 2 == 1:
                 self._watch_motion(bool(small.all()), base.centroid - xc, dead, events)
+        moving = self._transit_steps(idx, xc, v, events)
         if probing:
+            probe = np.where(moving[:, None], 0.0, probe)
             v = v + probe
         step3 = self._combine(xa, v, zt[idx])
+        if self._bends:
+            step3[:, : self.nc] = self._along_free_way(xc, step3[:, : self.nc])
         proposal = x.copy()
         proposal[idx] = np.clip(xa + step3, self.dom_lo, self.dom_hi)
         targets, rep = self.safety.apply(x, proposal)
@@ -417,9 +458,13 @@ class Engine:
         an = self.anneal
         if an is not None and self.variant != "lloyd" and t >= an.window and t - self._last_anneal >= an.window:
             past = self._j_hist[t - an.window]
-            if jt > (1.0 - an.threshold) * past:
+            if self.transit:  # J rises while an agent relocates: not a stall
+                self._last_anneal = t
+            elif jt > (1.0 - an.threshold) * past:
                 self.gain_scale *= an.factor
                 self._last_anneal = t
+        if self.relocate and not self.transit and t >= self._next_check:
+            self._check_relocation(x, idx, xc, jt, events)
         self.t += 1
         return StepResult(
             t=t,
@@ -436,6 +481,90 @@ class Engine:
             active=idx,
             events=events,
         )
+
+    # -- relocation ----------------------------------------------------------------------------
+    def _transit_steps(self, idx: NDArray[np.intp], xc: FloatArray, v: FloatArray, events: list[str]) -> NDArray[np.bool_]:
+        """Replace the controller's step of every relocating agent by a step along the free way
+        to its target (in place in ``v``); end the transits that arrived or ran out of time.
+        Returns which of the active agents are relocating."""
+        moving = np.zeros(len(idx), dtype=bool)
+        if not self.transit:
+            return moving
+        pos = {int(i): k for k, i in enumerate(idx)}
+        arrive = max(1.0, float(np.max(self.grid.cell)))
+        for i in list(self.transit):
+            tr = self.transit[i]
+            k = pos.get(i)
+            if k is None:  # the agent left the run (lost, excluded)
+                del self.transit[i]
+                continue
+            left = float(np.linalg.norm(tr.target - xc[k]))
+            if left <= arrive or self.t >= tr.deadline:
+                del self.transit[i]
+                how = "arrived" if left <= arrive else f"stopped {left:.1f} m short (out of time)"
+                events.append(f"relocation: agent {self.ids[i]} {how} after {self.t - tr.started} iterations")
+                self.gain_scale = 1.0  # a new basin: the controller starts from its full gain
+                self._next_check = self.t + RELOCATION_WINDOW
+                continue
+            way = _ahead(self.grid.route(xc[k], tr.target), xc[k])
+            goal = tr.target if way is None else way[0]
+            v[k] = goal - xc[k]
+            moving[k] = True
+        return moving
+
+    def _along_free_way(self, xc: FloatArray, step: FloatArray) -> FloatArray:
+        """Steps whose straight line would cross a blocked box to a free end follow the free way
+        to that end instead: towards the first corner of the way, no farther than that corner (a
+        set-point is flown in a straight line) nor than the step's own length. A step that ends
+        inside a blocked box (a gradient step overshooting a corner) is left to the safety
+        filter, which stops it at the face and slides it along."""
+        out = step.copy()
+        length = np.sqrt(np.sum(step * step, axis=1))
+        free_end = getattr(self.grid, "geo").free(xc + step)  # noqa: B009 (only a geodesic grid bends)
+        for k in np.flatnonzero((length > 1e-9) & free_end):
+            way = _ahead(self.grid.route(xc[k], xc[k] + step[k]), xc[k])
+            if way is None or len(way) < 2:
+                continue
+            leg = way[0] - xc[k]
+            d = float(np.linalg.norm(leg))
+            if d > 1e-9:
+                out[k] = leg * (min(d, length[k]) / d)
+        return out
+
+    def _check_relocation(self, x: FloatArray, idx: NDArray[np.intp], xc: FloatArray, jt: float, events: list[str]) -> None:
+        """When J has stalled, look for one agent to relocate (:func:`mbc_gcs.relocation.propose`)."""
+        t = self.t
+        if t < RELOCATION_WINDOW or len(idx) < 2:
+            return
+        if jt <= (1.0 - RELOCATION_STALL) * self._j_hist[t - RELOCATION_WINDOW]:
+            return  # still improving
+        if self._settle_t is None:
+            self._settle_t = t  # how long this controller takes to settle, from its start
+        left = self.horizon - t
+        if left < self._settle_t:
+            return  # no time to settle again after a move
+        from .relocation import propose
+
+        move = propose(self.grid, xc, self.grid.full_pass(xc), self._reloc_rng)
+        if move is None:
+            self._fails = min(self._fails + 1, RELOCATION_BACKOFF_MAX)
+            self._next_check = t + RELOCATION_WINDOW * 2**self._fails
+            return
+        i = int(idx[move.agent])
+        way = self.grid.route(xc[move.agent], move.target)
+        length = 0.0
+        if way is not None:
+            length = float(np.sum(np.linalg.norm(np.diff(np.vstack([xc[move.agent][None, :], way]), axis=0), axis=1)))
+        cap = self.mission.controller.step_cap_m
+        if left < self._settle_t + 2.0 * length / cap:
+            return  # the way there and the settling would not fit in the iterations left
+        self._fails = 0
+        self.transit[i] = Transit(target=move.target, started=t + 1, deadline=t + 1 + int(np.ceil(3.0 * length / cap)) + RELOCATION_WINDOW)
+        where = ", ".join(f"{v:.1f}" for v in move.target)
+        self.relocations.append({"iteration": t, "id": self.ids[i], "from": xc[move.agent].tolist(), "to": move.target.tolist(),
+                                 "way_m": round(length, 2), "j_polished_before": move.j_now, "j_polished_after": move.j_after})
+        events.append(f"relocation: agent {self.ids[i]} to ({where}) along {length:.0f} m, "
+                      f"polished J {move.gain * 100:.1f} % lower")
 
     def _smooth(self, u: FloatArray, idx: NDArray[np.intp], xc: FloatArray, a: float) -> FloatArray:
         """The gradient step after smoothing (controller.smoothing, smoothing_mode)."""
@@ -496,3 +625,13 @@ class Engine:
             scale = np.where(n > cap, cap / np.maximum(n, 1e-12), 1.0)
             out[:] = w * scale[:, None]
         return out
+
+
+def _ahead(way: FloatArray | None, x: FloatArray) -> FloatArray | None:
+    """A way's waypoints without those the agent is already at (a corner it has reached: the
+    way from there leaves from that same corner)."""
+    if way is None:
+        return None
+    far = np.linalg.norm(way - x, axis=1) > 1e-3
+    far[-1] = True  # the end stays (the arrival test ends the transit)
+    return way[far]

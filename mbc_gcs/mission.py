@@ -330,6 +330,12 @@ class ControllerSpec(_Model):
         "collision-free paths round the obstacles that reach the target altitude, with the obstacle margin; "
         "altitude policy target only). auto: geodesic when such an obstacle exists, else euclidean.",
     )
+    relocation: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="When J stalls, the ground station may move the one agent whose move lowers J most (checked by "
+        "a Lloyd polish, at least 2 %) to where it is needed, along the free way: the way out of the local minima "
+        "walls and courtyards make. auto: on under the geodesic metric, off otherwise.",
+    )
     deadband_m: NonNegative = Field(
         0.1, description="Steps shorter than this are not flown [m] (a stopping rule; BC's probes always fly). "
         "Default per variant."
@@ -486,6 +492,15 @@ class Mission(_Model):
         if want == "auto":
             return "geodesic" if self.blocking_obstacles() else "euclidean"
         return want
+
+    @property
+    def relocation(self) -> bool:
+        """Whether the engine relocates agents out of local minima (``controller.relocation``
+        with ``auto`` resolved: on under the geodesic metric)."""
+        want = self.controller.relocation
+        if want == "auto":
+            return self.metric == "geodesic"
+        return want == "on"
 
     @property
     def display_name(self) -> str:

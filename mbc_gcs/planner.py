@@ -64,6 +64,8 @@ class RunTrace:
     final_mass: FloatArray = field(default_factory=lambda: np.zeros(0))
     warnings: list[str] = field(default_factory=list)
     """Warnings the engine gave (a configuration that cannot move), with their iteration."""
+    relocations: list[dict[str, Any]] = field(default_factory=list)
+    """Relocations the engine made (:attr:`Engine.relocations`)."""
 
 
 def _climb(mission: Mission, x: FloatArray) -> list[FloatArray]:
@@ -142,6 +144,7 @@ def run_trace(
         signs=eng.signs,
         final_mass=mass,
         warnings=warnings,
+        relocations=list(eng.relocations),
     )
 
 
@@ -283,6 +286,8 @@ def summary(result: PlanResult) -> dict[str, Any]:
     }
     head.update(result.metrics)
     head["warnings"] = list(result.run.warnings)
+    head["relocation"] = m.relocation
+    head["relocations"] = list(result.run.relocations)
     ids = [a.id for a in m.agent_list()]
     head["final_positions_enu"] = {str(aid): [round(float(v), 4) for v in p] for aid, p in zip(ids, result.run.history[-1])}
     return head

@@ -197,7 +197,8 @@ def verify(log: FlightLog) -> tuple[bool, str]:
     if not log.records:
         return False, "cannot verify: no iteration records"
     seed = log.start.get("seed") if log.start else None
-    engine = Engine(log.mission, seed=seed)
+    planned = (log.start or {}).get("iterations")
+    engine = Engine(log.mission, seed=seed, iterations=int(planned) if isinstance(planned, int) and planned > 0 else None)
     ids = log.ids
     for rec in log.records:
         pos = np.array(rec["measured_enu"], dtype=float)

@@ -209,8 +209,10 @@ def test_mbc_goes_through_the_gap_in_the_wall() -> None:
 
     res = run_plan(load_mission(MISSIONS / "wall-gap.yaml"), reference=False)
     final = res.run.history[-1]
-    assert np.count_nonzero(final[:, 0] > 53.0) >= 3  # half the team crossed to the weighted side
+    assert np.count_nonzero(final[:, 0] > 53.0) == 4  # the optimum's split: four on the weighted side
     m = res.metrics
     assert m["obstacle_violations"] == 0 and m["separation_violations"] == 0 and m["geofence_violations"] == 0
-    # straight-line MBC ends 13.6 times the geodesic optimum here (bench/geodesic.py)
-    assert m["j_ratio"] < 1.3
+    # straight-line MBC ends 13.7 times the geodesic optimum here, geodesic MBC without relocation
+    # 1.22 (three agents on each side; bench/geodesic.py)
+    assert m["j_ratio"] <= 1.05
+    assert res.run.relocations

@@ -72,7 +72,7 @@ class MbcLoop:
         return engine, jo
 
     async def _compute(self, n: int) -> tuple[Engine, float]:
-        engine = await asyncio.to_thread(Engine, self.m)
+        engine = await asyncio.to_thread(lambda: Engine(self.m, iterations=self.total))
         return engine, (await asyncio.to_thread(j_opt, engine.grid, n)).value
 
     async def run(self, flying: list[int]) -> dict[str, Any]:
@@ -123,6 +123,9 @@ class MbcLoop:
                 if e.startswith("no motion"):
                     self.events("no_motion", iteration=it, text=e)
                     self.say(f"warning: iteration {it}: {e}")
+                elif e.startswith("relocation"):
+                    self.events("relocation", iteration=it, text=e)
+                    self.say(f"iteration {it}: {e}")
             started, caught = self.lag.update(pos, r.targets, active)
             for k in started:
                 self.events("lagging", vehicle=ids[k], error_m=round(float(self.lag.error_m[k]), 2), iteration=it)

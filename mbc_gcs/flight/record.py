@@ -102,6 +102,8 @@ def summary(mission: Mission, res: dict[str, Any] | None, *, dry_run: bool, flee
         "events": events.items, "source": "telemetry",
         "tuning": tuning(mission),
         "warnings": [f"iteration {e['iteration']}: {e['text']}" for e in events.items if e["event"] == "no_motion"],
+        "relocation": mission.relocation,
+        "relocations": [f"iteration {e['iteration']}: {e['text']}" for e in events.items if e["event"] == "relocation"],
     })
     return out
 
