@@ -634,4 +634,5 @@ def _ahead(way: FloatArray | None, x: FloatArray) -> FloatArray | None:
         return None
     far = np.linalg.norm(way - x, axis=1) > 1e-3
     far[-1] = True  # the end stays (the arrival test ends the transit)
-    return way[far]
+    out: FloatArray = way[far]
+    return out
