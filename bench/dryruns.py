@@ -47,7 +47,7 @@ def fly(name: str) -> dict[str, object]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--missions", nargs="+", default=["wall-gap", "u-building", "l-street", "row", "tower", "buildings"])
+    ap.add_argument("--missions", nargs="+", default=["wall-gap", "u-building", "l-street", "row", "wall-volume", "tower", "buildings"])
     ap.add_argument("--name", default="dryruns")
     args = ap.parse_args()
     rows = []

@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--missions", nargs="+", default=["wall-gap", "u-building", "l-street", "row", "tower", "buildings"])
+    ap.add_argument("--missions", nargs="+", default=["wall-gap", "u-building", "l-street", "row", "wall-volume", "tower", "buildings"])
     ap.add_argument("--seeds", type=int, default=5)
     args = ap.parse_args()
     rows = []
@@ -43,7 +43,7 @@ def main() -> None:
             g = run_plan(geo_m, seed=seed)
             s = run_plan(straight_m, seed=seed, reference=False)
             jo = g.jopt.value
-            j_straight = geo_grid.full_pass(s.run.history[-1][:, :2]).j / geo_grid.total_mass
+            j_straight = geo_grid.full_pass(s.run.history[-1][:, : geo_grid.n]).j / geo_grid.total_mass
             runs.append({
                 "seed": seed, "geodesic_j_ratio": g.metrics["j_ratio"], "lloyd_j_ratio": g.metrics.get("lloyd_j_ratio"),
                 "geodesic_conv5": g.metrics["converged_iteration_5pct"], "straight_j_ratio_geodesic": j_straight / jo,

@@ -272,8 +272,9 @@ def _count(n: int, what: str, plural: str | None = None) -> str:
 
 
 def describe_mission(m: Any) -> str:
-    """What ``validate`` read, in one line: agents, controller, field, altitude, obstacles, weighted
-    areas, caps, geofence, step cap, separation."""
+    """What ``validate`` read, in one line: agents, controller, field, altitude, obstacles, the
+    metric J measures (and whether agents relocate), weighted areas, caps, geofence, step cap,
+    separation."""
     c = m.controller
     d = m.domain
     size = " x ".join(f"{hi - lo:g}" for lo, hi in zip(d.min, d.max))
@@ -289,6 +290,7 @@ def describe_mission(m: Any) -> str:
         f"field {size} m",
         altitude,
         _count(len(m.obstacles), "obstacle"),
+        f"J {m.metric}" + (" with relocation" if m.relocation else ""),
         _count(len(m.density.boxes), "density box", "density boxes"),
         _count(len(alt.aoi_caps), "altitude cap over an area", "altitude caps over areas"),
         _count(len(alt.id_caps), "altitude cap by id", "altitude caps by id"),

@@ -97,7 +97,8 @@ def build_grid(mission: Mission, cell_m: float | None = None) -> CoverageGrid:
     Obstacles remove density where they are solid: in the volume, their inside; on the ground
     plane, the footprint of those that reach the target altitude (an agent cannot hover there).
     Under the geodesic metric (:attr:`Mission.metric`) the grid measures distance along paths
-    round those obstacles grown by the obstacle margin (:class:`mbc_gcs.geodesic.GeodesicGrid`).
+    round those obstacles grown by the obstacle margin, in the plane or (policy free) in space,
+    over a low one too (:class:`mbc_gcs.geodesic.GeodesicGrid`).
     """
     cell = cell_m if cell_m is not None else mission.controller.grid_m
     dom = mission.domain
@@ -113,8 +114,8 @@ def build_grid(mission: Mission, cell_m: float | None = None) -> CoverageGrid:
         from .geodesic import GeodesicGrid
 
         g = mission.safety.obstacle_margin_m
-        blocked = [([o.min[0] - g, o.min[1] - g], [o.max[0] + g, o.max[1] + g]) for o in mission.blocking_obstacles()]
-        return GeodesicGrid(dom.min[:2], dom.max[:2], cell, density_boxes=dens, holes=holes, blocked=blocked)
+        blocked = [([v - g for v in o.min[:n]], [v + g for v in o.max[:n]]) for o in mission.blocking_obstacles()]
+        return GeodesicGrid(dom.min[:n], dom.max[:n], cell, density_boxes=dens, holes=holes, blocked=blocked)
     return CoverageGrid(dom.min[:n], dom.max[:n], cell, density_boxes=dens, holes=holes)
 
 

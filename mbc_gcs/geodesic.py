@@ -11,7 +11,7 @@ gives an exact method on any set of query points:
 - per corner, the geodesic distance to every query point q: the least, over the corners v that see
   q, of (corner-to-v distance) + |v - q|;
 - from an agent at x: |x - q| when x sees q, otherwise the least, over the corners w that x sees,
-  of |x - w| + (w's distance to q). :meth:`PlanarGeodesic.anchors` also returns, per point, the
+  of |x - w| + (w's distance to q). :meth:`BoxGeodesic.anchors` also returns, per point, the
   *anchor* the path leaves x towards (q itself, or that corner w) and the rest of the path: the
   distance from x' near x is then |anchor - x'| + rest, exact while the anchor stays the same.
 
@@ -29,7 +29,7 @@ from scipy.sparse.csgraph import shortest_path
 
 from .coverage import Box, CoverageGrid, PassResult
 
-__all__ = ("GeodesicGrid", "PlanarGeodesic", "segments_free")
+__all__ = ("BoxGeodesic", "GeodesicGrid", "box_nodes", "segments_free")
 
 FloatArray = NDArray[np.float64]
 
@@ -38,9 +38,12 @@ _NUDGE_M = 1e-6
 
 
 def segments_free(a: FloatArray, b: FloatArray, boxes: Sequence[tuple[FloatArray, FloatArray]]) -> NDArray[np.bool_]:
-    """Whether each segment a[k] -> b[k] (shape (M, 2), or a single (2,) start for all) misses
-    the open interior of every box (separating-axis test; touching a face or a corner is free)."""
-    b = np.asarray(b, dtype=float).reshape(-1, 2)
+    """Whether each segment a[k] -> b[k] (shape (M, d), d = 2 or 3, or a single (d,) start for
+    all) misses the open interior of every box (touching a face, an edge or a corner is free):
+    a separating-axis test in the plane, the slab test in space."""
+    b = np.asarray(b, dtype=float)
+    d = b.shape[-1] if b.ndim > 1 else (len(boxes[0][0]) if boxes else b.size)
+    b = b.reshape(-1, d)
     a = np.broadcast_to(np.asarray(a, dtype=float), b.shape)
     free = np.ones(len(b), dtype=bool)
     if not len(b):
@@ -49,49 +52,99 @@ def segments_free(a: FloatArray, b: FloatArray, boxes: Sequence[tuple[FloatArray
     seg_hi = np.maximum(a, b)
     for lo, hi in boxes:
         # only segments whose bounding box overlaps the box's interior can enter it
-        cand = np.flatnonzero((seg_lo[:, 0] < hi[0]) & (seg_hi[:, 0] > lo[0]) & (seg_lo[:, 1] < hi[1]) & (seg_hi[:, 1] > lo[1]))
+        over = np.all((seg_lo < hi) & (seg_hi > lo), axis=1)
+        cand = np.flatnonzero(over)
         if cand.size == 0:
             continue
-        # separating axes: with the bounding boxes overlapping, the segment enters the open box
-        # exactly when the box's corners lie strictly on both sides of its line
         ac = a[cand]
-        dx, dy = b[cand, 0] - ac[:, 0], b[cand, 1] - ac[:, 1]
-        ux0, ux1 = dy * (lo[0] - ac[:, 0]), dy * (hi[0] - ac[:, 0])
-        vy0, vy1 = dx * (lo[1] - ac[:, 1]), dx * (hi[1] - ac[:, 1])
-        s_min = np.minimum(vy0, vy1) - np.maximum(ux0, ux1)
-        s_max = np.maximum(vy0, vy1) - np.minimum(ux0, ux1)
-        eps = 1e-9 * np.sqrt(dx * dx + dy * dy)  # 1 nm from the line counts as touching
-        free[cand[(s_min < -eps) & (s_max > eps)]] = False
+        if d == 2:
+            # separating axes: with the bounding boxes overlapping, the segment enters the open
+            # box exactly when the box's corners lie strictly on both sides of its line
+            dx, dy = b[cand, 0] - ac[:, 0], b[cand, 1] - ac[:, 1]
+            ux0, ux1 = dy * (lo[0] - ac[:, 0]), dy * (hi[0] - ac[:, 0])
+            vy0, vy1 = dx * (lo[1] - ac[:, 1]), dx * (hi[1] - ac[:, 1])
+            s_min = np.minimum(vy0, vy1) - np.maximum(ux0, ux1)
+            s_max = np.maximum(vy0, vy1) - np.minimum(ux0, ux1)
+            eps = 1e-9 * np.sqrt(dx * dx + dy * dy)  # 1 nm from the line counts as touching
+            free[cand[(s_min < -eps) & (s_max > eps)]] = False
+            continue
+        dv = b[cand] - ac
+        t0 = np.zeros(cand.size)
+        t1 = np.ones(cand.size)
+        inside = np.ones(cand.size, dtype=bool)
+        for k in range(d):
+            dk = dv[:, k]
+            par = np.abs(dk) < 1e-15
+            # parallel to the slab: inside it (strictly) or never
+            inside &= ~par | ((ac[:, k] > lo[k]) & (ac[:, k] < hi[k]))
+            inv = 1.0 / np.where(par, 1.0, dk)
+            ta = (lo[k] - ac[:, k]) * inv
+            tb = (hi[k] - ac[:, k]) * inv
+            t0 = np.maximum(t0, np.where(par, -np.inf, np.minimum(ta, tb)))
+            t1 = np.minimum(t1, np.where(par, np.inf, np.maximum(ta, tb)))
+        # the segment enters the open box when the overlap interval has positive length
+        free[cand[inside & (t1 - t0 > 1e-12)]] = False
     return free
 
 
-class PlanarGeodesic:
-    """Shortest collision-free distances in the plane among boxes (see the module docstring).
+def box_nodes(lo: FloatArray, hi: FloatArray, spacing: float | None = None, per_edge: int = 8) -> FloatArray:
+    """The nodes a shortest path round the box (lo, hi) can bend at, nudged a hair outward.
+
+    In the plane: its 4 corners (exact: paths among polygons bend only at corners). In space:
+    its 8 corners and points along its 12 edges (paths bend on edges, anywhere along them), at most
+    ``spacing`` apart and at most ``per_edge`` per edge, so the way over or round a box is found
+    to within a fraction of that spacing.
+    """
+    d = len(lo)
+    ends = np.array(np.meshgrid(*[[0.0, 1.0]] * d, indexing="ij")).reshape(d, -1).T  # (2^d, d) in {0, 1}
+    pts = [lo + ends * (hi - lo)]
+    if d == 3:
+        for k in range(3):  # edges along axis k
+            length = float(hi[k] - lo[k])
+            m = 0 if not spacing else min(per_edge, int(np.ceil(length / spacing)) - 1)
+            if m <= 0:
+                continue
+            ts = (np.arange(1, m + 1) / (m + 1))[:, None]
+            for c in ends[ends[:, k] == 0]:
+                base = lo + c * (hi - lo)
+                seg = np.repeat(base[None, :], m, axis=0)
+                seg[:, k] = lo[k] + ts[:, 0] * length
+                pts.append(seg)
+    p = np.vstack(pts)
+    # outward: on every axis where the node sits on the box's boundary
+    side = np.where(np.isclose(p, lo), -1.0, np.where(np.isclose(p, hi), 1.0, 0.0))
+    out: FloatArray = p + side * _NUDGE_M
+    return out
+
+
+class BoxGeodesic:
+    """Shortest collision-free distances among boxes, in the plane (exact) or in space (bending
+    on sampled box edges); see the module docstring.
 
     Args:
-        boxes: the no-go boxes' footprints, (lo, hi) with lo, hi of length 2 [m], already grown by
-            the obstacle margin.
-        points: the query points (for coverage: the grid's cell centres), shape (M, 2) [m].
+        boxes: the no-go boxes, (lo, hi) of length d [m] (longer ones are cut to d), already grown
+            by the obstacle margin.
+        points: the query points (for coverage: the grid's cell centres), shape (M, d) [m].
         bounds: the region paths stay in (the field), (lo, hi) [m]; a convex box, so only the
-            corners outside it are dropped (a wall that reaches the field's edge has no way round).
+            nodes outside it are dropped (a wall that reaches the field's edge has no way round).
+        spacing: in space, the largest gap between the nodes along a box edge [m].
     """
 
     def __init__(self, boxes: Sequence[tuple[Sequence[float], Sequence[float]]], points: FloatArray,
-                 bounds: tuple[Sequence[float], Sequence[float]] | None = None) -> None:
-        self.boxes = [(np.asarray(lo, dtype=float)[:2], np.asarray(hi, dtype=float)[:2]) for lo, hi in boxes]
+                 bounds: tuple[Sequence[float], Sequence[float]] | None = None, spacing: float | None = None) -> None:
         self.points = np.asarray(points, dtype=float)
-        self.bounds = None if bounds is None else (np.asarray(bounds[0], dtype=float)[:2], np.asarray(bounds[1], dtype=float)[:2])
-        corners = []
-        for lo, hi in self.boxes:
-            for cx, sx in ((lo[0], -1.0), (hi[0], 1.0)):
-                for cy, sy in ((lo[1], -1.0), (hi[1], 1.0)):
-                    corners.append((cx + sx * _NUDGE_M, cy + sy * _NUDGE_M))
-        c = np.array(corners, dtype=float).reshape(-1, 2)
+        d = self.points.shape[1] if self.points.ndim == 2 else 2
+        self.dim = d
+        self.boxes = [(np.asarray(lo, dtype=float)[:d], np.asarray(hi, dtype=float)[:d]) for lo, hi in boxes]
+        self.bounds = None if bounds is None else (np.asarray(bounds[0], dtype=float)[:d], np.asarray(bounds[1], dtype=float)[:d])
+        nodes = [box_nodes(lo, hi, spacing) for lo, hi in self.boxes]
+        c = np.vstack(nodes) if nodes else np.zeros((0, d))
         keep = self.free(c)
         if self.bounds is not None:
-            keep &= np.all((c >= self.bounds[0]) & (c <= self.bounds[1]), axis=1)
+            keep &= np.all((c >= self.bounds[0] - 2 * _NUDGE_M) & (c <= self.bounds[1] + 2 * _NUDGE_M), axis=1)
         self.corners = c[keep]
-        """Corners of the grown boxes that lie in free space, shape (C, 2) [m]."""
+        """The nodes paths bend at (corners, and in space points along the edges) that lie in free
+        space, shape (C, d) [m]."""
         nc = len(self.corners)
         if nc:
             i, j = np.triu_indices(nc, 1)
@@ -102,40 +155,42 @@ class PlanarGeodesic:
         else:
             self.corner_dist = np.zeros((0, 0))
             self._pred = np.zeros((0, 0), dtype=np.int32)
-        # each corner's geodesic distance to every point
-        self.sees = np.array([segments_free(w, self.points, self.boxes) for w in self.corners]).reshape(nc, len(self.points))
-        euclid = np.linalg.norm(self.points[None, :, :] - self.corners[:, None, :], axis=2) if nc else np.zeros((0, len(self.points)))
-        direct = np.where(self.sees, euclid, np.inf)
-        if nc:
-            # corner w to point q: through the corner v that sees q (v = w included: corner_dist[w, w] = 0)
-            self.to_points: FloatArray = np.min(self.corner_dist[:, :, None] + direct[None, :, :], axis=1)
-        else:
-            self.to_points = np.zeros((0, len(self.points)))
+        # each node's geodesic distance to every point: through the node v that sees the point
+        # (v = w included: corner_dist[w, w] = 0), accumulated node by node (memory C x M)
+        m = len(self.points)
+        self.to_points: FloatArray = np.full((nc, m), np.inf)
+        for v in range(nc):
+            sees = segments_free(self.corners[v], self.points, self.boxes)
+            if not sees.any():
+                continue
+            q = np.flatnonzero(sees)
+            leg = np.linalg.norm(self.points[q] - self.corners[v], axis=1)
+            self.to_points[:, q] = np.minimum(self.to_points[:, q], self.corner_dist[:, v][:, None] + leg[None, :])
 
     def free(self, p: FloatArray) -> NDArray[np.bool_]:
         """Whether each point (shape (M, 2)) lies outside the open interior of every box."""
-        p = np.asarray(p, dtype=float).reshape(-1, 2)
+        p = np.asarray(p, dtype=float).reshape(-1, self.dim)
         out = np.ones(len(p), dtype=bool)
         for lo, hi in self.boxes:
             out &= ~np.all((p > lo) & (p < hi), axis=1)
         return out
 
     def anchors(self, x: Sequence[float] | FloatArray) -> tuple[FloatArray, FloatArray]:
-        """From an agent at ``x`` (length 2) to every point: (anchor, rest).
+        """From an agent at ``x`` (length d) to every point: (anchor, rest).
 
         The geodesic distance is ``|anchor - x| + rest``; anchor = the point itself and rest = 0
         where x sees it, otherwise the corner the path leaves x towards and the path's length
         from there. A point no path reaches gets rest = inf.
         """
-        a, r = self.anchors_many(np.asarray(x, dtype=float)[None, :2])
+        a, r = self.anchors_many(np.asarray(x, dtype=float)[None, : self.dim])
         return a[0], r[0]
 
     def anchors_many(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """:meth:`anchors` of several agents at once (``x`` shape (N, 2)): anchors (N, M, 2) and
+        """:meth:`anchors` of several agents at once (``x`` shape (N, d)): anchors (N, M, d) and
         rests (N, M), in one visibility test for all of them."""
-        xa = np.asarray(x, dtype=float)[:, :2]
+        xa = np.asarray(x, dtype=float)[:, : self.dim]
         n, m = len(xa), len(self.points)
-        anchor = np.broadcast_to(self.points, (n, m, 2)).copy()
+        anchor = np.broadcast_to(self.points, (n, m, self.dim)).copy()
         rest = np.zeros((n, m))
         starts = np.repeat(xa, m, axis=0)
         visible = segments_free(starts, np.tile(self.points, (n, 1)), self.boxes).reshape(n, m)
@@ -159,11 +214,11 @@ class PlanarGeodesic:
         return anchor, rest
 
     def route(self, a: Sequence[float] | FloatArray, b: Sequence[float] | FloatArray) -> FloatArray | None:
-        """The shortest free path from ``a`` to ``b`` (length-2 points outside the boxes) as its
-        waypoints after ``a``: the corners it bends at, then ``b``, shape (W, 2); None when no
-        path leads there."""
-        pa = np.asarray(a, dtype=float)[:2]
-        pb = np.asarray(b, dtype=float)[:2]
+        """The shortest free path from ``a`` to ``b`` (points outside the boxes) as its waypoints
+        after ``a``: the nodes it bends at, then ``b``, shape (W, d); None when no path leads
+        there."""
+        pa = np.asarray(a, dtype=float)[: self.dim]
+        pb = np.asarray(b, dtype=float)[: self.dim]
         if segments_free(pa, pb[None, :], self.boxes)[0]:
             return pb[None, :].copy()
         nc = len(self.corners)
@@ -188,12 +243,12 @@ class PlanarGeodesic:
     def distance(self, x: Sequence[float] | FloatArray) -> FloatArray:
         """Geodesic distance from ``x`` to every point [m], shape (M,)."""
         a, r = self.anchors(x)
-        out: FloatArray = np.linalg.norm(a - np.asarray(x, dtype=float)[:2], axis=1) + r
+        out: FloatArray = np.linalg.norm(a - np.asarray(x, dtype=float)[: self.dim], axis=1) + r
         return out
 
 
 class GeodesicGrid(CoverageGrid):
-    """A planar coverage grid whose J measures geodesic distance (paths around the blocked boxes):
+    """A coverage grid (planar or volumetric) whose J measures geodesic distance (paths around the blocked boxes):
     the same interface as :class:`~mbc_gcs.coverage.CoverageGrid`, so the engine, the metrics and
     J_opt use it unchanged. ``full_pass`` gives, per agent, its cell (nearest by geodesic
     distance), its mass and, as ``centroid``, the geodesic Lloyd target x_i - (1 / m_i) sum_q w_q d_q u_q;
@@ -210,13 +265,12 @@ class GeodesicGrid(CoverageGrid):
                  blocked: Sequence[tuple[Sequence[float], Sequence[float]]] = (),
                  bounds: tuple[Sequence[float], Sequence[float]] | None = None) -> None:
         super().__init__(lo, hi, cell_m, density_boxes=density_boxes, holes=holes)
-        if self.n != 2:
-            raise ValueError("the geodesic metric is planar (altitude policy target)")
         box = bounds if bounds is not None else (list(self.lo), list(self.hi))
-        self._blocked = [(np.asarray(lo_, dtype=float)[:2], np.asarray(hi_, dtype=float)[:2]) for lo_, hi_ in blocked]
+        n = self.n
+        self._blocked = [(np.asarray(lo_, dtype=float)[:n], np.asarray(hi_, dtype=float)[:n]) for lo_, hi_ in blocked]
         # cells inside a blocked box (the margin ring round an obstacle keeps its density) count
         # as seen from the box's nearest face: every cell has a finite distance
-        self.geo = PlanarGeodesic(blocked, self._outside(self.points), bounds=box)
+        self.geo = BoxGeodesic(blocked, self._outside(self.points), bounds=box, spacing=float(np.max(self.cell)))
         self.cache_tag = "geodesic:" + ";".join(f"{float(a):.6g}" for lo_, hi_ in self.geo.boxes for a in (*lo_, *hi_))
         self._use = self.weights > 0
 
@@ -232,30 +286,30 @@ class GeodesicGrid(CoverageGrid):
             dist = np.concatenate([p - lo, hi - p], axis=1)
             k = np.argmin(dist, axis=1)
             rows = np.arange(len(p))
-            ax = k % 2
-            p[rows, ax] = np.where(k < 2, lo[ax], hi[ax])
+            ax = k % self.n
+            p[rows, ax] = np.where(k < self.n, lo[ax], hi[ax])
             x[inside] = p
         return x
 
     def distance_from(self, p: FloatArray) -> FloatArray:
-        """Geodesic distance from ``p`` (length 2) to every cell [m], shape (M,); inf where no
+        """Geodesic distance from ``p`` (length n) to every cell [m], shape (M,); inf where no
         path leads."""
         if not self.geo.boxes:
             return super().distance_from(p)
-        return self.geo.distance(self._outside(np.asarray(p, dtype=float)[None, :2])[0])
+        return self.geo.distance(self._outside(np.asarray(p, dtype=float)[None, : self.n])[0])
 
     def route(self, a: FloatArray, b: FloatArray) -> FloatArray | None:
         """Waypoints of the shortest free way from ``a`` to ``b`` after ``a``: the corners of the
         grown boxes it bends at, then ``b`` (moved out of a blocked box), shape (W, 2); None when
         no way leads there."""
-        pa, pb = self._outside(np.array([a[:2], b[:2]], dtype=float))
+        pa, pb = self._outside(np.array([a[: self.n], b[: self.n]], dtype=float))
         if not self.geo.boxes:
             out: FloatArray = pb[None, :]
             return out
         return self.geo.route(pa, pb)
 
     def _anchors(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Anchors (N, M, 2) and rests (N, M) of every agent."""
+        """Anchors (N, M, n) and rests (N, M) of every agent."""
         return self.geo.anchors_many(x)
 
     def full_pass(self, x: FloatArray) -> PassResult:
@@ -269,7 +323,7 @@ class GeodesicGrid(CoverageGrid):
 
     def _pass(self, x: FloatArray, anchor: FloatArray, rest: FloatArray) -> PassResult:
         n_ag = len(x)
-        vec = x[:, None, :] - anchor  # (N, M, 2)
+        vec = x[:, None, :] - anchor  # (N, M, n)
         leg = np.sqrt(np.sum(vec * vec, axis=2))
         dist = leg + rest
         owner = np.argmin(dist, axis=0)
@@ -282,13 +336,13 @@ class GeodesicGrid(CoverageGrid):
         w = self.weights
         mass: FloatArray = np.bincount(owner, weights=w, minlength=n_ag).astype(float)
         spread: FloatArray = np.bincount(owner, weights=w * d * d, minlength=n_ag).astype(float)
-        moment = np.empty((n_ag, 2))
-        for k in range(2):
+        moment = np.empty((n_ag, self.n))
+        for k in range(self.n):
             moment[:, k] = np.bincount(owner, weights=self._wpoints[:, k], minlength=n_ag)
         # the geodesic Lloyd target: x_i - (1 / m_i) sum_q w_q d_q u_q (u_q: unit, anchor -> x_i)
         u = vec[owner, cols] / np.maximum(leg[owner, cols], 1e-12)[:, None]
         pull = (w * np.where(reach, d, 0.0))[:, None] * u
-        grad = np.stack([np.bincount(owner, weights=pull[:, k], minlength=n_ag) for k in range(2)], axis=1)
+        grad = np.stack([np.bincount(owner, weights=pull[:, k], minlength=n_ag) for k in range(self.n)], axis=1)
         centroid = x.copy()
         ok = mass > 0
         centroid[ok] = x[ok] - grad[ok] / mass[ok, None]
@@ -327,7 +381,7 @@ class GeodesicGrid(CoverageGrid):
         wv = w[vis]
         mass_v = np.bincount(own_v, weights=wv, minlength=n_ag)
         q = self.geo.points[vis]  # the cells as the paths see them (margin-ring cells on the box's face)
-        mom_v = np.stack([np.bincount(own_v, weights=wv * q[:, k], minlength=n_ag) for k in range(2)], axis=1)
+        mom_v = np.stack([np.bincount(own_v, weights=wv * q[:, k], minlength=n_ag) for k in range(self.n)], axis=1)
         sq_v = np.bincount(own_v, weights=wv * np.sum(q**2, axis=1), minlength=n_ag)
         # the rest of the safe cells: behind an obstacle from their owner, |anchor - x'| + rest
         hid = safe[~seen]

@@ -45,6 +45,7 @@ __all__ = (
     "ObstacleSpec",
     "SafetySpec",
     "TimingSpec",
+    "GEODESIC_SIZE_LIMIT",
     "VARIANT_DEFAULTS",
     "derive",
     "load_mission",
@@ -240,6 +241,9 @@ class AnnealSpec(_Model):
     threshold: Annotated[float, Field(ge=0, lt=1)] = 0.005
     factor: Annotated[float, Field(gt=0, le=1)] = 0.8
 
+
+GEODESIC_SIZE_LIMIT = 60_000_000
+"""Most (node, cell) distances the geodesic metric may keep (8 bytes each: about 0.5 GiB)."""
 
 VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
     "mbc": {"deadband_m": 0.1, "smoothing": 0.0, "anneal": {}, "gains": {"step_gain": 1.0, "c0": 0.05, "A": 200.0}},
@@ -479,18 +483,43 @@ class Mission(_Model):
         return len(self.agents) if isinstance(self.agents, list) else self.agents.count
 
     def blocking_obstacles(self) -> list[ObstacleSpec]:
-        """The obstacles that reach the target altitude (policy target): no agent can hover over
-        them, so their footprint is not covered and, under the geodesic metric, paths go round."""
+        """The obstacles coverage paths go round. Policy target: those that reach the target
+        altitude (no agent can hover over them, so their footprint is not covered either).
+        Policy free: every obstacle inside the domain (a path may go over a low one)."""
         if self.altitude.policy != "target":
-            return []
+            lo, hi = self.domain.min, self.domain.max
+            return [o for o in self.obstacles if all(o.min[k] < hi[k] and o.max[k] > lo[k] for k in range(3))]
         return [o for o in self.obstacles if o.max[2] >= self.altitude.target_m]
+
+    def geodesic_size(self) -> int:
+        """How many (node, cell) distances the geodesic metric would keep: its memory is 8 bytes
+        each (in space, nodes along every edge of every blocking obstacle)."""
+        cells = 1
+        dims = 2 if self.altitude.policy == "target" else 3
+        g = self.safety.obstacle_margin_m
+        for k in range(dims):
+            cells *= max(1, int(round((self.domain.max[k] - self.domain.min[k]) / self.controller.grid_m)))
+        nodes = 0
+        for o in self.blocking_obstacles():
+            if dims == 2:
+                nodes += 4
+                continue
+            nodes += 8
+            for k in range(3):
+                edge = o.max[k] - o.min[k] + 2 * g
+                nodes += 4 * max(0, min(8, int(math.ceil(edge / self.controller.grid_m)) - 1))
+        return nodes * cells
 
     @property
     def metric(self) -> str:
-        """The distance J measures: ``controller.metric`` with ``auto`` resolved."""
+        """The distance J measures: ``controller.metric`` with ``auto`` resolved (geodesic where
+        an obstacle blocks the paths, unless in a volume it would take more than
+        GEODESIC_SIZE_LIMIT distances: then straight lines)."""
         want = self.controller.metric
         if want == "auto":
-            return "geodesic" if self.blocking_obstacles() else "euclidean"
+            if not self.blocking_obstacles() or self.geodesic_size() > GEODESIC_SIZE_LIMIT:
+                return "euclidean"
+            return "geodesic"
         return want
 
     @property
@@ -598,9 +627,10 @@ _UNION_TAGS = {"count", "list"}
 def _semantic_problems(m: Mission) -> list[str]:
     """Checks that need the whole mission: geometry, ids, starts, caps."""
     p: list[str] = []
-    if m.controller.metric == "geodesic" and m.altitude.policy != "target":
-        p.append("controller.metric: geodesic is planar (altitude.policy: target); volumetric coverage "
-                 "(policy free) measures straight lines for now (use euclidean or auto)")
+    if m.controller.metric == "geodesic" and m.geodesic_size() > GEODESIC_SIZE_LIMIT:
+        p.append(f"controller.metric: geodesic would keep {m.geodesic_size() / 1e6:.0f} million node-to-cell distances "
+                 f"({m.geodesic_size() * 8 / 2**30:.1f} GiB; the limit is {GEODESIC_SIZE_LIMIT / 1e6:.0f} million): raise "
+                 "controller.grid_m, or use euclidean")
 
     def box_ok(path: str, b: BoxSpec | AoiCap) -> bool:
         bad = [i for i in range(len(b.min)) if not b.min[i] < b.max[i]]

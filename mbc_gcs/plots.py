@@ -154,38 +154,61 @@ def fig_altitude(result: PlanResult) -> Any:
 
 
 def draw_cells(ax: Any, mission: Mission, final_xy: Any, seen: set[str]) -> list[Any]:
-    """The Voronoi cells of ``final_xy`` (shape (N, 2)) over the domain's ground plane, shaded and
-    outlined; returns legend proxies for them (images and contours have no legend entry)."""
-    from matplotlib.lines import Line2D
+    """The cells of ``final_xy`` (shape (N, 2)) over the domain's ground plane, shaded and
+    outlined: Voronoi cells, or under the geodesic metric the cells J uses (each cell of the
+    grid to its nearest agent along free paths; no cell on a building). Returns a legend
+    proxy for the shading (an image has no legend entry)."""
     from matplotlib.patches import Patch
     from scipy.spatial import cKDTree
 
     d = mission.domain
-    nx = ny = 400
-    gx = np.linspace(d.min[0], d.max[0], nx)
-    gy = np.linspace(d.min[1], d.max[1], ny)
-    xx, yy = np.meshgrid(gx, gy, indexing="xy")
-    owner = cKDTree(final_xy).query(np.stack([xx.ravel(), yy.ravel()], axis=1))[1].reshape(xx.shape)
+    geodesic = mission.metric == "geodesic"
+    if geodesic:
+        from .engine import build_grid
+
+        grid = build_grid(mission)
+        gx, gy = grid.axes[0], grid.axes[1]
+        own = grid.full_pass(np.asarray(final_xy, dtype=float)).owner.reshape(grid.shape).T.astype(float)
+        own[(grid.weights.reshape(grid.shape).T <= 0)] = np.nan
+        owner = np.ma.masked_invalid(own)
+        label = "cell of an agent (geodesic)"
+    else:
+        nx = ny = 400
+        gx = np.linspace(d.min[0], d.max[0], nx)
+        gy = np.linspace(d.min[1], d.max[1], ny)
+        xx, yy = np.meshgrid(gx, gy, indexing="xy")
+        owner = cKDTree(final_xy).query(np.stack([xx.ravel(), yy.ravel()], axis=1))[1].reshape(xx.shape)
+        label = "Voronoi cell of an agent"
     img = ax.imshow(owner, origin="lower", extent=(d.min[0], d.max[0], d.min[1], d.max[1]), cmap="tab20", alpha=0.3,
                     interpolation="nearest", zorder=0)
-    tag(img, "cell", "Voronoi cell of an agent (shaded)", seen)
+    tag(img, "cell", f"{label} (shaded)", seen)
     if len(final_xy) > 1:
-        cs = ax.contour(gx, gy, owner, levels=np.arange(len(final_xy)) + 0.5, colors="k", linewidths=0.6, zorder=0.5)
-        tag(cs, "cell boundary", "Voronoi cell boundary", seen)
-    return [Patch(facecolor="tab:blue", alpha=0.3, label="Voronoi cell of an agent (shaded)"),
-            Line2D([], [], color="k", linewidth=0.6, label="Voronoi cell boundary")]
+        lines = _boundaries(np.ma.filled(np.ma.asarray(owner, dtype=float), np.nan), (d.min[0], d.max[0]), (d.min[1], d.max[1]))
+        tag(ax.add_collection(lines), "cell boundary", "cell boundary", seen)
+    return [Patch(facecolor="tab:blue", alpha=0.3, label=f"{label} (shaded)")]
 
 
-def fig_topview(result: PlanResult) -> Any:
-    """Top view: the site (field, geofence, obstacles, weighted and capped areas), the final
-    positions with their ids and Voronoi cells, the trajectories."""
-    plt = style.plt()
+def _boundaries(owner: Any, xr: tuple[float, float], yr: tuple[float, float]) -> Any:
+    """The edges between pixels of ``owner`` (shape (ny, nx), NaN: no cell) that belong to
+    different agents, as one line collection over the extent xr x yr."""
+    from matplotlib.collections import LineCollection
+
+    ny, nx = owner.shape
+    xe = np.linspace(xr[0], xr[1], nx + 1)
+    ye = np.linspace(yr[0], yr[1], ny + 1)
+    a, b = owner[:, :-1], owner[:, 1:]
+    jj, ii = np.nonzero((a != b) & np.isfinite(a) & np.isfinite(b))  # between columns ii and ii + 1
+    vert = np.stack([np.stack([xe[ii + 1], ye[jj]], axis=1), np.stack([xe[ii + 1], ye[jj + 1]], axis=1)], axis=1)
+    a, b = owner[:-1, :], owner[1:, :]
+    jj, ii = np.nonzero((a != b) & np.isfinite(a) & np.isfinite(b))  # between rows jj and jj + 1
+    horiz = np.stack([np.stack([xe[ii], ye[jj + 1]], axis=1), np.stack([xe[ii + 1], ye[jj + 1]], axis=1)], axis=1)
+    return LineCollection(list(np.concatenate([vert, horiz])), colors="k", linewidths=0.6, zorder=0.5)
+
+
+def draw_topview(ax: Any, result: PlanResult, seen: set[str]) -> list[Any]:
+    """The top view into ``ax``: the site, the final cells, the trajectories, start and end
+    (agent ids beside the end); returns the cells' legend proxies."""
     m = result.mission
-    fence = m.geofence_box()
-    aspect = (max(m.domain.max[1], fence.max[1]) - min(m.domain.min[1], fence.min[1])) / max(
-        1e-9, max(m.domain.max[0], fence.max[0]) - min(m.domain.min[0], fence.min[0]))
-    fig, ax = plt.subplots(figsize=(9.6, float(np.clip(6.2 * aspect + 1.0, 3.6, 8.0))), dpi=110)
-    seen: set[str] = set()
     h = result.run.history
     ids = [a.id for a in m.agent_list()]
     final = h[-1]
@@ -198,8 +221,23 @@ def fig_topview(result: PlanResult) -> Any:
     tag(ax.scatter(final[:, 0], final[:, 1], s=30, color="r", marker="^", zorder=3), "end", "end (agent id beside it)", seen)
     for i, aid in enumerate(ids):
         ax.annotate(str(aid), (final[i, 0], final[i, 1]), xytext=(3, 3), textcoords="offset points", fontsize=7)
+    return proxies
+
+
+def fig_topview(result: PlanResult) -> Any:
+    """Top view: the site (field, geofence, obstacles, weighted and capped areas), the final
+    positions with their ids and cells, the trajectories."""
+    plt = style.plt()
+    m = result.mission
+    fence = m.geofence_box()
+    aspect = (max(m.domain.max[1], fence.max[1]) - min(m.domain.min[1], fence.min[1])) / max(
+        1e-9, max(m.domain.max[0], fence.max[0]) - min(m.domain.min[0], fence.min[0]))
+    fig, ax = plt.subplots(figsize=(9.6, float(np.clip(6.2 * aspect + 1.0, 3.6, 8.0))), dpi=110)
+    seen: set[str] = set()
+    proxies = draw_topview(ax, result, seen)
     ratio = result.metrics.get("j_ratio")
-    ax.set_title(f"{m.display_name}: top view, Voronoi cells (J/J_opt = {ratio:.4f})")
+    kind = "geodesic cells" if m.metric == "geodesic" else "Voronoi cells"
+    ax.set_title(f"{m.display_name}: top view, {kind} (J/J_opt = {ratio:.4f})")
     ax.legend(handles=style.handles(ax) + proxies, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     return fig
 

@@ -8,7 +8,7 @@ import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from mbc_gcs.geodesic import PlanarGeodesic, segments_free
+from mbc_gcs.geodesic import BoxGeodesic, segments_free
 
 WALL = [((47.0, -1.0), (53.0, 18.0)), ((47.0, 22.0), (53.0, 41.0))]  # a wall across x = 50, gap y 18-22
 FIELD = ((0.0, 0.0), (100.0, 40.0))
@@ -24,14 +24,14 @@ def cells(lo: tuple[float, float], hi: tuple[float, float], h: float) -> np.ndar
 
 def test_without_obstacles_it_is_the_straight_line() -> None:
     pts = cells(*FIELD, 2.0)
-    g = PlanarGeodesic([], pts, bounds=FIELD)
+    g = BoxGeodesic([], pts, bounds=FIELD)
     x = np.array([12.3, 7.7])
     np.testing.assert_allclose(g.distance(x), np.linalg.norm(pts - x, axis=1), rtol=0, atol=1e-12)
 
 
 def test_the_way_through_the_gap_bends_at_its_corners() -> None:
     pts = cells(*FIELD, 1.0)
-    g = PlanarGeodesic(WALL, pts, bounds=FIELD)
+    g = BoxGeodesic(WALL, pts, bounds=FIELD)
     assert len(g.corners) == 4  # the wall's ends at the field's edges have no way round
     x = np.array([20.0, 5.0])
     q = np.array([80.5, 5.5])
@@ -65,10 +65,10 @@ def _grid_dijkstra(free_fn, lo, hi, h, source):  # type: ignore[no-untyped-def]
 
 @pytest.mark.parametrize("boxes,field", [(WALL, FIELD), (U, U_FIELD)], ids=["wall", "u-building"])
 def test_it_agrees_with_scipy_dijkstra_on_a_fine_grid(boxes, field) -> None:  # type: ignore[no-untyped-def]
-    g0 = PlanarGeodesic(boxes, np.zeros((0, 2)), bounds=field)
+    g0 = BoxGeodesic(boxes, np.zeros((0, 2)), bounds=field)
     start = np.array([50.0, 80.0]) if boxes is U else np.array([20.0, 5.0])
     pts, src, ref = _grid_dijkstra(g0.free, *field, 0.5, start)
-    g = PlanarGeodesic(boxes, pts, bounds=field)
+    g = BoxGeodesic(boxes, pts, bounds=field)
     d = g.distance(src)
     reached = np.isfinite(ref)
     assert reached.mean() > 0.8
@@ -84,7 +84,7 @@ def test_it_agrees_with_scipy_dijkstra_on_a_fine_grid(boxes, field) -> None:  # 
 
 def test_the_anchor_form_gives_the_distance_near_the_agent() -> None:
     pts = cells(*FIELD, 1.0)
-    g = PlanarGeodesic(WALL, pts, bounds=FIELD)
+    g = BoxGeodesic(WALL, pts, bounds=FIELD)
     x = np.array([20.0, 5.0])
     anchor, rest = g.anchors(x)
     ok = np.isfinite(rest)  # the cells inside the wall are reached by no path
@@ -100,7 +100,7 @@ def test_the_anchor_form_gives_the_distance_near_the_agent() -> None:
 def test_a_closed_courtyard_cannot_be_reached() -> None:
     ring = [((20.0, 20.0), (60.0, 24.0)), ((20.0, 56.0), (60.0, 60.0)), ((20.0, 24.0), (24.0, 56.0)), ((56.0, 24.0), (60.0, 56.0))]
     pts = cells((0.0, 0.0), (80.0, 80.0), 2.0)
-    g = PlanarGeodesic(ring, pts, bounds=((0.0, 0.0), (80.0, 80.0)))
+    g = BoxGeodesic(ring, pts, bounds=((0.0, 0.0), (80.0, 80.0)))
     d = g.distance(np.array([5.0, 5.0]))
     inside = np.all((pts > 24.0) & (pts < 56.0), axis=1)
     assert np.all(np.isinf(d[inside])) and np.all(np.isfinite(d[~inside & g.free(pts)]))
@@ -189,16 +189,75 @@ def test_the_metric_is_geodesic_where_an_obstacle_reaches_the_flight_altitude() 
         assert isinstance(build_grid(m), GeodesicGrid) == (metric == "geodesic"), name
 
 
-def test_geodesic_coverage_of_a_volume_is_refused_with_a_clear_line() -> None:
-    from conftest import make_mission, thesis_raw
+def test_in_space_the_way_goes_over_a_low_wall_within_a_fraction_of_the_node_spacing() -> None:
+    from scipy.optimize import minimize
 
-    from mbc_gcs.mission import MissionError
+    from mbc_gcs.geodesic import box_nodes
 
+    # a wall across the whole field (grown: x 27-33, y -1-41, z up to 16): the only way is over it
+    wall = [((27.0, -1.0, -1.0), (33.0, 41.0, 16.0))]
+    lo, hi = (0.0, 0.0, 0.0), (60.0, 40.0, 30.0)
+    pts = np.stack(np.meshgrid(np.arange(1.0, 60, 2), np.arange(1.0, 40, 2), np.arange(1.0, 30, 2), indexing="ij"), -1).reshape(-1, 3)
+    g = BoxGeodesic(wall, pts, bounds=(lo, hi), spacing=2.0)
+    assert len(box_nodes(np.array(wall[0][0]), np.array(wall[0][1]), 2.0)) == 8 + 4 * (8 + 8 + 2)
+    assert np.all(g.corners[:, 2] > 16.0 - 1e-5) and len(g.corners) == 16  # only the top edges inside the field
+    x = np.array([10.0, 12.0, 5.0])
+    d = g.distance(x)
+    for q in (np.array([45.0, 31.0, 3.0]), np.array([55.0, 5.0, 25.0]), np.array([35.0, 20.0, 1.0])):
+        k = int(np.argmin(np.linalg.norm(pts - q, axis=1)))
+        p = pts[k]
+
+        def over(y: np.ndarray, p: np.ndarray = p) -> float:  # up to the near top edge, across, down
+            a, b = np.array([27.0, y[0], 16.0]), np.array([33.0, y[1], 16.0])
+            return float(np.linalg.norm(a - x) + np.linalg.norm(b - a) + np.linalg.norm(p - b))
+
+        def near(y: np.ndarray, p: np.ndarray = p) -> float:  # over the near edge, then straight (a cell above the top)
+            a = np.array([27.0, y[0], 16.0])
+            return float(np.linalg.norm(a - x) + np.linalg.norm(p - a))
+
+        exact = minimize(over, x0=[20.0, 20.0], bounds=[(0.0, 40.0)] * 2, method="L-BFGS-B").fun
+        r = minimize(near, x0=[20.0], bounds=[(0.0, 40.0)], method="L-BFGS-B")
+        if segments_free(np.array([27.0 - 1e-6, r.x[0], 16.0 + 1e-6]), p[None, :], wall)[0]:
+            exact = min(exact, r.fun)
+        assert exact - 1e-6 <= d[k] <= exact * 1.01  # never shorter, within 1 %
+    # a cell x sees: the straight line
+    k = int(np.argmin(np.linalg.norm(pts - np.array([20.0, 30.0, 25.0]), axis=1)))
+    assert d[k] == pytest.approx(np.linalg.norm(pts[k] - x), abs=1e-12)
+
+
+def test_a_volume_with_obstacles_is_geodesic_by_default_and_a_too_large_one_is_refused_with_a_clear_line() -> None:
+    from conftest import MISSIONS, make_mission, thesis_raw
+
+    from mbc_gcs.mission import MissionError, load_mission
+
+    m = load_mission(MISSIONS / "wall-volume.yaml")
+    assert m.altitude.policy == "free" and m.metric == "geodesic" and m.relocation
+    assert load_mission(MISSIONS / "volume.yaml").metric == "euclidean"  # no obstacle
     raw = thesis_raw(4, metric="geodesic")
     raw["altitude"] = {"policy": "free"}
+    raw["controller"]["grid_m"] = 2.0  # 1 million cells of a 200 m cube
+    raw["obstacles"] = [{"name": f"b{i}", "min": [20 + 40 * i, 50, 0], "max": [40 + 40 * i, 150, 60]} for i in range(4)]
     with pytest.raises(MissionError) as err:
         make_mission(raw)
-    assert any(p.startswith("controller.metric: geodesic is planar") for p in err.value.problems)
+    assert any(p.startswith("controller.metric: geodesic would keep") and "raise controller.grid_m" in p
+               for p in err.value.problems)
+    raw["controller"]["metric"] = "auto"  # auto falls back to straight lines there
+    assert make_mission(raw).metric == "euclidean"
+
+
+def test_mbc_covers_a_volume_over_a_wall_it_cannot_go_round() -> None:
+    from conftest import MISSIONS
+
+    from mbc_gcs.mission import derive, load_mission
+    from mbc_gcs.planner import run_plan
+
+    m = derive(load_mission(MISSIONS / "wall-volume.yaml"), {"controller.iterations": 200})
+    res = run_plan(m, seed=0, reference=False)
+    final = res.run.history[-1]
+    assert np.count_nonzero(final[:, 0] > 33.0) >= 3  # over the wall to the weighted side
+    mt = res.metrics
+    assert mt["obstacle_violations"] == 0 and mt["separation_violations"] == 0 and mt["geofence_violations"] == 0
+    assert mt["j_ratio"] <= 1.05  # straight-line MBC: 3.4 in its own metric, agents against the wall
 
 
 def test_mbc_goes_through_the_gap_in_the_wall() -> None:

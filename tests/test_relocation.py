@@ -9,7 +9,7 @@ import pytest
 from conftest import MISSIONS
 
 from mbc_gcs.engine import Engine, build_grid, build_safety
-from mbc_gcs.geodesic import PlanarGeodesic
+from mbc_gcs.geodesic import BoxGeodesic
 from mbc_gcs.mission import derive, load_mission
 from mbc_gcs.relocation import donor_costs, propose
 
@@ -24,14 +24,14 @@ def wall_gap():  # type: ignore[no-untyped-def]
 
 
 def test_the_route_bends_at_the_gap_corners_and_none_leads_into_a_closed_yard() -> None:
-    g = PlanarGeodesic(WALL, np.zeros((0, 2)), bounds=((0.0, 0.0), (100.0, 40.0)))
+    g = BoxGeodesic(WALL, np.zeros((0, 2)), bounds=((0.0, 0.0), (100.0, 40.0)))
     way = g.route([20.0, 5.0], [80.0, 5.0])
     assert way is not None
     np.testing.assert_allclose(way, [[47.0, 18.0], [53.0, 18.0], [80.0, 5.0]], atol=1e-5)
     straight = g.route([20.0, 5.0], [30.0, 35.0])
     assert straight is not None and straight.shape == (1, 2)
     yard = [((10.0, 10.0), (30.0, 12.0)), ((10.0, 28.0), (30.0, 30.0)), ((10.0, 12.0), (12.0, 28.0)), ((28.0, 12.0), (30.0, 28.0))]
-    g2 = PlanarGeodesic(yard, np.zeros((0, 2)), bounds=((0.0, 0.0), (40.0, 40.0)))
+    g2 = BoxGeodesic(yard, np.zeros((0, 2)), bounds=((0.0, 0.0), (40.0, 40.0)))
     assert g2.route([5.0, 5.0], [20.0, 20.0]) is None
 
 

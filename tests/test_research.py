@@ -141,8 +141,8 @@ def test_trajectories_csv_holds_every_step_of_the_plan_and_the_summary_its_final
 
 # -- compare --mission --------------------------------------------------------------------------
 def test_compare_on_a_mission_makes_one_table_and_one_plot(tmp_path: Path) -> None:
-    # The case: 6 agents, a tower and a weighted corner, BC, PBC and MBC over 3 seeds.
-    proc = _cli("compare", "--mission", str(MISSIONS / "tower.yaml"), "--variants", "bc", "pbc", "mbc", "--seeds", "3",
+    # The case: 6 agents, a tower and a weighted corner, BC, PBC and MBC over 5 seeds.
+    proc = _cli("compare", "--mission", str(MISSIONS / "tower.yaml"), "--variants", "bc", "pbc", "mbc", "--seeds", "5",
                 "--out", str(tmp_path / "cmp"))
     assert proc.returncode == 0, proc.stderr
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("| ")]
@@ -150,11 +150,12 @@ def test_compare_on_a_mission_makes_one_table_and_one_plot(tmp_path: Path) -> No
     data = json.loads((tmp_path / "cmp" / "compare.json").read_text())
     assert [r["variant"] for r in data["rows"]] == ["bc", "pbc", "mbc"]
     for r in data["rows"]:
-        assert r["seeds"] == 3 and len(r["runs"]) == 3 and len(r["j_ratio_series"][0]) == 301
+        assert r["seeds"] == 5 and len(r["runs"]) == 5 and len(r["j_ratio_series"][0]) == 301
         assert r["violations"] == 0 and r["warnings"] == 0
         # every variant moves and ends where docs/missions.md says: PBC and MBC within 5 % on every
-        # seed, BC (one noisy probe per two iterations) in median and on two of the three
-        assert r["j_ratio"] < 1.05 and r["reached_5pct"] >= (2 if r["variant"] == "bc" else 3), r["variant"]
+        # seed, BC (one noisy probe per two iterations, still descending at 300 iterations on some
+        # seeds: 2 of 10 end near 1.14) in median and on most seeds
+        assert r["j_ratio"] < 1.05 and r["reached_5pct"] >= (3 if r["variant"] == "bc" else 5), r["variant"]
         assert r["variant"] == "bc" or r["j_ratio_max"] < 1.05
         assert r["tuning"]["deadband_m"]["from"] == "variant default"
     by = {r["variant"]: r for r in data["rows"]}
