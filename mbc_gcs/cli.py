@@ -245,6 +245,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
         con = Console()
         con.print(metrics_table(summ))
+        for line in relocation_lines(summ.get("relocations", [])):
+            con.print(line, highlight=False, soft_wrap=True)
         con.print(f"wrote {', '.join(str(p) for p in written)}")
     unsafe = summ["separation_violations"] or summ["obstacle_violations"] or summ["geofence_violations"]
     if unsafe:
@@ -269,6 +271,18 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 def _count(n: int, what: str, plural: str | None = None) -> str:
     return f"{n} {what if n == 1 else plural or what + 's'}"
+
+
+def relocation_lines(moves: list[dict[str, Any]]) -> list[str]:
+    """One line per relocation of a plan's summary: when, who, from where to where, how far."""
+    out = []
+    for r in moves:
+        a = ", ".join(f"{v:.1f}" for v in r["from"])
+        b = ", ".join(f"{v:.1f}" for v in r["to"])
+        gain = 100.0 * (1.0 - r["j_polished_after"] / r["j_polished_before"]) if r["j_polished_before"] else 0.0
+        out.append(f"relocation at iteration {r['iteration']}: agent {r['id']} ({a}) -> ({b}) along {r['way_m']:.0f} m, "
+                   f"polished J {gain:.1f} % lower")
+    return out
 
 
 def describe_mission(m: Any) -> str:

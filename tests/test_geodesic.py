@@ -260,18 +260,25 @@ def test_mbc_covers_a_volume_over_a_wall_it_cannot_go_round() -> None:
     assert mt["j_ratio"] <= 1.05  # straight-line MBC: 3.4 in its own metric, agents against the wall
 
 
-def test_mbc_goes_through_the_gap_in_the_wall() -> None:
+def test_mbc_goes_through_the_gap_in_the_wall(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import json
+    import subprocess
+    import sys
+
     from conftest import MISSIONS
 
-    from mbc_gcs.mission import load_mission
-    from mbc_gcs.planner import run_plan
-
-    res = run_plan(load_mission(MISSIONS / "wall-gap.yaml"), reference=False)
-    final = res.run.history[-1]
+    # as a user plans it: the relocation is printed, summary.json lists it
+    proc = subprocess.run([sys.executable, "-m", "mbc_gcs", "plan", str(MISSIONS / "wall-gap.yaml"), "--no-plots",
+                           "--no-reference", "--out", str(tmp_path / "plan")], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    summ = json.loads((tmp_path / "plan" / "summary.json").read_text())
+    final = np.array(list(summ["final_positions_enu"].values()))
     assert np.count_nonzero(final[:, 0] > 53.0) == 4  # the optimum's split: four on the weighted side
-    m = res.metrics
-    assert m["obstacle_violations"] == 0 and m["separation_violations"] == 0 and m["geofence_violations"] == 0
+    assert summ["obstacle_violations"] == 0 and summ["separation_violations"] == 0 and summ["geofence_violations"] == 0
     # straight-line MBC ends 13.7 times the geodesic optimum here, geodesic MBC without relocation
     # 1.22 (three agents on each side; bench/geodesic.py)
-    assert m["j_ratio"] <= 1.05
-    assert res.run.relocations
+    assert summ["j_ratio"] <= 1.05
+    assert summ["relocation"] is True and summ["relocations"]
+    first = summ["relocations"][0]
+    assert first["from"][0] < 47.0 < 53.0 < first["to"][0] and first["j_polished_after"] < first["j_polished_before"]
+    assert f"relocation at iteration {first['iteration']}: agent {first['id']} (" in proc.stdout
