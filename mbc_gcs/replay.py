@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from .console import fmt
+from .flight.options import GCS_SYSID
 from .link import MAVLINK_V2, frame_size
 from .mission import Mission, MissionError, load_mission
 from .protocol import mavlink
@@ -99,11 +100,19 @@ def _read_records(path: Path, log: FlightLog) -> None:
             log.start = rec
             continue
         if kind == "final":
+            try:
+                f = np.asarray(rec["measured_enu"], dtype=float)
+                list(rec["active"])
+                if f.ndim != 2 or f.shape[1] != 3 or (n_agents is not None and f.shape[0] != n_agents):
+                    raise ValueError("shape")
+            except (KeyError, TypeError, ValueError):
+                log.problems.append(f"iterations.jsonl: line {k} is not a valid final record; ignored")
+                continue
             log.final = rec
             continue
         try:
             m, c = np.asarray(rec["measured_enu"], dtype=float), np.asarray(rec["commanded_enu"], dtype=float)
-            int(rec["iteration"]), float(rec["t"]), list(rec["active"])
+            int(rec["iteration"]), float(rec["t"]), list(rec["active"]), float(rec["j"]), float(rec["j_alt"])
             if m.ndim != 2 or m.shape[1] != 3 or c.shape != m.shape or (n_agents is not None and m.shape[0] != n_agents):
                 raise ValueError("shape")
         except (KeyError, TypeError, ValueError):
@@ -269,7 +278,7 @@ def scan_tlog(path: str | Path, decode: set[int] | frozenset[int] = _EVENT_IDS) 
     return {"packets_by_sysid": counts, "messages": decoded, "bad_frames": bad, "t0": t0, "t1": t1, "bytes": len(data)}
 
 
-def tlog_events(scan: dict[str, Any], gcs_sysid: int = 255) -> list[dict[str, Any]]:
+def tlog_events(scan: dict[str, Any], gcs_sysid: int = GCS_SYSID) -> list[dict[str, Any]]:
     """Mode and arming changes and warnings per vehicle from a tlog scan (seconds from its start)."""
     from .telemetry import mode_name
 
@@ -581,7 +590,7 @@ def report_figures(log: FlightLog, rep: dict[str, Any]) -> list[tuple[str, Any]]
 
 # -- re-broadcast and re-fly -----------------------------------------------------------------------
 async def rebroadcast(tlog: str | Path, url: str, speed: float = 1.0, start_s: float | None = None,
-                      end_s: float | None = None, include_gcs: bool = False, gcs_sysid: int = 255,
+                      end_s: float | None = None, include_gcs: bool = False, gcs_sysid: int = GCS_SYSID,
                       progress: Any = None) -> int:
     """Send a tlog's packets to ``url`` as live MAVLink at the recorded pace times ``speed``.
 
@@ -627,7 +636,7 @@ async def rebroadcast(tlog: str | Path, url: str, speed: float = 1.0, start_s: f
 
 
 def refly(log: FlightLog, wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0), rate_hz: float = 100.0,
-          gcs_sysid: int = 255, model: dict[str, float] | None = None) -> dict[str, Any]:
+          gcs_sysid: int = GCS_SYSID, model: dict[str, float] | None = None) -> dict[str, Any]:
     """Drive the simulator's vehicle model with the set-points recorded in the tlog and compare
     its trajectories with the recorded LOCAL_POSITION_NED.
 
@@ -786,7 +795,7 @@ REPORT_ROWS = (
 """The metrics ``replay`` prints: (label with units, key)."""
 
 
-def tlog_table(tl: dict[str, Any], ids: list[int], gcs_sysid: int = 255) -> Any:
+def tlog_table(tl: dict[str, Any], ids: list[int], gcs_sysid: int = GCS_SYSID) -> Any:
     """flight.tlog's packet counts as a table: one row per MAVLink system id, who it is."""
     from rich.table import Table
 

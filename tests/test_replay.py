@@ -147,6 +147,23 @@ def test_a_truncated_and_corrupted_log_reports_what_is_there(flown: Path, tmp_pa
     assert proc.returncode == 2 and "not a flight log" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_records_with_wrong_fields_are_skipped_and_a_bad_final_record_ignored(flown: Path, tmp_path: Path) -> None:
+    cut = _copy(flown, tmp_path)
+    recs = [json.loads(line) for line in (cut / "iterations.jsonl").read_text().splitlines()]
+    its = [k for k, r in enumerate(recs) if r.get("kind", "iteration") == "iteration"]
+    recs[its[3]]["j"] = [1.0, 2.0]  # a list where a number belongs
+    recs[its[4]]["j_alt"] = None
+    fin = next(k for k, r in enumerate(recs) if r.get("kind") == "final")
+    recs[fin]["measured_enu"] = [[1.0, 2.0]] * 4  # positions with two coordinates
+    (cut / "iterations.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    log = load_log(cut)
+    assert len(log.records) == len(its) - 2 and log.final is None
+    assert any(f"line {its[3] + 1} is not a valid iteration record" in p for p in log.problems)
+    assert any("not a valid final record; ignored" in p for p in log.problems)
+    proc = _cli("replay", str(cut), "--no-plots")
+    assert proc.returncode == 0 and "Traceback" not in proc.stdout + proc.stderr
+
+
 def test_replay_writes_trajectories_csv_from_iterations_jsonl(flown: Path, tmp_path: Path) -> None:
     import csv
 
