@@ -50,6 +50,9 @@ RELOCATION_WINDOW = 20
 """Iterations over which J must have dropped less than RELOCATION_STALL before a relocation check."""
 RELOCATION_STALL = 0.01
 """Relative drop of J over RELOCATION_WINDOW below which J counts as stalled."""
+RELOCATION_SETTLE_SHARE = 0.5
+"""A move needs this share of the iterations the controller first took to settle, left after its way
+(a team settles again faster than from its start: only the moved agent's neighbours re-adjust)."""
 RELOCATION_BACKOFF_MAX = 8
 """A check that finds no move waits RELOCATION_WINDOW x 2^k iterations, k up to this."""
 
@@ -542,7 +545,8 @@ class Engine:
         if self._settle_t is None:
             self._settle_t = t  # how long this controller takes to settle, from its start
         left = self.horizon - t
-        if left < self._settle_t:
+        settle = RELOCATION_SETTLE_SHARE * self._settle_t
+        if left < settle:
             return  # no time to settle again after a move
         from .relocation import propose
 
@@ -557,7 +561,7 @@ class Engine:
         if way is not None:
             length = float(np.sum(np.linalg.norm(np.diff(np.vstack([xc[move.agent][None, :], way]), axis=0), axis=1)))
         cap = self.mission.controller.step_cap_m
-        if left < self._settle_t + 2.0 * length / cap:
+        if left < settle + 2.0 * length / cap:
             return  # the way there and the settling would not fit in the iterations left
         self._fails = 0
         self.transit[i] = Transit(target=move.target, started=t + 1, deadline=t + 1 + int(np.ceil(3.0 * length / cap)) + RELOCATION_WINDOW)
