@@ -98,8 +98,9 @@ async def test_heartbeat_and_setpoints_go_out_only_while_the_controller_beats(tm
 
 async def test_a_vehicle_that_follows_late_is_reported_lagging(tmp_path: Path) -> None:
     m = load_mission(_mission(tmp_path, 60))
-    # 0.2 wall s each way at 25x: its set-points arrive 5 mission s late, its telemetry too
-    opts = FlightOptions(dry_run=True, speedup=25, logs=tmp_path / "logs", sim_faults={2: Faults(latency_s=0.2)})
+    # 0.4 wall s each way at 25x: its set-points arrive 10 mission s late, its telemetry too (at
+    # 0.2 s a loaded machine, whose iterations then take longer than 40 ms, once saw too little lag)
+    opts = FlightOptions(dry_run=True, speedup=25, logs=tmp_path / "logs", sim_faults={2: Faults(latency_s=0.4)})
     summary, _ = await fly(m, opts)
     assert summary["lagging"] == [3]
     assert summary["landed_all"] and summary["lost"] == []
