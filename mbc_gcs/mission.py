@@ -243,7 +243,7 @@ class AnnealSpec(_Model):
 
 
 GEODESIC_SIZE_LIMIT = 60_000_000
-"""Most (node, cell) distances the geodesic metric may keep (8 bytes each: about 0.5 GiB)."""
+"""Most distances (node to cell, node to node) the geodesic metric may keep (8 bytes each: about 0.5 GiB)."""
 
 VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
     "mbc": {"deadband_m": 0.1, "smoothing": 0.0, "anneal": {}, "gains": {"step_gain": 1.0, "c0": 0.05, "A": 200.0}},
@@ -492,8 +492,8 @@ class Mission(_Model):
         return [o for o in self.obstacles if o.max[2] >= self.altitude.target_m]
 
     def geodesic_size(self) -> int:
-        """How many (node, cell) distances the geodesic metric would keep: its memory is 8 bytes
-        each (in space, nodes along every edge of every blocking obstacle)."""
+        """How many distances the geodesic metric would keep, node to cell and node to node: its
+        memory is 8 bytes each (in space, nodes along every edge of every blocking obstacle)."""
         cells = 1
         dims = 2 if self.altitude.policy == "target" else 3
         g = self.safety.obstacle_margin_m
@@ -508,7 +508,7 @@ class Mission(_Model):
             for k in range(3):
                 edge = o.max[k] - o.min[k] + 2 * g
                 nodes += 4 * max(0, min(8, int(math.ceil(edge / self.controller.grid_m)) - 1))
-        return nodes * cells
+        return nodes * (cells + nodes)
 
     @property
     def metric(self) -> str:
@@ -628,9 +628,10 @@ def _semantic_problems(m: Mission) -> list[str]:
     """Checks that need the whole mission: geometry, ids, starts, caps."""
     p: list[str] = []
     if m.controller.metric == "geodesic" and m.geodesic_size() > GEODESIC_SIZE_LIMIT:
-        p.append(f"controller.metric: geodesic would keep {m.geodesic_size() / 1e6:.0f} million node-to-cell distances "
-                 f"({m.geodesic_size() * 8 / 2**30:.1f} GiB; the limit is {GEODESIC_SIZE_LIMIT / 1e6:.0f} million): raise "
-                 "controller.grid_m, or use euclidean")
+        size = m.geodesic_size()
+        p.append(f"controller.metric: geodesic would keep {size / 1e6:.0f} million distances, node to cell and node to node "
+                 f"({size * 8 / 2**30:.1f} GiB; the limit is {GEODESIC_SIZE_LIMIT / 1e6:.0f} million): raise "
+                 "controller.grid_m, use fewer obstacles, or use euclidean")
 
     def box_ok(path: str, b: BoxSpec | AoiCap) -> bool:
         bad = [i for i in range(len(b.min)) if not b.min[i] < b.max[i]]
