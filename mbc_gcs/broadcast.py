@@ -64,7 +64,7 @@ MAX_PENDING = 4
 
 _BODY_HEAD = struct.Struct("<ddH")  # a, c, K
 _OVERRIDE = struct.Struct("<BBddd")  # agent id, kind, target x, y, z (mission ENU) [m]
-_REPORT = struct.Struct("<BIBBdddddd")  # version, iteration, agent id, status, target x y z, step x y z
+_REPORT = struct.Struct("<BIBB9d")  # version, iteration, agent id, status, position used, target, step (x y z each)
 
 OVERRIDE_SAFETY = 1
 """The safety filter changed this agent's target."""
@@ -116,8 +116,12 @@ class Report:
     agent_id: int
     status: int
     """:data:`REPORT_APPLIED` or :data:`REPORT_HOLDING`."""
+    position_enu: tuple[float, float, float]
+    """The position the agent computed its step from [m, mission ENU] (its own measurement)."""
     target_enu: tuple[float, float, float]
+    """The position it commanded [m, mission ENU]."""
     step_enu: tuple[float, float, float]
+    """The step it applied [m]."""
 
 
 def _finite(values: Iterable[float], what: str) -> None:
@@ -215,8 +219,8 @@ def encode_report(r: Report) -> bytes:
     """An agent's report as one TUNNEL payload."""
     if not 0 <= r.iteration < 2**32 or not 1 <= r.agent_id <= 255 or r.status not in (REPORT_APPLIED, REPORT_HOLDING):
         raise BroadcastError("a report needs an iteration, an agent id 1-255 and a known status")
-    _finite((*r.target_enu, *r.step_enu), "a report's target or step")
-    return _REPORT.pack(VERSION, r.iteration, r.agent_id, r.status, *r.target_enu, *r.step_enu)
+    _finite((*r.position_enu, *r.target_enu, *r.step_enu), "a report's position, target or step")
+    return _REPORT.pack(VERSION, r.iteration, r.agent_id, r.status, *r.position_enu, *r.target_enu, *r.step_enu)
 
 
 def decode_report(payload: bytes) -> Report:
@@ -228,9 +232,10 @@ def decode_report(payload: bytes) -> Report:
         raise BroadcastError(f"report version {version}, expected {VERSION}")
     if aid == 0 or status not in (REPORT_APPLIED, REPORT_HOLDING):
         raise BroadcastError(f"report from agent {aid} with status {status}: invalid")
-    _finite(vals, "a report's target or step")
-    tx, ty, tz, sx, sy, sz = vals
-    return Report(iteration=it, agent_id=aid, status=status, target_enu=(tx, ty, tz), step_enu=(sx, sy, sz))
+    _finite(vals, "a report's position, target or step")
+    px, py, pz, tx, ty, tz, sx, sy, sz = vals
+    return Report(iteration=it, agent_id=aid, status=status, position_enu=(px, py, pz), target_enu=(tx, ty, tz),
+                  step_enu=(sx, sy, sz))
 
 
 def report_message(r: Report, target_system: int = 0) -> MessageSpec:

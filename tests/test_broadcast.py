@@ -88,8 +88,8 @@ def test_the_sizes_are_those_docs_broadcast_md_gives() -> None:
     assert (len(encode_body(b64)), len(frames(b64))) == (534, 5)
     one = Broadcast(1, 1.0, 1.0, (0.0,) * 64, frozenset(range(1, 10)), (Override(2, OVERRIDE_SAFETY, (0.0, 0.0, 0.0)),))
     assert len(encode_body(one)) == 534 + 26
-    r = Report(1, 1, REPORT_APPLIED, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
-    assert len(report_message(r)[1]["payload"]) == 128 and report_message(r)[1]["payload_length"] == 55
+    r = Report(1, 1, REPORT_APPLIED, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    assert len(report_message(r)[1]["payload"]) == 128 and report_message(r)[1]["payload_length"] == 79
 
 
 def test_stale_partial_and_mixed_broadcasts_are_refused() -> None:
@@ -164,7 +164,8 @@ def test_numbers_that_are_not_finite_are_refused_both_ways() -> None:
 
 
 def test_a_report_round_trips_through_the_codec_and_garbage_is_refused() -> None:
-    r = Report(iteration=41, agent_id=7, status=REPORT_APPLIED, target_enu=(1.5, -2.25, 20.0), step_enu=(0.1, 0.2, -0.3))
+    r = Report(iteration=41, agent_id=7, status=REPORT_APPLIED, position_enu=(1.4, -2.45, 20.3), target_enu=(1.5, -2.25, 20.0),
+               step_enu=(0.1, 0.2, -0.3))
     ((ptype, payload),) = over_the_wire([report_message(r)])
     assert ptype == REPORT_PAYLOAD_TYPE and decode_report(payload) == r
     for bad in (payload[:-1], b"\x02" + payload[1:], payload[:5] + b"\x00" + payload[6:]):
