@@ -32,13 +32,16 @@ from .safety import SafetyFilter, SafetyReport
 
 __all__ = (
     "Engine",
+    "SignSource",
     "StepResult",
     "altitude_targets",
     "build_grid",
     "build_safety",
+    "combine_step",
     "gain_a",
     "gain_c",
     "lambda_weights",
+    "smooth_step",
 )
 
 FloatArray = NDArray[np.float64]
@@ -203,11 +206,70 @@ class StepResult:
     active: NDArray[np.intp]
     """Indices of the agents the step ran over."""
     events: list[str] = field(default_factory=list)
+    local_targets: FloatArray | None = None
+    """What each agent's own computation gives from this iteration's broadcast [m, ENU], shape
+    (N, 3): the targets before the ground station's relocation, free way and safety filter."""
 
     @property
     def j_total(self) -> float:
         """J plus the altitude term [m^2]: what convergence is measured on."""
         return self.j + self.j_alt
+
+
+class SignSource:
+    """The perturbation signs of a run: K and the codes from the mission and the team's size, one
+    draw per iteration from the run's seed, for every agent at once. The engine holds one; in
+    broadcast mode each agent holds its own, built the same way, and takes its own row of the
+    same draws (docs/broadcast.md).
+
+    Args:
+        mission: the validated mission.
+        variant: the controller variant (PBC and BC probe with one sign vector, K = 1).
+        n: agents in the team (every agent, active or not).
+        nc: coordinates the controller moves (2 or 3).
+        seed: the run's seed.
+    """
+
+    def __init__(self, mission: Mission, variant: str, n: int, nc: int, seed: int) -> None:
+        c = mission.controller
+        self.n, self.nc = n, nc
+        self.k = 1 if variant in ("pbc", "bc") else c.K
+        """Virtual steps per iteration."""
+        self.hadamard: FloatArray | None = None
+        self.foldover = c.perturbation == "foldover"
+        self.kind = "rademacher" if variant in ("mbc", "pbc", "bc") else "none"
+        """The signs used: foldover, hadamard or rademacher (the fallback); none for Lloyd."""
+        if variant == "mbc" and c.perturbation in ("hadamard", "foldover"):
+            order = 1
+            # one column per agent coordinate, column 0 excluded
+            want = n * nc + 1 if self.foldover else max(self.k, n * nc + 1)
+            while order < want:
+                order *= 2
+            if order <= c.max_hadamard_k:
+                self.k = 2 * order if self.foldover else order
+                self.hadamard = hadamard(order).astype(float)
+                self.kind = c.perturbation
+        self.rng = np.random.default_rng(seed)
+        self.drawn = 0
+        """Draws made so far (one per iteration that used signs)."""
+
+    def draw(self) -> FloatArray:
+        """The next iteration's signs, shape (K, N, n)."""
+        self.drawn += 1
+        if self.hadamard is not None:
+            h = self.hadamard
+            # Random row order: the chain stays a short random walk (low-sequency columns in
+            # natural order would drift c K / 2 away); random columns and signs per iteration.
+            h = h[self.rng.permutation(h.shape[0])]
+            # Column 0 of a Sylvester matrix is all ones: its chain carries the curvature term
+            # (c / 2) Delta' H Delta straight into the estimate, so it is never used.
+            cols = 1 + self.rng.permutation(h.shape[1] - 1)[: self.n * self.nc]
+            flips = self.rng.integers(0, 2, size=self.n * self.nc).astype(float) * 2.0 - 1.0
+            codes = h[:, cols] * flips
+            if self.foldover:
+                codes = np.stack([codes, -codes], axis=1).reshape(2 * codes.shape[0], -1)
+            return codes.reshape(self.k, self.n, self.nc)
+        return self.rng.integers(0, 2, size=(self.k, self.n, self.nc)).astype(float) * 2.0 - 1.0
 
 
 class Engine:
@@ -249,21 +311,11 @@ class Engine:
         """Coordinates the coverage controller moves (x, y; or x, y, z)."""
         self.grid = grid if grid is not None else build_grid(mission)
         self.safety = build_safety(mission)
-        self.k = 1 if self.variant in ("pbc", "bc") else c.K
-        self._hadamard: FloatArray | None = None
-        self._foldover = c.perturbation == "foldover"
-        self.signs = "rademacher" if self.variant in ("mbc", "pbc", "bc") else "none"
+        self.sign_source = SignSource(mission, self.variant, self.n, self.nc, self.seed)
+        """The run's perturbation signs (a broadcast-mode agent holds the same one)."""
+        self.k = self.sign_source.k
+        self.signs = self.sign_source.kind
         """The signs actually used: foldover, hadamard or rademacher (the fallback)."""
-        if self.variant == "mbc" and c.perturbation in ("hadamard", "foldover"):
-            order = 1
-            # one column per agent coordinate, column 0 excluded
-            want = self.n * self.nc + 1 if self._foldover else max(self.k, self.n * self.nc + 1)
-            while order < want:
-                order *= 2
-            if order <= c.max_hadamard_k:
-                self.k = 2 * order if self._foldover else order
-                self._hadamard = hadamard(order).astype(float)
-                self.signs = c.perturbation
         self.lam = lambda_weights(self.k, c.lambda_.schedule, c.lambda_.rho)
         self.smoothing = c.smoothing if smoothing is None else smoothing
         if self.variant == "lloyd":
@@ -271,7 +323,6 @@ class Engine:
         self.anneal = c.anneal if anneal else None
         self.dom_lo = np.array(mission.domain.min)
         self.dom_hi = np.array(mission.domain.max)
-        self.rng = np.random.default_rng(self.seed)
         self.t = 0
         self.velocity = np.zeros((self.n, self.nc))
         self._goal = np.full((self.n, self.nc), np.nan)
@@ -317,20 +368,7 @@ class Engine:
 
     def draw(self) -> FloatArray:
         """The signs of this iteration, shape (K, N, n) (drawn for every agent)."""
-        if self._hadamard is not None:
-            h = self._hadamard
-            # Random row order: the chain stays a short random walk (low-sequency columns in
-            # natural order would drift c K / 2 away); random columns and signs per iteration.
-            h = h[self.rng.permutation(h.shape[0])]
-            # Column 0 of a Sylvester matrix is all ones: its chain carries the curvature term
-            # (c / 2) Delta' H Delta straight into the estimate, so it is never used.
-            cols = 1 + self.rng.permutation(h.shape[1] - 1)[: self.n * self.nc]
-            flips = self.rng.integers(0, 2, size=self.n * self.nc).astype(float) * 2.0 - 1.0
-            codes = h[:, cols] * flips
-            if self._foldover:
-                codes = np.stack([codes, -codes], axis=1).reshape(2 * codes.shape[0], -1)
-            return codes.reshape(self.k, self.n, self.nc)
-        return self.rng.integers(0, 2, size=(self.k, self.n, self.nc)).astype(float) * 2.0 - 1.0
+        return self.sign_source.draw()
 
     def broadcast(
         self, xc: FloatArray, delta: FloatArray, c: float
@@ -439,6 +477,11 @@ class Engine:
             v[small] = 0.0
             if not probing or t % 2 == 1:
                 self._watch_motion(bool(small.all()), base.centroid - xc, dead, events)
+        # what each agent computes from the broadcast alone (broadcast mode): its own law,
+        # smoothing, dead-band, altitude policy and domain; the ground's changes below (a
+        # relocation, the free way, the safety filter) travel as overrides
+        local = x.copy()
+        local[idx] = np.clip(xa + self._combine(xa, v + probe if probing else v.copy(), zt[idx]), self.dom_lo, self.dom_hi)
         moving = self._transit_steps(idx, xc, v, events)
         if probing:
             probe = np.where(moving[:, None], 0.0, probe)
@@ -484,6 +527,7 @@ class Engine:
             safety=rep,
             active=idx,
             events=events,
+            local_targets=local,
         )
 
     # -- relocation ----------------------------------------------------------------------------
@@ -573,23 +617,11 @@ class Engine:
 
     def _smooth(self, u: FloatArray, idx: NDArray[np.intp], xc: FloatArray, a: float) -> FloatArray:
         """The gradient step after smoothing (controller.smoothing, smoothing_mode)."""
-        s = self.smoothing
-        if s <= 0:
-            return u
-        if self.mission.controller.smoothing_mode == "target" and self.variant != "lloyd":
-            # The goal this step implies: u = -a g_hat is a Lloyd step of size a / (N/2) towards
-            # x - (N/2) g_hat. Average that goal (it moves slowly) instead of the step itself.
-            lloyd = 0.5 * len(idx)
-            implied = xc + u * (lloyd / a)
-            prev = self._goal[idx]
-            fresh = ~np.all(np.isfinite(prev), axis=1)
-            prev[fresh] = implied[fresh]
-            goal = s * prev + (1.0 - s) * implied
+        target_mode = self.mission.controller.smoothing_mode == "target" and self.variant != "lloyd"
+        v, goal = smooth_step(u, xc, self.velocity[idx], self._goal[idx], self.smoothing, target_mode, a, len(idx))
+        if goal is not None:
             self._goal[idx] = goal
-            out: FloatArray = (a / lloyd) * (goal - xc)
-            return out
-        smoothed: FloatArray = s * self.velocity[idx] + (1.0 - s) * u
-        return smoothed
+        return v
 
     def _watch_motion(self, swallowed: bool, to_centroid: FloatArray, dead: float, events: list[str]) -> None:
         """Warn once when the dead-band swallows every step for a window of iterations while the
@@ -609,27 +641,63 @@ class Engine:
 
     def _combine(self, xa: FloatArray, v: FloatArray, zt: FloatArray) -> FloatArray:
         """The 3D step from the coverage step and the altitude policy, under the step cap."""
-        cap = self.mission.controller.step_cap_m
-        out = np.zeros((len(xa), 3))
-        if not self.planar:
-            n = np.sqrt(np.sum(v * v, axis=1))
-            scale = np.where(n > cap, cap / np.maximum(n, 1e-12), 1.0)
-            out[:] = v * scale[:, None]
-            return out
-        dz = self.mission.altitude.gain * (zt - xa[:, 2])
-        if self.mission.altitude.priority == "first":
-            uz = np.clip(dz, -cap, cap)
-            budget = np.sqrt(np.maximum(cap * cap - uz * uz, 0.0))
-            n = np.sqrt(np.sum(v * v, axis=1))
-            scale = np.where(n > budget, budget / np.maximum(n, 1e-12), 1.0)
-            out[:, :2] = v * scale[:, None]
-            out[:, 2] = uz
-        else:
-            w = np.concatenate([v, dz[:, None]], axis=1)
-            n = np.sqrt(np.sum(w * w, axis=1))
-            scale = np.where(n > cap, cap / np.maximum(n, 1e-12), 1.0)
-            out[:] = w * scale[:, None]
+        return combine_step(self.mission, xa, v, zt)
+
+
+def smooth_step(u: FloatArray, xc: FloatArray, velocity: FloatArray, goal: FloatArray, s: float, target_mode: bool,
+                a: float, n_active: int) -> tuple[FloatArray, FloatArray | None]:
+    """The gradient step ``u`` (shape (N, n)) after smoothing, and the new smoothed goals (target
+    mode) or None. Per agent: each row uses only its own position, previous step and goal, so an
+    agent can run it on its own row (broadcast mode).
+
+    Args:
+        u: the controller's steps; xc: the positions they start from [m].
+        velocity: each agent's previous applied step [m]; goal: its smoothed goal (NaN: none yet).
+        s: the smoothing factor (0: none); target_mode: average the goal each step implies.
+        a: the step gain a(t); n_active: agents in the iteration (the Lloyd-step scale N / 2).
+    """
+    if s <= 0:
+        return u, None
+    if target_mode:
+        # The goal this step implies: u = -a g_hat is a Lloyd step of size a / (N/2) towards
+        # x - (N/2) g_hat. Average that goal (it moves slowly) instead of the step itself.
+        lloyd = 0.5 * n_active
+        implied = xc + u * (lloyd / a)
+        prev = np.array(goal, dtype=float)
+        fresh = ~np.all(np.isfinite(prev), axis=1)
+        prev[fresh] = implied[fresh]
+        new_goal = s * prev + (1.0 - s) * implied
+        out: FloatArray = (a / lloyd) * (new_goal - xc)
+        return out, new_goal
+    smoothed: FloatArray = s * velocity + (1.0 - s) * u
+    return smoothed, None
+
+
+def combine_step(mission: Mission, xa: FloatArray, v: FloatArray, zt: FloatArray) -> FloatArray:
+    """The 3D steps (shape (N, 3)) from the coverage steps ``v`` and the altitude policy (the
+    regulator towards ``zt`` under policy target), under the step cap; per agent, from its own
+    position ``xa`` only."""
+    cap = mission.controller.step_cap_m
+    out = np.zeros((len(xa), 3))
+    if mission.altitude.policy != "target":
+        n = np.sqrt(np.sum(v * v, axis=1))
+        scale = np.where(n > cap, cap / np.maximum(n, 1e-12), 1.0)
+        out[:] = v * scale[:, None]
         return out
+    dz = mission.altitude.gain * (zt - xa[:, 2])
+    if mission.altitude.priority == "first":
+        uz = np.clip(dz, -cap, cap)
+        budget = np.sqrt(np.maximum(cap * cap - uz * uz, 0.0))
+        n = np.sqrt(np.sum(v * v, axis=1))
+        scale = np.where(n > budget, budget / np.maximum(n, 1e-12), 1.0)
+        out[:, :2] = v * scale[:, None]
+        out[:, 2] = uz
+    else:
+        w = np.concatenate([v, dz[:, None]], axis=1)
+        n = np.sqrt(np.sum(w * w, axis=1))
+        scale = np.where(n > cap, cap / np.maximum(n, 1e-12), 1.0)
+        out[:] = w * scale[:, None]
+    return out
 
 
 def _ahead(way: FloatArray | None, x: FloatArray) -> FloatArray | None:
