@@ -601,12 +601,13 @@ class Engine:
             return
         i = int(idx[move.agent])
         way = self.grid.route(xc[move.agent], move.target)
-        length = 0.0
-        if way is not None:
-            length = float(np.sum(np.linalg.norm(np.diff(np.vstack([xc[move.agent][None, :], way]), axis=0), axis=1)))
         cap = self.mission.controller.step_cap_m
-        if left < settle + 2.0 * length / cap:
-            return  # the way there and the settling would not fit in the iterations left
+        length = 0.0 if way is None else float(np.sum(np.linalg.norm(np.diff(np.vstack([xc[move.agent][None, :], way]), axis=0), axis=1)))
+        if way is None or left < settle + 2.0 * length / cap:
+            # no way there, or the way and the settling would not fit in the iterations left
+            self._fails = min(self._fails + 1, RELOCATION_BACKOFF_MAX)
+            self._next_check = t + RELOCATION_WINDOW * 2**self._fails
+            return
         self._fails = 0
         self.transit[i] = Transit(target=move.target, started=t + 1, deadline=t + 1 + int(np.ceil(3.0 * length / cap)) + RELOCATION_WINDOW)
         where = ", ".join(f"{v:.1f}" for v in move.target)
