@@ -162,7 +162,7 @@ def draw_cells(ax: Any, mission: Mission, final_xy: Any, seen: set[str]) -> list
     from scipy.spatial import cKDTree
 
     d = mission.domain
-    geodesic = mission.metric == "geodesic"
+    geodesic = mission.metric == "geodesic" and mission.altitude.policy == "target"  # a volume's cells are 3D
     if geodesic:
         from .engine import build_grid
 
