@@ -20,11 +20,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .broadcast import Broadcast
-from .engine import SignSource, altitude_targets, combine_step, lambda_weights, smooth_step
+from .broadcast import OVERRIDE_RELOCATION, OVERRIDE_SAFETY, Broadcast, Override
+from .engine import SignSource, StepResult, altitude_targets, combine_step, lambda_weights, smooth_step
 from .mission import Mission
 
-__all__ = ("AgentCore", "AgentStep")
+__all__ = ("AgentCore", "AgentStep", "ground_broadcast")
 
 FloatArray = NDArray[np.float64]
 
@@ -118,3 +118,25 @@ class AgentCore:
         step = target - x[0]
         self.velocity = step[None, : self.nc].copy()
         return AgentStep(b.iteration, target, step, overridden=over is not None, active=True)
+
+
+def ground_broadcast(r: StepResult, ids: list[int], relocating: set[int] | frozenset[int] = frozenset()) -> Broadcast:
+    """What the ground station broadcasts for one engine step: the gains, the broadcast values,
+    the active set, and an override for every active agent whose final target is not its own
+    computation (``r.local_targets``): kind relocation for the agents in ``relocating`` (indices),
+    safety for the others (the safety filter or the free way changed it).
+
+    Args:
+        r: the engine's step result.
+        ids: the agents' ids, by index.
+        relocating: indices of the agents on a relocation (``Engine.transit`` before the step).
+    """
+    if r.local_targets is None:
+        raise ValueError("the step result has no local targets")
+    changed = [int(k) for k in r.active if np.any(r.targets[k] != r.local_targets[k])]
+    return Broadcast(
+        iteration=r.t, a=float(r.a), c=float(r.c), sigma=tuple(float(v) for v in r.sigma),
+        active=frozenset(ids[int(k)] for k in r.active),
+        overrides=tuple(Override(ids[k], OVERRIDE_RELOCATION if k in relocating else OVERRIDE_SAFETY,
+                                 (float(r.targets[k][0]), float(r.targets[k][1]), float(r.targets[k][2]))) for k in changed),
+    )

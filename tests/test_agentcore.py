@@ -8,29 +8,16 @@ import numpy as np
 import pytest
 from conftest import MISSIONS
 
-from mbc_gcs.agentcore import AgentCore
-from mbc_gcs.broadcast import (
-    BROADCAST_PAYLOAD_TYPE,
-    OVERRIDE_RELOCATION,
-    OVERRIDE_SAFETY,
-    Assembler,
-    Broadcast,
-    Override,
-    frames,
-)
+from mbc_gcs.agentcore import AgentCore, ground_broadcast
+from mbc_gcs.broadcast import BROADCAST_PAYLOAD_TYPE, OVERRIDE_RELOCATION, OVERRIDE_SAFETY, Assembler, Broadcast, frames
 from mbc_gcs.engine import Engine
 from mbc_gcs.mission import derive, load_mission
 
 
 def broadcast_of(eng: Engine, r, ids: list[int]) -> Broadcast:  # type: ignore[no-untyped-def]
-    """What the ground station sends for step result ``r``: overrides where its final target is
-    not the agent's own computation."""
-    assert r.local_targets is not None
-    changed = [k for k in r.active if np.any(r.targets[k] != r.local_targets[k])]
-    kind = {k: OVERRIDE_RELOCATION if k in eng.transit else OVERRIDE_SAFETY for k in changed}
-    return Broadcast(iteration=r.t, a=r.a, c=r.c, sigma=tuple(float(v) for v in r.sigma),
-                     active=frozenset(ids[k] for k in r.active),
-                     overrides=tuple(Override(ids[k], kind[k], tuple(float(v) for v in r.targets[k])) for k in changed))
+    b = ground_broadcast(r, ids, set(eng.transit))
+    assert all(o.kind in (OVERRIDE_SAFETY, OVERRIDE_RELOCATION) for o in b.overrides)
+    return b
 
 
 def over_the_air(b: Broadcast) -> Broadcast:
@@ -59,10 +46,12 @@ def test_every_agent_commands_what_the_ground_station_did(name: str, changes: di
     x[:, 2] = np.maximum(x[:, 2], 1.0)
     worst = 0.0
     overrides = 0
+    kinds: set[int] = set()
     for _ in range(iterations):
         r = eng.step(x)
         b = over_the_air(broadcast_of(eng, r, ids))
         overrides += len(b.overrides)
+        kinds |= {o.kind for o in b.overrides}
         for k, agent in enumerate(agents):
             s = agent.step(b, x[k])
             assert s.active and s.iteration == r.t
@@ -70,7 +59,7 @@ def test_every_agent_commands_what_the_ground_station_did(name: str, changes: di
         x = r.targets
     assert worst <= 1e-9, worst
     if name == "wall-gap.yaml":
-        assert overrides > 0  # the relocation and the gap's safety holds travel as overrides
+        assert overrides > 0 and kinds == {OVERRIDE_SAFETY, OVERRIDE_RELOCATION}  # both travel as overrides
 
 
 def test_an_agent_that_missed_broadcasts_draws_its_way_back_and_an_inactive_one_holds() -> None:
