@@ -98,3 +98,31 @@ def test_relocation_is_off_under_the_straight_line_metric_unless_asked() -> None
     assert derive(m, {"controller.relocation": "on"}).relocation
     wg = load_mission(MISSIONS / "wall-gap.yaml")
     assert not derive(wg, {"controller.relocation": "off"}).relocation
+
+
+def test_a_dry_run_flies_the_relocation_logs_it_and_replay_re_runs_it(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import json
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    # real MAVLink to simulated vehicles; 120 iterations: the first move (about iteration 58) and its arrival
+    logs = tmp_path / "logs"
+    proc = subprocess.run([sys.executable, "-m", "mbc_gcs", "fly", "--dry-run", str(MISSIONS / "wall-gap.yaml"), "--no-tui",
+                           "--iterations", "120", "--logs", str(logs)], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    (run,) = list(logs.iterdir())
+    summ = json.loads((run / "summary.json").read_text())
+    assert summ["relocation"] is True and summ["landed_all"]
+    assert summ["separation_violations"] == 0 and summ["obstacle_violations"] == 0 and summ["geofence_violations"] == 0
+    moves = [e for e in summ["events"] if e["event"] == "relocation"]
+    assert any(" to (" in e["text"] for e in moves) and any("arrived" in e["text"] for e in moves)
+    assert summ["relocations"] and "relocation: agent" in proc.stdout + proc.stderr
+    started = next(e for e in moves if " to (" in e["text"])
+    recs = [json.loads(line) for line in (run / "iterations.jsonl").read_text().splitlines()]
+    rec = next(r for r in recs if r.get("iteration") == started["iteration"])
+    assert started["text"] in rec["events"]  # in the iteration's record too
+    verify = subprocess.run([sys.executable, "-m", "mbc_gcs", "replay", "--verify", "--no-plots", str(run)],
+                            capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert verify.returncode == 0 and "identical" in verify.stdout, verify.stdout + verify.stderr

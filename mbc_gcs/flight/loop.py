@@ -13,6 +13,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
+import pickle
+import sys
 from typing import Any
 
 import numpy as np
@@ -31,6 +34,37 @@ _HOW = {
     "operator": "switched to a landing mode by a ground station or pilot outside this one (land-all, QGroundControl, the RC)",
     "operator (disarmed: kill)": "disarmed from outside this ground station (kill)",
 }
+
+
+
+async def j_opt_beside(grid: Any, n: int) -> float:
+    """J_opt computed in a process of its own (``mbc_gcs.flight.jopt_worker``). In a thread the
+    busy event loop (a dry run's simulated vehicles at 25 x) starves it of the interpreter lock:
+    seen, 49 s of waiting for 5 s of work on wall-gap.yaml, the vehicles hovering meanwhile. A
+    plain subprocess, not multiprocessing: nothing of the caller's main module is imported again.
+    Falls back to a thread where no process can be started or it fails; a cancelled flight kills
+    it."""
+    try:
+        data = pickle.dumps((grid, n))
+        proc = await asyncio.create_subprocess_exec(sys.executable, "-m", "mbc_gcs.flight.jopt_worker",
+                                                    stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
+                                                    stderr=asyncio.subprocess.PIPE)
+    except (OSError, pickle.PicklingError):
+        return (await asyncio.to_thread(j_opt, grid, n)).value
+    try:
+        out, _ = await proc.communicate(data)
+    except BaseException:
+        with contextlib.suppress(ProcessLookupError):
+            proc.kill()
+        await proc.wait()
+        raise
+    try:
+        value = float(out.decode().strip()) if proc.returncode == 0 else math.nan
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        return (await asyncio.to_thread(j_opt, grid, n)).value
+    return value
 
 
 class MbcLoop:
@@ -68,12 +102,12 @@ class MbcLoop:
         assert self._prepared is not None
         engine, jo = await self._prepared
         if n_active != len(self.fleet.ids):
-            jo = (await asyncio.to_thread(j_opt, engine.grid, n_active)).value
+            jo = await j_opt_beside(engine.grid, n_active)
         return engine, jo
 
     async def _compute(self, n: int) -> tuple[Engine, float]:
         engine = await asyncio.to_thread(lambda: Engine(self.m, iterations=self.total))
-        return engine, (await asyncio.to_thread(j_opt, engine.grid, n)).value
+        return engine, await j_opt_beside(engine.grid, n)
 
     async def run(self, flying: list[int]) -> dict[str, Any]:
         """Fly the MBC iterations with the vehicles in ``flying``; returns :meth:`result`."""
