@@ -6,7 +6,8 @@ position (mission ENU, from the telemetry cache), runs one engine step
 (:class:`~mbc_gcs.flight.context.Targets`), reports lagging vehicles and writes one line of
 iterations.jsonl. It ends at the iteration count, on a stop request, or when no vehicle is left
 in the MBC set (every one taken by an operator: an operator stop; otherwise an abort). The engine
-and J_opt are prepared in a worker thread from bring-up on (:meth:`prepare`).
+(in a worker thread) and J_opt (in a worker process, :func:`j_opt_beside`) are prepared from
+bring-up on (:meth:`prepare`).
 """
 
 from __future__ import annotations
@@ -89,12 +90,12 @@ class MbcLoop:
         self._prepared: asyncio.Future[tuple[Engine, float]] | None = None
 
     def start_preparing(self) -> None:
-        """Build the engine and J_opt in a worker thread, beside the bring-up."""
+        """Build the engine (a worker thread) and J_opt (a worker process), beside the bring-up."""
         if self._prepared is None:
             self._prepared = asyncio.ensure_future(self._compute(len(self.fleet.ids)))
 
     async def prepare(self, n_active: int) -> tuple[Engine, float]:
-        """The engine and J_opt for ``n_active`` vehicles, computed in a worker thread: J_opt
+        """The engine and J_opt for ``n_active`` vehicles, computed beside the event loop: J_opt
         takes seconds on a fresh cache (a volume mission: 3D restarted Lloyd), and on the event
         loop that would stop the set-point stream and trip every vehicle's offboard-loss
         failsafe (seen: all nine of volume.yaml in HOLD). Started at bring-up, awaited here."""
@@ -214,7 +215,8 @@ class MbcLoop:
                 "active": fleet.active.copy() if fleet.active.any() else fleet.last_active.copy()}
 
     def cancel(self) -> None:
-        """Leave the worker thread to finish on its own; nothing waits for its result."""
+        """Stop waiting for the preparation (the engine's thread finishes on its own; the J_opt
+        process is killed when the cancelled task unwinds)."""
         if self._prepared is None:
             return
         if self._prepared.done():

@@ -1,6 +1,6 @@
 """``fly()``: the parts of a flight, wired together, and the order they run in.
 
-bring-up (simulator for a dry run, links, forwarding, the engine prepared in a thread) ->
+bring-up (simulator for a dry run, links, forwarding, the engine and J_opt prepared beside it) ->
 streams + supervisor tasks -> preflight -> take-off -> the MBC loop (raced against the
 watchdog) -> the end action -> summary.json. Every way out (the end of the mission, Ctrl-C /
 SIGTERM, a stalled controller, a failed take-off, every vehicle lost) lands what flies and
