@@ -480,13 +480,16 @@ class Engine:
         # what each agent computes from the broadcast alone (broadcast mode): its own law,
         # smoothing, dead-band, altitude policy and domain; the ground's changes below (a
         # relocation, the free way, the safety filter) travel as overrides
+        own_step = self._combine(xa, v + probe if probing else v, zt[idx])
         local = x.copy()
-        local[idx] = np.clip(xa + self._combine(xa, v + probe if probing else v.copy(), zt[idx]), self.dom_lo, self.dom_hi)
+        local[idx] = np.clip(xa + own_step, self.dom_lo, self.dom_hi)
         moving = self._transit_steps(idx, xc, v, events)
-        if probing:
-            probe = np.where(moving[:, None], 0.0, probe)
-            v = v + probe
-        step3 = self._combine(xa, v, zt[idx])
+        if moving.any():  # relocating agents fly their way, not their controller's step
+            if probing:
+                probe = np.where(moving[:, None], 0.0, probe)
+            step3 = self._combine(xa, v + probe if probing else v, zt[idx])
+        else:
+            step3 = own_step.copy()
         if self._bends:
             step3[:, : self.nc] = self._along_free_way(xc, step3[:, : self.nc])
         proposal = x.copy()
@@ -511,7 +514,7 @@ class Engine:
                 self.gain_scale *= an.factor
                 self._last_anneal = t
         if self.relocate and not self.transit and t >= self._next_check:
-            self._check_relocation(x, idx, xc, jt, events)
+            self._check_relocation(idx, xc, base, jt, events)
         self.t += 1
         return StepResult(
             t=t,
@@ -579,8 +582,14 @@ class Engine:
                 out[k] = leg * (min(d, length[k]) / d)
         return out
 
-    def _check_relocation(self, x: FloatArray, idx: NDArray[np.intp], xc: FloatArray, jt: float, events: list[str]) -> None:
-        """When J has stalled, look for one agent to relocate (:func:`mbc_gcs.relocation.propose`)."""
+    def _back_off(self) -> None:
+        """No move this time: the next check waits RELOCATION_WINDOW x 2^k iterations."""
+        self._fails = min(self._fails + 1, RELOCATION_BACKOFF_MAX)
+        self._next_check = self.t + RELOCATION_WINDOW * 2**self._fails
+
+    def _check_relocation(self, idx: NDArray[np.intp], xc: FloatArray, base: PassResult, jt: float, events: list[str]) -> None:
+        """When J has stalled, look for one agent to relocate (:func:`mbc_gcs.relocation.propose`);
+        ``base`` is this iteration's full pass at ``xc``."""
         t = self.t
         if t < RELOCATION_WINDOW or len(idx) < 2:
             return
@@ -594,10 +603,9 @@ class Engine:
             return  # no time to settle again after a move
         from .relocation import propose
 
-        move = propose(self.grid, xc, self.grid.full_pass(xc), self._reloc_rng)
+        move = propose(self.grid, xc, base, self._reloc_rng)
         if move is None:
-            self._fails = min(self._fails + 1, RELOCATION_BACKOFF_MAX)
-            self._next_check = t + RELOCATION_WINDOW * 2**self._fails
+            self._back_off()
             return
         i = int(idx[move.agent])
         way = self.grid.route(xc[move.agent], move.target)
@@ -605,8 +613,7 @@ class Engine:
         length = 0.0 if way is None else float(np.sum(np.linalg.norm(np.diff(np.vstack([xc[move.agent][None, :], way]), axis=0), axis=1)))
         if way is None or left < settle + 2.0 * length / cap:
             # no way there, or the way and the settling would not fit in the iterations left
-            self._fails = min(self._fails + 1, RELOCATION_BACKOFF_MAX)
-            self._next_check = t + RELOCATION_WINDOW * 2**self._fails
+            self._back_off()
             return
         self._fails = 0
         self.transit[i] = Transit(target=move.target, started=t + 1, deadline=t + 1 + int(np.ceil(3.0 * length / cap)) + RELOCATION_WINDOW)

@@ -142,7 +142,7 @@ def propose(
     if not pairs:
         return None
     _, j_now = lloyd_polish(grid, x, max_iter=polish_iter, tol_m=polish_tol_m)
-    if grid.value(x) / grid.total_mass > (1.0 + settled) * j_now:
+    if base.j / grid.total_mass > (1.0 + settled) * j_now:
         return None  # not at the bottom of its own basin yet: the controller has work left
     best: Relocation | None = None
     for i, k in pairs:
