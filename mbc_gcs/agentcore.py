@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .broadcast import OVERRIDE_RELOCATION, OVERRIDE_SAFETY, Broadcast, Override
-from .engine import SignSource, StepResult, altitude_targets, combine_step, lambda_weights, smooth_step
+from .engine import SignSource, StepResult, altitude_targets, combine_step, lambda_weights, mbc_law, smooth_step
 from .mission import Mission
 
 __all__ = ("AgentCore", "AgentStep", "ground_broadcast")
@@ -100,9 +100,7 @@ class AgentCore:
         sigma = np.asarray(b.sigma, dtype=float)
         if len(sigma) != self.signs.k:
             raise ValueError(f"the broadcast carries {len(sigma)} values, this mission's chain {self.signs.k}")
-        lam = self.lam[: len(sigma)]
-        # the engine's law on one row: u = -a / sum(lambda) sum_k lambda_k sigma_k / c Delta^(k)[-1]
-        u = (-b.a / lam.sum() * np.einsum("k,k,kd->d", lam, sigma / b.c, 1.0 / delta))[None, :]
+        u = mbc_law(self.lam, sigma, delta[:, None, :], b.a, b.c)  # the engine's law on its own row
         xc = x[:, : self.nc]
         v, goal = smooth_step(u, xc, self.velocity, self.goal, self.smoothing, self.target_mode, b.a, len(b.active))
         if goal is not None:

@@ -41,6 +41,7 @@ __all__ = (
     "gain_a",
     "gain_c",
     "lambda_weights",
+    "mbc_law",
     "smooth_step",
 )
 
@@ -391,10 +392,7 @@ class Engine:
 
     def mbc_control(self, sigma: FloatArray, delta: FloatArray, a: float, c: float) -> FloatArray:
         """u_i = -a / sum(lambda) sum_k lambda_k sigma_k / c Delta_i^(k)[-1], shape (N, n)."""
-        lam = self.lam[: len(sigma)]
-        # Delta^[-1] (element-wise reciprocal) equals Delta for +-1 entries.
-        u: FloatArray = -a / lam.sum() * np.einsum("k,k,kid->id", lam, sigma / c, 1.0 / delta)
-        return u
+        return mbc_law(self.lam, sigma, delta, a, c)
 
     def pbc_control(self, xc: FloatArray, delta: FloatArray, a: float, c: float) -> tuple[FloatArray, float, float, PassResult]:
         """PBC (Ito et al. 2020): one virtual probe, u = -a (J(x + c D) - J(x)) / c D^[-1]."""
@@ -650,6 +648,16 @@ class Engine:
     def _combine(self, xa: FloatArray, v: FloatArray, zt: FloatArray) -> FloatArray:
         """The 3D step from the coverage step and the altitude policy, under the step cap."""
         return combine_step(self.mission, xa, v, zt)
+
+
+def mbc_law(lam: FloatArray, sigma: FloatArray, delta: FloatArray, a: float, c: float) -> FloatArray:
+    """The MBC control u_i = -a / sum(lambda) sum_k lambda_k sigma_k / c Delta_i^(k)[-1] of the
+    agents whose signs ``delta`` (shape (K, N, n)) are given, from the broadcast alone: the ground
+    station's for every agent, an agent's own for its row (broadcast mode)."""
+    lam = lam[: len(sigma)]
+    # Delta^[-1] (element-wise reciprocal) equals Delta for +-1 entries.
+    u: FloatArray = -a / lam.sum() * np.einsum("k,k,kid->id", lam, sigma / c, 1.0 / delta)
+    return u
 
 
 def smooth_step(u: FloatArray, xc: FloatArray, velocity: FloatArray, goal: FloatArray, s: float, target_mode: bool,
