@@ -256,8 +256,8 @@ class Assembler:
     last: int = -1
     """The iteration of the last broadcast handed out (-1: none yet)."""
     refused: dict[str, int] = field(default_factory=dict)
-    _parts: dict[tuple[int, int], dict[int, bytes]] = field(default_factory=dict)
-    _count: dict[tuple[int, int], int] = field(default_factory=dict)
+    _parts: dict[tuple[int, int], tuple[int, dict[int, bytes]]] = field(default_factory=dict)
+    """Unfinished broadcasts by (iteration, CRC): their frame count and the parts there by index."""
 
     def _refuse(self, why: str) -> None:
         self.refused[why] = self.refused.get(why, 0) + 1
@@ -279,22 +279,21 @@ class Assembler:
             self._refuse("stale")
             return None
         key = (it, crc)
-        known = self._count.get(key)
-        if known is not None and known != count:
+        known = self._parts.get(key)
+        if known is not None and known[0] != count:
             self._refuse("malformed")
             return None
         # frames of a newer iteration make the unfinished older ones partial
         for old in [k for k in self._parts if k[0] < it]:
             self._drop(old, "partial")
-        if key not in self._parts and len(self._parts) >= MAX_PENDING:  # a flood of one iteration's variants
+        if known is None and len(self._parts) >= MAX_PENDING:  # a flood of one iteration's variants
             self._drop(next(iter(self._parts)), "partial")
-        self._count[key] = count
-        self._parts.setdefault(key, {})[index] = data[_HEADER.size:]
-        parts = self._parts[key]
+        parts = self._parts.setdefault(key, (count, {}))[1]
+        parts[index] = data[_HEADER.size:]
         if len(parts) < count:
             return None
         body = b"".join(parts[k] for k in range(count))
-        del self._parts[key], self._count[key]
+        del self._parts[key]
         if zlib.crc32(body) != crc:
             self._refuse("crc")
             return None
@@ -311,9 +310,8 @@ class Assembler:
 
     def _drop(self, key: tuple[int, int], why: str) -> None:
         self._parts.pop(key, None)
-        self._count.pop(key, None)
         self._refuse(why)
 
     def pending(self) -> list[dict[str, Any]]:
         """The unfinished broadcasts: iteration, frames there, frames needed."""
-        return [{"iteration": k[0], "have": len(v), "need": self._count.get(k)} for k, v in sorted(self._parts.items())]
+        return [{"iteration": k[0], "have": len(parts), "need": count} for k, (count, parts) in sorted(self._parts.items())]
