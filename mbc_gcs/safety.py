@@ -323,13 +323,13 @@ class SafetyFilter:
             # (ties: the higher index), and the rest is checked again.
             on_held = held[pairs[:, 0]] | held[pairs[:, 1]]
             if np.any(on_held):
-                go = pairs[on_held].ravel()
-                go = go[~held[go]]
+                hold = pairs[on_held].ravel()
+                hold = hold[~held[hold]]
             else:
                 count = np.bincount(pairs.ravel(), minlength=len(x))
-                go = np.array([int(np.lexsort((np.arange(len(x)), count))[-1])])
-            held[go] = True
-            p[go] = x[go]
+                hold = np.array([int(np.lexsort((np.arange(len(x)), count))[-1])])
+            held[hold] = True
+            p[hold] = x[hold]
         rep.held = [int(i) for i in np.flatnonzero(held)]
         return p, rep
 
