@@ -331,8 +331,10 @@ class ControllerSpec(_Model):
     metric: Literal["auto", "euclidean", "geodesic"] = Field(
         "auto",
         description="How J measures distance: euclidean (straight lines, through walls) or geodesic (along "
-        "collision-free paths round the obstacles that reach the target altitude, with the obstacle margin; "
-        "altitude policy target only). auto: geodesic when such an obstacle exists, else euclidean.",
+        "collision-free paths round the obstacles, with the obstacle margin: under altitude policy target those that "
+        "reach the target altitude, under policy free every obstacle in the domain, which a path may also fly over). "
+        "auto: geodesic when such an obstacle exists (in a volume, unless its distance tables would pass 60 "
+        "million entries), else euclidean.",
     )
     relocation: Literal["auto", "on", "off"] = Field(
         "auto",
@@ -494,20 +496,19 @@ class Mission(_Model):
     def geodesic_size(self) -> int:
         """How many distances the geodesic metric would keep, node to cell and node to node: its
         memory is 8 bytes each (in space, nodes along every edge of every blocking obstacle)."""
+        import numpy as np
+
+        from .geodesic import box_nodes
+
         cells = 1
         dims = 2 if self.altitude.policy == "target" else 3
         g = self.safety.obstacle_margin_m
+        grid_m = self.controller.grid_m
         for k in range(dims):
-            cells *= max(1, int(round((self.domain.max[k] - self.domain.min[k]) / self.controller.grid_m)))
-        nodes = 0
-        for o in self.blocking_obstacles():
-            if dims == 2:
-                nodes += 4
-                continue
-            nodes += 8
-            for k in range(3):
-                edge = o.max[k] - o.min[k] + 2 * g
-                nodes += 4 * max(0, min(8, int(math.ceil(edge / self.controller.grid_m)) - 1))
+            cells *= max(1, int(round((self.domain.max[k] - self.domain.min[k]) / grid_m)))
+        # the nodes the grid's geodesic would place (before those outside the field are dropped)
+        nodes = sum(len(box_nodes(np.array(o.min[:dims]) - g, np.array(o.max[:dims]) + g, grid_m))
+                    for o in self.blocking_obstacles())
         return nodes * (cells + nodes)
 
     @property
