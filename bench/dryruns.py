@@ -57,7 +57,7 @@ def main() -> None:
         if "error" in r:
             print(f"{name:11} FAILED (exit {r['exit']}): {r['error'][-300:]}", flush=True)
             continue
-        print(f"{name:11} J/J_opt {r['j_ratio']:.4f} from telemetry, {len(r['relocations'])} relocation line(s), "
+        print(f"{name:11} J/J_opt {r['j_ratio']:.4f} from telemetry, {len(r['relocations'])} relocation(s), "
               f"violations {r['violations']}, landed {r['landed_all']}, replay identical {r['replay_identical']}, "
               f"{r['wall_s']:.0f} s", flush=True)
     print(write(args.name, {"rows": rows}))

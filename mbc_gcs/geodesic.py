@@ -168,7 +168,7 @@ class BoxGeodesic:
             self.to_points[:, q] = np.minimum(self.to_points[:, q], self.corner_dist[:, v][:, None] + leg[None, :])
 
     def free(self, p: FloatArray) -> NDArray[np.bool_]:
-        """Whether each point (shape (M, 2)) lies outside the open interior of every box."""
+        """Whether each point (shape (M, d)) lies outside the open interior of every box."""
         p = np.asarray(p, dtype=float).reshape(-1, self.dim)
         out = np.ones(len(p), dtype=bool)
         for lo, hi in self.boxes:
@@ -300,7 +300,7 @@ class GeodesicGrid(CoverageGrid):
 
     def route(self, a: FloatArray, b: FloatArray) -> FloatArray | None:
         """Waypoints of the shortest free way from ``a`` to ``b`` after ``a``: the corners of the
-        grown boxes it bends at, then ``b`` (moved out of a blocked box), shape (W, 2); None when
+        grown boxes it bends at, then ``b`` (moved out of a blocked box), shape (W, n); None when
         no way leads there."""
         pa, pb = self._outside(np.array([a[: self.n], b[: self.n]], dtype=float))
         if not self.geo.boxes:

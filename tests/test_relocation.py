@@ -120,6 +120,8 @@ def test_a_dry_run_flies_the_relocation_logs_it_and_replay_re_runs_it(tmp_path) 
     assert any(" to (" in e["text"] for e in moves) and any("arrived" in e["text"] for e in moves)
     assert summ["relocations"] and "relocation: agent" in proc.stdout + proc.stderr
     started = next(e for e in moves if " to (" in e["text"])
+    first = summ["relocations"][0]  # the records a plan's summary.json has
+    assert first["iteration"] == started["iteration"] and first["from"][0] < 47.0 < 53.0 < first["to"][0]
     recs = [json.loads(line) for line in (run / "iterations.jsonl").read_text().splitlines()]
     rec = next(r for r in recs if r.get("iteration") == started["iteration"])
     assert started["text"] in rec["events"]  # in the iteration's record too

@@ -37,7 +37,6 @@ _HOW = {
 }
 
 
-
 async def j_opt_beside(grid: Any, n: int) -> float:
     """J_opt computed in a process of its own (``mbc_gcs.flight.jopt_worker``). In a thread the
     busy event loop (a dry run's simulated vehicles at 25 x) starves it of the interpreter lock:

@@ -103,7 +103,8 @@ def summary(mission: Mission, res: dict[str, Any] | None, *, dry_run: bool, flee
         "tuning": tuning(mission),
         "warnings": [f"iteration {e['iteration']}: {e['text']}" for e in events.items if e["event"] == "no_motion"],
         "relocation": mission.relocation,
-        "relocations": [f"iteration {e['iteration']}: {e['text']}" for e in events.items if e["event"] == "relocation"],
+        # the same records as a plan's summary.json (the events say when each move arrived)
+        "relocations": list(res["engine"].relocations) if res is not None and res.get("engine") is not None else [],
     })
     return out
 
