@@ -10,7 +10,13 @@ by row the same) and takes its own row Delta_i^(k); its step is the MBC law
 (PBC: K = 1), then the mission's local rules as the engine applies them: smoothing, the
 dead-band, the altitude policy under the step cap, the domain. A target the ground station
 changed (the safety filter, a relocation) arrives as an override and replaces its own. An agent
-the broadcast does not list as active holds. Pure: no sockets, no clock.
+the broadcast does not list as active holds. Last, the agent checks the target itself (nothing
+that arrives is trusted): a target outside the geofence, in or across an obstacle, or farther
+than the step cap allows holds it where it is. Pure: no sockets, no clock.
+
+:class:`StepVerifier` is the ground station's side: from a broadcast and an agent's report (the
+position it used and its smoothing state) it recomputes the agent's step and says how far the
+report is from it (``agent_step_mismatch_max_m``; ``replay --verify`` runs it again).
 """
 
 from __future__ import annotations
@@ -20,17 +26,25 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .broadcast import OVERRIDE_RELOCATION, OVERRIDE_SAFETY, Broadcast, Override
-from .engine import SignSource, StepResult, altitude_targets, combine_step, lambda_weights, mbc_law, smooth_step
+from .broadcast import OVERRIDE_RELOCATION, OVERRIDE_SAFETY, REPORT_APPLIED, Broadcast, Override, Report
+from .engine import SignSource, StepResult, altitude_targets, build_safety, combine_step, lambda_weights, mbc_law, smooth_step
 from .mission import Mission
 
-__all__ = ("AgentCore", "AgentStep", "ground_broadcast")
+__all__ = ("AgentCore", "AgentStep", "StepVerifier", "ground_broadcast")
 
 FloatArray = NDArray[np.float64]
 
 BROADCAST_VARIANTS = ("mbc", "pbc")
 """Variants whose whole computation on the ground is the broadcast (BC probes physically, Lloyd
 needs every agent's cell)."""
+
+OVERRIDE_TOLERANCE_M = 1e-9
+"""A final target this close to the agent's own computation is not overridden: the difference is
+round-off (the safety filter re-capping a step the altitude policy had capped already)."""
+CAP_SLACK = 0.2
+"""An agent takes a target up to (1 + this) x the step cap + :data:`CAP_SLACK_M` from its own
+position: the ground station capped the step from its own measurement, a telemetry frame older."""
+CAP_SLACK_M = 0.5
 
 
 @dataclass(frozen=True)
@@ -46,6 +60,8 @@ class AgentStep:
     """The ground station set the target."""
     active: bool
     """False: the broadcast does not list it; it holds."""
+    refused: bool = False
+    """The target broke a rule (geofence, obstacle, step cap) at the agent's own check: it holds."""
 
 
 class AgentCore:
@@ -78,6 +94,31 @@ class AgentCore:
         self.dom_lo = np.array(mission.domain.min, dtype=float)
         self.dom_hi = np.array(mission.domain.max, dtype=float)
         self._delta: FloatArray | None = None
+        # the safety filter's own-command rules, with the cap's slack
+        self.check = build_safety(mission, step_cap_m=mission.controller.step_cap_m * (1 + CAP_SLACK) + CAP_SLACK_M)
+
+    def state(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """The smoothing state (previous step, smoothed goal; x y z, z 0 in the plane) a report carries."""
+        v = np.zeros(3)
+        g = np.full(3, np.nan)
+        v[: self.nc] = self.velocity[0]
+        if np.all(np.isfinite(self.goal)):
+            g[: self.nc] = self.goal[0]
+            g[self.nc:] = 0.0
+        return (float(v[0]), float(v[1]), float(v[2])), (float(g[0]), float(g[1]), float(g[2]))
+
+    def restore(self, velocity: tuple[float, float, float], goal: tuple[float, float, float]) -> None:
+        """Set the smoothing state (from a report)."""
+        self.velocity = np.array(velocity, dtype=float)[None, : self.nc]
+        self.goal = np.array(goal, dtype=float)[None, : self.nc]
+
+    def allowed(self, x: FloatArray, target: FloatArray) -> bool:
+        """The agent's own check of a target from its position ``x``: inside the geofence (less
+        its margin), in no obstacle (grown by its margin) nor across one, within the step cap
+        (with :data:`CAP_SLACK`)."""
+        if not np.all(np.isfinite(target)):
+            return False
+        return not bool(self.check.solo_violations(x.reshape(1, 3), target.reshape(1, 3))[0])
 
     def _signs(self, iteration: int) -> FloatArray:
         """This agent's signs of ``iteration``, shape (K, n): the draws of the iterations it
@@ -89,12 +130,14 @@ class AgentCore:
         assert self._delta is not None
         return self._delta
 
-    def step(self, b: Broadcast, position: FloatArray) -> AgentStep:
-        """The agent's target for broadcast ``b`` from its own ``position`` [m, ENU]."""
+    def step(self, b: Broadcast, position: FloatArray, delta: FloatArray | None = None) -> AgentStep:
+        """The agent's target for broadcast ``b`` from its own ``position`` [m, ENU]; ``delta``:
+        its signs of the iteration, shape (K, n) (default: drawn here)."""
         x = np.asarray(position, dtype=float).reshape(1, 3)
         if not np.all(np.isfinite(x)):
             raise ValueError("the agent's position must be finite")
-        delta = self._signs(b.iteration)
+        if delta is None:
+            delta = self._signs(b.iteration)
         if self.agent_id not in b.active:
             return AgentStep(b.iteration, x[0].copy(), np.zeros(3), overridden=False, active=False)
         sigma = np.asarray(b.sigma, dtype=float)
@@ -113,16 +156,62 @@ class AgentCore:
         over = next((o for o in b.overrides if o.agent_id == self.agent_id), None)
         if over is not None:
             target = np.array(over.target_enu, dtype=float)
+        refused = not self.allowed(x[0], target)
+        if refused:
+            target = x[0].copy()
         step = target - x[0]
         self.velocity = step[None, : self.nc].copy()
-        return AgentStep(b.iteration, target, step, overridden=over is not None, active=True)
+        return AgentStep(b.iteration, target, step, overridden=over is not None, active=True, refused=refused)
+
+
+class StepVerifier:
+    """The ground station's check of the agents' reports: each report's step recomputed from the
+    broadcast of its iteration, the position it reports and the smoothing state it reports.
+
+    Args:
+        mission: the mission the agents fly.
+        seed: the run's seed.
+        window: iterations of signs kept (a report older than that cannot be checked).
+    """
+
+    def __init__(self, mission: Mission, seed: int, window: int = 32) -> None:
+        ids = [a.id for a in mission.agent_list()]
+        self.cores = {aid: AgentCore(mission, aid, seed) for aid in ids}
+        first = self.cores[ids[0]]
+        self.signs = SignSource(mission, mission.controller.variant, len(ids), first.nc, seed)
+        self.window = window
+        self._draws: dict[int, FloatArray] = {}
+
+    def _delta(self, iteration: int, index: int) -> FloatArray | None:
+        while self.signs.drawn <= iteration:
+            t = self.signs.drawn
+            self._draws[t] = self.signs.draw()
+            for old in [t for t in self._draws if t <= self.signs.drawn - 1 - self.window]:
+                del self._draws[old]
+        d = self._draws.get(iteration)
+        return None if d is None else d[:, index, :]
+
+    def mismatch(self, b: Broadcast, r: Report) -> float | None:
+        """The largest difference [m] between the report's target and step and the ones
+        recomputed for it; None when it cannot be checked (a holding report, an agent not in the
+        mission, an iteration older than the window)."""
+        core = self.cores.get(r.agent_id)
+        if core is None or r.status != REPORT_APPLIED or r.iteration != b.iteration:
+            return None
+        delta = self._delta(r.iteration, core.index)
+        if delta is None:
+            return None
+        core.restore(r.velocity_enu, r.goal_enu)
+        s = core.step(b, np.array(r.position_enu), delta)
+        return float(max(np.max(np.abs(s.target - np.array(r.target_enu))), np.max(np.abs(s.step - np.array(r.step_enu)))))
 
 
 def ground_broadcast(r: StepResult, ids: list[int], relocating: set[int] | frozenset[int] = frozenset()) -> Broadcast:
     """What the ground station broadcasts for one engine step: the gains, the broadcast values,
     the active set, and an override for every active agent whose final target is not its own
     computation (``r.local_targets``): kind relocation for the agents in ``relocating`` (indices),
-    safety for the others (the safety filter or the free way changed it).
+    safety for the others (the safety filter or the free way changed it by more than
+    :data:`OVERRIDE_TOLERANCE_M`).
 
     Args:
         r: the engine's step result.
@@ -131,7 +220,7 @@ def ground_broadcast(r: StepResult, ids: list[int], relocating: set[int] | froze
     """
     if r.local_targets is None:
         raise ValueError("the step result has no local targets")
-    changed = [int(k) for k in r.active if np.any(r.targets[k] != r.local_targets[k])]
+    changed = [int(k) for k in r.active if np.max(np.abs(r.targets[k] - r.local_targets[k])) > OVERRIDE_TOLERANCE_M]
     return Broadcast(
         iteration=r.t, a=float(r.a), c=float(r.c), sigma=tuple(float(v) for v in r.sigma),
         active=frozenset(ids[int(k)] for k in r.active),

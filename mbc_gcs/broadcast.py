@@ -64,7 +64,9 @@ MAX_PENDING = 4
 
 _BODY_HEAD = struct.Struct("<ddH")  # a, c, K
 _OVERRIDE = struct.Struct("<BBddd")  # agent id, kind, target x, y, z (mission ENU) [m]
-_REPORT = struct.Struct("<BIBB9d")  # version, iteration, agent id, status, position used, target, step (x y z each)
+_REPORT = struct.Struct("<BIBB15d")
+# version, iteration, agent id, status, then x y z each of: the position used, the target, the step,
+# the smoothing state before the step (previous step, smoothed goal; NaN goal: none yet)
 
 OVERRIDE_SAFETY = 1
 """The safety filter changed this agent's target."""
@@ -122,6 +124,11 @@ class Report:
     """The position it commanded [m, mission ENU]."""
     step_enu: tuple[float, float, float]
     """The step it applied [m]."""
+    velocity_enu: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Its smoothing state before the step: the previous step it applied [m] (z 0 in the plane)."""
+    goal_enu: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    """Its smoothing state before the step: the smoothed goal (target-mode smoothing) [m]; all
+    NaN: none yet. With the two, the ground station recomputes the step from the report alone."""
 
 
 def _finite(values: Iterable[float], what: str) -> None:
@@ -219,8 +226,16 @@ def encode_report(r: Report) -> bytes:
     """An agent's report as one TUNNEL payload."""
     if not 0 <= r.iteration < 2**32 or not 1 <= r.agent_id <= 255 or r.status not in (REPORT_APPLIED, REPORT_HOLDING):
         raise BroadcastError("a report needs an iteration, an agent id 1-255 and a known status")
-    _finite((*r.position_enu, *r.target_enu, *r.step_enu), "a report's position, target or step")
-    return _REPORT.pack(VERSION, r.iteration, r.agent_id, r.status, *r.position_enu, *r.target_enu, *r.step_enu)
+    _finite((*r.position_enu, *r.target_enu, *r.step_enu, *r.velocity_enu), "a report's position, target, step or state")
+    _goal_ok(r.goal_enu)
+    return _REPORT.pack(VERSION, r.iteration, r.agent_id, r.status, *r.position_enu, *r.target_enu, *r.step_enu,
+                        *r.velocity_enu, *r.goal_enu)
+
+
+def _goal_ok(goal: Sequence[float]) -> None:
+    """A smoothed goal is three finite numbers or three NaN (none yet)."""
+    if not all(math.isnan(v) for v in goal) and not all(math.isfinite(v) for v in goal):
+        raise BroadcastError("a report's goal is three finite numbers or none")
 
 
 def decode_report(payload: bytes) -> Report:
@@ -232,10 +247,11 @@ def decode_report(payload: bytes) -> Report:
         raise BroadcastError(f"report version {version}, expected {VERSION}")
     if aid == 0 or status not in (REPORT_APPLIED, REPORT_HOLDING):
         raise BroadcastError(f"report from agent {aid} with status {status}: invalid")
-    _finite(vals, "a report's position, target or step")
-    px, py, pz, tx, ty, tz, sx, sy, sz = vals
+    _finite(vals[:12], "a report's position, target, step or state")
+    _goal_ok(vals[12:])
+    px, py, pz, tx, ty, tz, sx, sy, sz, vx, vy, vz, gx, gy, gz = vals
     return Report(iteration=it, agent_id=aid, status=status, position_enu=(px, py, pz), target_enu=(tx, ty, tz),
-                  step_enu=(sx, sy, sz))
+                  step_enu=(sx, sy, sz), velocity_enu=(vx, vy, vz), goal_enu=(gx, gy, gz))
 
 
 def report_message(r: Report, target_system: int = 0) -> MessageSpec:

@@ -21,12 +21,16 @@ both ways, can go to a :class:`~mbc_gcs.tlog.TlogWriter`.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import errno
 import logging
+import re
 import socket
+import struct
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections import Counter
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlsplit
@@ -213,6 +217,37 @@ def frame_size(data: bytes, i: int) -> int:
     return 0
 
 
+def _target_offsets() -> dict[int, int]:
+    """Where target_system sits in each message's payload [byte], from pymavlink's wire format."""
+    out = {}
+    for mid, cls in mavlink.mavlink_map.items():
+        names = cls.ordered_fieldnames
+        if "target_system" not in names:
+            continue
+        tokens = re.findall(r"(\d*)([a-zA-Z?])", cls.unpacker.format.lstrip("<"))
+        if len(tokens) != len(names):
+            continue
+        out[mid] = struct.calcsize("<" + "".join(n + c for n, c in tokens[: names.index("target_system")]))
+    return out
+
+
+_TARGET_AT = _target_offsets()
+
+
+def frame_header(frame: bytes) -> tuple[int, int, int | None]:
+    """A frame's (source system, message id, target system) from its bytes alone, without decoding
+    or checking it; target None for messages to nobody in particular (HEARTBEAT), 0 when the
+    sender addressed every system (or MAVLink 2 cut the zero off the payload's end)."""
+    if frame[0] == MAVLINK_V2:
+        src, mid, start = frame[5], frame[7] | frame[8] << 8 | frame[9] << 16, 10
+    else:
+        src, mid, start = frame[3], frame[5], 6
+    at = _TARGET_AT.get(mid)
+    if at is None:
+        return src, mid, None
+    return src, mid, frame[start + at] if at < frame[1] else 0
+
+
 def split_frames(data: bytes) -> list[bytes]:
     """MAVLink frames in ``data`` by their headers alone (no decoding, no CRC check): for logging
     traffic that is only passed through. Bytes that are not a frame start are skipped."""
@@ -254,13 +289,20 @@ class Link(ABC):
         self._failed_kinds: set[str] = set()
         self.rx_packets = 0
         self.tx_packets = 0
+        self.tx_bytes: Counter[str] = Counter()
+        """Bytes sent, by message name (``raw``: bytes passed through :meth:`send_raw`): what the
+        link put on the air once, however many peers it went to."""
         self.last_rx: float | None = None
         """Monotonic time of the last message received."""
         self.on_raw: Callable[[bytes], None] | None = None
-        """With ``decode`` False: called with every chunk of bytes received from a trusted peer (a
+        """Called with every chunk of bytes received from a trusted peer, before it is decoded (a
         relay forwards them)."""
         self.decode = True
         """False: received bytes are only logged, frame by frame, not decoded (a relay)."""
+        self.wants: Callable[[bytes], bool] | None = None
+        """Datagram links: only frames this accepts (from their bytes, :func:`frame_header`) are
+        decoded; the rest are skipped unread (a relay reads what concerns it and passes the rest
+        on through :attr:`on_raw`). None: every frame is decoded."""
         self.on_raw_admitted: Callable[[bytes], None] | None = None
         """Called with every frame that passed the bindings and the screen (forwarding)."""
 
@@ -279,11 +321,18 @@ class Link(ABC):
     def describe(self) -> str:
         """What the link listens on or sends to, for the operator (after :meth:`open`)."""
 
+    @contextlib.contextmanager
+    def batch(self) -> Iterator[None]:
+        """Send what is sent inside as few packets as it takes (a UDP link packs the frames for
+        one peer into datagrams of up to :data:`DATAGRAM_MAX` bytes); others send at once."""
+        yield
+
     def send(self, spec: MessageSpec, sysid: int | None = None) -> bytes:
         """Encode and send one message (to the vehicle ``sysid``, or to every peer)."""
         data = self.codec.pack(spec)
         self._write(data, sysid)
         self.tx_packets += 1
+        self.tx_bytes[spec[0]] += len(data)
         if self.tlog is not None:
             self.tlog.write(data, outgoing=True)
         return data
@@ -293,18 +342,19 @@ class Link(ABC):
         vehicle ``sysid`` or every peer; in the tlog only with ``log_it``."""
         self._write(data, sysid)
         self.tx_packets += 1
+        self.tx_bytes["raw"] += len(data)
         if log_it and self.tlog is not None:
             self.tlog.write(data, outgoing=True)
 
     def _deliver(self, data: bytes, datagram: bool, peer: Any = None) -> None:
         now = time.monotonic()
         trusted = self._trusted(peer)
+        if trusted and self.on_raw is not None:
+            self.on_raw(data)
         if not self.decode:
             if not trusted:  # passed through undecoded (a relay): a stranger's bytes go nowhere
                 self.rejected += 1
                 return
-            if self.on_raw is not None:
-                self.on_raw(data)
             frames = split_frames(data)
             self.rx_packets += len(frames)
             self.last_rx = now
@@ -314,6 +364,8 @@ class Link(ABC):
             return
         if datagram:
             self.parser.reset()
+            if self.wants is not None and trusted:
+                data = b"".join(f for f in split_frames(data) if self.wants(f))
         where = (self.url, peer)
         tlog = self.tlog
         bindings, screen = self.bindings, self.screen
@@ -370,10 +422,38 @@ class UdpLink(Link):
         self.local_port: int | None = None
         self._remote: tuple[str, int] | None = None
         """udpout: the resolved address sent to; only datagrams from there are taken."""
+        self._held: dict[tuple[str, int], list[bytes]] | None = None
+        self.read_batch = 16
+        """Datagrams read per wake-up (:class:`sim.udp.UdpSocket`): a link many vehicles share
+        reads as many as their links would each."""
+
+    @contextlib.contextmanager
+    def batch(self) -> Iterator[None]:
+        if self._held is not None:  # already batching
+            yield
+            return
+        self._held = {}
+        try:
+            yield
+        finally:
+            held, self._held = self._held, None
+            for addr, parts in held.items():
+                out = b""
+                for p in parts:
+                    if out and len(out) + len(p) > DATAGRAM_MAX:
+                        self._sendto(out, addr)
+                        out = b""
+                    out += p
+                if out:
+                    self._sendto(out, addr)
+
+    def _sendto(self, data: bytes, addr: tuple[str, int]) -> None:
+        if self._udp is not None:
+            self._udp.sendto(data, addr)
 
     async def open(self) -> None:
         ep = self.endpoint
-        udp = UdpSocket(self._received)
+        udp = UdpSocket(self._received, batch=self.read_batch)
         try:
             if ep.scheme == "udpin":
                 self.local_port = udp.open(ep.host, ep.port)
@@ -418,9 +498,16 @@ class UdpLink(Link):
     def _write(self, data: bytes, sysid: int | None) -> None:
         if self._udp is None:
             raise LinkError(f"{self.url}: not open")
+        held = self._held
         for addr in self._destinations(sysid):
-            self._udp.sendto(data, addr)
+            if held is not None:
+                held.setdefault(addr, []).append(data)
+            else:
+                self._udp.sendto(data, addr)
 
+
+DATAGRAM_MAX = 1400
+"""Largest datagram a batch packs [bytes]: below the usual 1500-byte MTU, so nothing fragments."""
 
 TCP_MAX_BUFFER = 1 << 20
 """Bytes queued for a TCP peer beyond which frames are dropped (a peer that stopped reading)."""

@@ -243,7 +243,7 @@ class SafetyFilter:
             q[group] = x[group] + step[group].mean(axis=0)
         # a group whose mean step would carry one of them into an obstacle (or out of the fence)
         # keeps its own steps: the fallback then holds one of each broken pair
-        solo = self._solo_violations(x, q) & ~self._solo_violations(x, p)
+        solo = self.solo_violations(x, q) & ~self.solo_violations(x, p)
         for group in groups:
             if np.any(solo[group]):
                 q[group] = p[group]
@@ -268,13 +268,13 @@ class SafetyFilter:
     # -- the check ---------------------------------------------------------------------------
     def violations(self, x: FloatArray, p: FloatArray) -> NDArray[np.bool_]:
         """Agents whose command x -> p breaks a rule (the fallback's test), shape (N,)."""
-        bad = self._solo_violations(x, p)
+        bad = self.solo_violations(x, p)
         broken = self._broken_pairs(x, p)
         bad[broken[:, 0]] = True
         bad[broken[:, 1]] = True
         return bad
 
-    def _solo_violations(self, x: FloatArray, p: FloatArray) -> NDArray[np.bool_]:
+    def solo_violations(self, x: FloatArray, p: FloatArray) -> NDArray[np.bool_]:
         """Agents whose own command breaks the step cap, the geofence or an obstacle, shape (N,)."""
         bad = np.zeros(len(x), dtype=bool)
         step = np.sqrt(np.sum((p - x) ** 2, axis=1))
@@ -309,7 +309,7 @@ class SafetyFilter:
         held = np.zeros(len(x), dtype=bool)
         held |= nonfinite
         for _ in range(len(x) + 1):
-            solo = self._solo_violations(x, p) & ~held
+            solo = self.solo_violations(x, p) & ~held
             if np.any(solo):  # these break a rule on their own: they hold
                 held |= solo
                 p[solo] = x[solo]

@@ -14,6 +14,7 @@ import asyncio
 import logging
 import math
 import time
+from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -59,6 +60,18 @@ class Clock:
         if self._follow is not None:
             return self.now() - (time.monotonic() - monotonic_s) * self.speedup
         return (monotonic_s - self._t0) * self.speedup
+
+    async def every(self, period_s: float) -> AsyncIterator[float]:
+        """Yield the mission time every ``period_s`` on an absolute schedule (no drift); after a
+        stall longer than a period it resynchronises instead of bursting to catch up."""
+        t_next = self.now()
+        while True:
+            yield self.now()
+            t_next += period_s
+            now = self.now()
+            if t_next < now - period_s:
+                t_next = now
+            await self.sleep(t_next - now)
 
     async def sleep(self, seconds: float) -> None:
         """Sleep for mission seconds (longer in wall time while a followed clock stands still)."""

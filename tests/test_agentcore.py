@@ -4,12 +4,26 @@ station commanded for it, over whole runs of very different missions."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from conftest import MISSIONS
 
-from mbc_gcs.agentcore import AgentCore, ground_broadcast
-from mbc_gcs.broadcast import BROADCAST_PAYLOAD_TYPE, OVERRIDE_RELOCATION, OVERRIDE_SAFETY, Assembler, Broadcast, frames
+from mbc_gcs.agentcore import AgentCore, StepVerifier, ground_broadcast
+from mbc_gcs.broadcast import (
+    BROADCAST_PAYLOAD_TYPE,
+    OVERRIDE_RELOCATION,
+    OVERRIDE_SAFETY,
+    REPORT_APPLIED,
+    REPORT_HOLDING,
+    Assembler,
+    Broadcast,
+    Report,
+    decode_report,
+    encode_report,
+    frames,
+)
 from mbc_gcs.engine import Engine
 from mbc_gcs.mission import derive, load_mission
 
@@ -96,3 +110,37 @@ def test_variants_that_are_no_broadcast_are_refused() -> None:
             AgentCore(derive(m, {"controller.variant": v}), 1)
     with pytest.raises(ValueError, match="not in the mission"):
         AgentCore(m, 99)
+
+
+@pytest.mark.parametrize(("name", "changes"), [("4agents.yaml", {"controller.variant": "pbc"}), ("wall-gap.yaml", {})])
+def test_the_ground_station_recomputes_each_report_and_an_altered_one_stands_out(name: str, changes: dict) -> None:
+    # PBC with target-mode smoothing 0.9: the step depends on the agent's state, which the report
+    # carries; agents fly from positions a little off the ground station's (fresher telemetry)
+    m = derive(load_mission(MISSIONS / name), changes) if changes else load_mission(MISSIONS / name)
+    ids = [a.id for a in m.agent_list()]
+    eng = Engine(m)
+    agents = [AgentCore(m, aid) for aid in ids]
+    check = StepVerifier(m, m.controller.seed)
+    rng = np.random.default_rng(5)
+    x = np.array([a.start for a in m.agent_list()], dtype=float)
+    x[:, 2] = np.maximum(x[:, 2], 1.0)
+    worst, checked, altered = 0.0, 0, []
+    for t in range(60):
+        r = eng.step(x)
+        b = over_the_air(broadcast_of(eng, r, ids))
+        for k, agent in enumerate(agents):
+            if (t + k) % 7 == 3:
+                continue  # this report is lost: the next one still carries everything needed
+            own = x[k] + rng.normal(0.0, 0.05, 3)
+            velocity, goal = agent.state()
+            s = agent.step(b, own)
+            rep = Report(t, ids[k], REPORT_APPLIED, tuple(own), tuple(s.target), tuple(s.step), velocity, goal)
+            mis = check.mismatch(b, decode_report(encode_report(rep)))
+            assert mis is not None
+            worst, checked = max(worst, mis), checked + 1
+            bad = dataclasses.replace(rep, target_enu=(s.target[0] + 0.01, s.target[1], s.target[2]))
+            altered.append(check.mismatch(b, bad))
+        x = r.targets
+    assert checked > 150 and worst <= 1e-9, worst
+    assert min(a for a in altered if a is not None) >= 0.0099
+    assert check.mismatch(b, dataclasses.replace(rep, status=REPORT_HOLDING)) is None

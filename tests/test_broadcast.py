@@ -4,6 +4,7 @@ pymavlink's own TUNNEL codec, split frames in any order, and everything an agent
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 import zlib
@@ -26,6 +27,7 @@ from mbc_gcs.broadcast import (
     decode_body,
     decode_report,
     encode_body,
+    encode_report,
     frames,
     report_message,
     tunnel_messages,
@@ -89,7 +91,7 @@ def test_the_sizes_are_those_docs_broadcast_md_gives() -> None:
     one = Broadcast(1, 1.0, 1.0, (0.0,) * 64, frozenset(range(1, 10)), (Override(2, OVERRIDE_SAFETY, (0.0, 0.0, 0.0)),))
     assert len(encode_body(one)) == 534 + 26
     r = Report(1, 1, REPORT_APPLIED, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
-    assert len(report_message(r)[1]["payload"]) == 128 and report_message(r)[1]["payload_length"] == 79
+    assert len(report_message(r)[1]["payload"]) == 128 and report_message(r)[1]["payload_length"] == 127
 
 
 def test_stale_partial_and_mixed_broadcasts_are_refused() -> None:
@@ -165,9 +167,18 @@ def test_numbers_that_are_not_finite_are_refused_both_ways() -> None:
 
 def test_a_report_round_trips_through_the_codec_and_garbage_is_refused() -> None:
     r = Report(iteration=41, agent_id=7, status=REPORT_APPLIED, position_enu=(1.4, -2.45, 20.3), target_enu=(1.5, -2.25, 20.0),
-               step_enu=(0.1, 0.2, -0.3))
+               step_enu=(0.1, 0.2, -0.3), velocity_enu=(0.3, -0.1, 0.0), goal_enu=(2.0, -3.0, 0.0))
     ((ptype, payload),) = over_the_wire([report_message(r)])
     assert ptype == REPORT_PAYLOAD_TYPE and decode_report(payload) == r
+    fresh = dataclasses.replace(r, goal_enu=(math.nan,) * 3)  # no smoothed goal yet: three NaN
+    assert all(math.isnan(v) for v in decode_report(encode_report(fresh)).goal_enu)
+    for bad in ((math.nan, 1.0, 2.0), (math.inf,) * 3):
+        with pytest.raises(BroadcastError):
+            encode_report(dataclasses.replace(r, goal_enu=bad))
+        raw = bytearray(encode_report(r))
+        raw[-24:] = struct.pack("<3d", *bad)
+        with pytest.raises(BroadcastError):
+            decode_report(bytes(raw))
     for bad in (payload[:-1], b"\x02" + payload[1:], payload[:5] + b"\x00" + payload[6:]):
         with pytest.raises(BroadcastError):
             decode_report(bad)

@@ -200,3 +200,65 @@ def test_a_frame_split_across_tcp_reads_survives_another_links_datagrams() -> No
     udp._deliver(bytes(enc2.heartbeat_encode(2, 12, 0, 0, 3).pack(enc2)), datagram=True, peer=("127.0.0.1", 9))
     tcp._deliver(frame[7:], datagram=False)
     assert got == [("HEARTBEAT", 2), ("HEARTBEAT", 1)]
+
+
+def test_frame_header_reads_source_message_and_target_without_decoding() -> None:
+    from pymavlink.dialects.v20 import common as m
+
+    from mbc_gcs.link import frame_header
+    from mbc_gcs.protocol import GCS_HEARTBEAT
+    from mbc_gcs.setpoints import position_target_local_ned
+
+    codec = MavCodec(255, 190)
+    cmd = ("command_long", {"target_system": 9, "target_component": 1, "command": 400, "confirmation": 0,
+                            **{f"param{i}": 0.0 for i in range(1, 8)}})
+    assert frame_header(codec.pack(position_target_local_ned(7, 1.0, 2.0, -3.0))) == (255, 84, 7)
+    assert frame_header(codec.pack(cmd)) == (255, m.MAVLINK_MSG_ID_COMMAND_LONG, 9)
+    assert frame_header(codec.pack(GCS_HEARTBEAT)) == (255, 0, None)  # no target: for everyone
+    # MAVLink 2 cuts trailing zeros: a target of 0 at the payload's end is not in the frame at all
+    tunnel = codec.pack(("tunnel", {"target_system": 0, "target_component": 0, "payload_type": 0, "payload_length": 0,
+                                    "payload": [0] * 128}))
+    assert frame_header(tunnel)[2] == 0
+    # the decoder's answer for every frame of a real ArduCopter SITL log (three vehicles, a ground station)
+    from mbc_gcs.replay import iter_tlog
+
+    path = Path(__file__).resolve().parents[2] / "shared" / "data" / "arducopter-3x-guided.tlog"
+    if not path.exists():
+        pytest.skip("the shared ArduCopter tlog is not here")
+    mav = m.MAVLink(None)
+    mav.robust_parsing = True
+    checked = 0
+    for _, _, msgid, raw in iter_tlog(path.read_bytes()):
+        if msgid not in m.mavlink_map:
+            continue
+        msg = mav.decode(bytearray(raw))
+        src, mid, target = frame_header(raw)
+        assert (src, mid) == (msg.get_srcSystem(), msg.get_msgId())
+        assert target == getattr(msg, "target_system", None), msg.get_type()
+        checked += target is not None
+    assert checked > 100
+
+
+async def test_a_batch_packs_frames_for_one_peer_into_few_datagrams() -> None:
+    from mbc_gcs.link import DATAGRAM_MAX
+    from mbc_gcs.setpoints import position_target_local_ned
+    from sim.udp import UdpSocket
+
+    got: list[bytes] = []
+    peer = UdpSocket(lambda data, addr: got.append(data))
+    port = peer.open("127.0.0.1", 0)
+    link = create_link(f"udpout://127.0.0.1:{port}", MavCodec(255, 190), Inbox())
+    await link.open()
+    try:
+        with link.batch():
+            sent = [link.send(position_target_local_ned(k % 250 + 1, float(k), 0.0, -5.0)) for k in range(60)]
+            assert not got  # nothing leaves inside the batch
+        await asyncio.sleep(0.2)
+        assert 1 < len(got) <= 3 and all(len(d) <= DATAGRAM_MAX for d in got)
+        assert b"".join(got) == b"".join(sent)  # every frame, in order
+        link.send(position_target_local_ned(1, 0.0, 0.0, -5.0))  # outside a batch: at once, alone
+        await asyncio.sleep(0.2)
+        assert len(got[-1]) == len(sent[0])
+    finally:
+        await link.close()
+        peer.close()
