@@ -374,8 +374,8 @@ class FleetServer:
             return
         self.received[i] += 1
         for msg in self.codecs[i].decode(data, datagram=peer[0] == "udp"):
-            if msg.get_srcSystem() == self.cfg.vehicles[i].sysid:
-                continue  # our own echo
+            if msg.get_srcSystem() == self.cfg.vehicles[i].sysid and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1:
+                continue  # our own echo (the vehicle's other components, a companion computer, are heard)
             if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_SETUP_SIGNING:  # the key lives with the link, not the autopilot
                 self._setup_signing(i, msg)
                 continue
