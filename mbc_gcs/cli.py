@@ -108,6 +108,29 @@ def _parser() -> argparse.ArgumentParser:
                      help="forward every vehicle's traffic to URL, live (QGroundControl: udpout://127.0.0.1:14550); "
                           "what the watcher sends goes to the vehicles; repeatable")
     fly.add_argument("--forward-readonly", action="store_true", help="drop what --forward watchers send")
+    fly.add_argument("--mode", choices=("central", "broadcast"),
+                     help="central: stream every vehicle its set-points; broadcast: one message per iteration for the "
+                          "fleet, an agent beside each autopilot computes its step (default: the mission's controller.mode)")
+    fly.add_argument("--broadcast-loss", type=float, default=0.0, metavar="P",
+                     help="broadcast-mode dry run: each vehicle loses this share of the shared radio's downlink (0-0.9)")
+    fly.add_argument("--broadcast-cut", metavar="AT:SECONDS",
+                     help="broadcast-mode dry run: cut the radio's downlink AT mission seconds after the first "
+                          "iteration, for SECONDS")
+
+    ag = sub.add_parser(
+        "agent", help="run a vehicle's broadcast-mode agent (on its companion computer)",
+        description="Sit between one vehicle's autopilot and the radio: relay the traffic both ways, compute the "
+        "vehicle's own step from each broadcast, stream its set-points to the autopilot (OFFBOARD / GUIDED), report "
+        "back, and brake and hold when no valid broadcast came for two iteration periods. Ctrl-C stops it (the "
+        "autopilot's own offboard-loss failsafe then acts).")
+    ag.add_argument("--mission", required=True, help="the mission file the ground station flies")
+    ag.add_argument("--id", required=True, type=int, help="this vehicle's agent id (its MAVLink system id)")
+    ag.add_argument("--autopilot", required=True, metavar="URL",
+                    help="the autopilot link: serial:///dev/ttyAMA0:921600, udpin://0.0.0.0:14540, tcp://...")
+    ag.add_argument("--radio", required=True, metavar="URL",
+                    help="the radio link to the ground station: serial:///dev/ttyUSB0:57600, udpout://HOST:PORT")
+    ag.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (the ground station's)")
+    ag.add_argument("--seed", type=int, help="the run's seed (default: the mission's controller.seed)")
 
     la = sub.add_parser("land-all", help="land every vehicle of a mission now (from another terminal)",
                         description="Connect to every agent of the mission and command a landing in place.")
@@ -300,7 +323,8 @@ def describe_mission(m: Any) -> str:
              "geofence " + " x ".join(f"{lo:g}..{hi:g}" for lo, hi in zip(f.min, f.max)) + " m")
     parts = [
         f"{m.display_name}: {_count(m.n_agents, 'agent')} ({', '.join(kinds)})",
-        f"{c.variant.upper()} {c.dimension}D, {c.iterations} iterations, seed {c.seed}",
+        f"{c.variant.upper()} {c.dimension}D, {c.iterations} iterations, seed {c.seed}"
+        + (", flown in broadcast mode" if c.mode == "broadcast" else ""),
         f"field {size} m",
         altitude,
         _count(len(m.obstacles), "obstacle"),
@@ -348,6 +372,27 @@ def cmd_fly(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(e, file=sys.stderr)
         return EXIT_USAGE
+    from .mission import broadcast_problems
+
+    bad = broadcast_problems(mission, args.mode)
+    cut = None
+    if args.broadcast_cut:
+        try:
+            at, _, dur = args.broadcast_cut.partition(":")
+            cut = (float(at), float(dur))
+            if not (cut[0] >= 0 and cut[1] > 0):
+                raise ValueError
+        except ValueError:
+            bad.append("--broadcast-cut: AT:SECONDS, two numbers, AT >= 0 and SECONDS > 0")
+    if not 0.0 <= args.broadcast_loss <= 0.9:
+        bad.append("--broadcast-loss: a share from 0 to 0.9")
+    broadcast = (args.mode or mission.controller.mode) == "broadcast"
+    if (cut or args.broadcast_loss) and not (broadcast and args.dry_run):
+        bad.append("--broadcast-loss and --broadcast-cut shape a broadcast-mode dry run's radio (--dry-run --mode broadcast)")
+    if bad:
+        for line in bad:
+            print(f"error: {line}", file=sys.stderr)
+        return EXIT_USAGE
     every = [0]
 
     def progress(it: int, total: int, info: dict[str, Any]) -> None:
@@ -373,7 +418,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
                          iterations=args.iterations, signing_key=key, progress=None if tui else progress,
                          stop_action=args.on_stop, preflight_timeout_s=args.preflight_timeout, say=say,
                          forward=list(args.forward), forward_readonly=args.forward_readonly,
-                         monitor=dash.update if dash is not None else None)
+                         monitor=dash.update if dash is not None else None, mode=args.mode,
+                         broadcast_loss=args.broadcast_loss, broadcast_cut=cut)
     try:
         if dash is not None:
             with dash:
@@ -397,6 +443,41 @@ def cmd_fly(args: argparse.Namespace) -> int:
     if summary.get("stopped_by") and ok:
         return EXIT_OPERATOR_STOP
     return EXIT_OK if ok else EXIT_FAILED
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from .agent import Agent
+    from .link import LinkError, parse_url
+    from .mission import MissionError
+
+    try:
+        mission = _load(args.mission)
+    except MissionError as err:
+        return _report_mission_error(err)
+    try:
+        key = _signing_key(args.signing_key)
+        for url in (args.autopilot, args.radio):
+            parse_url(url)
+        agent = Agent(mission, args.id, args.autopilot, args.radio, signing_key=key, seed=args.seed,
+                      say=lambda line: print(line, file=sys.stderr, flush=True))
+    except (ValueError, LinkError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+
+    async def go() -> None:
+        try:
+            await agent.run()
+        finally:
+            print(f"agent {args.id}: {agent.stats()}", file=sys.stderr)
+
+    try:
+        asyncio.run(go())
+    except LinkError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
 
 
 def _operator(args: argparse.Namespace, action: str) -> int:
@@ -675,6 +756,7 @@ COMMANDS = {
     "schema": cmd_schema,
     "compare": cmd_compare,
     "fly": cmd_fly,
+    "agent": cmd_agent,
     "land-all": cmd_land_all,
     "kill": cmd_kill,
 }

@@ -38,7 +38,8 @@ def render(status: dict[str, Any]) -> Group:
     frac = it / total if total else 0.0
     bar = "#" * int(frac * 30)
     head = Text.assemble(
-        (f"{status.get('mission', '')}", "bold"), f"  {status.get('phase', '')}  t {status.get('t', 0):.1f} s  ",
+        (f"{status.get('mission', '')}", "bold"),
+        f"  {status.get('phase', '')}{'  broadcast mode' if status.get('mode') == 'broadcast' else ''}  t {status.get('t', 0):.1f} s  ",
         f"iteration {it}/{total} [{bar:<30}]  ",
         f"J {_num(status.get('j'))} m^2  J/J_opt {_num(status.get('j_ratio'), '{:.3f}')}  ",
         f"min separation {_num(status.get('min_separation_m'))} m  active {status.get('active', 0)}",

@@ -30,6 +30,7 @@ from pydantic import (
 )
 
 __all__ = (
+    "broadcast_problems",
     "AgentSpec",
     "AgentsCount",
     "AltitudeSpec",
@@ -336,6 +337,13 @@ class ControllerSpec(_Model):
         "auto: geodesic when such an obstacle exists (in a volume, unless its distance tables would pass 60 "
         "million entries), else euclidean.",
     )
+    mode: Literal["central", "broadcast"] = Field(
+        "central",
+        description="Flying only. central: the ground station computes every agent's step and streams each its "
+        "set-points; broadcast: it sends one message per iteration for the whole fleet (the gains, the K values "
+        "sigma, the active set, the targets the safety filter changed) and an agent beside each autopilot "
+        "(mbc-gcs agent) computes its own step from it (docs/broadcast.md). MBC and PBC only.",
+    )
     relocation: Literal["auto", "on", "off"] = Field(
         "auto",
         description="When J stalls, the ground station may move the one agent whose move lowers J most (checked by "
@@ -625,6 +633,23 @@ def _format_errors(err: ValidationError) -> list[str]:
 _UNION_TAGS = {"count", "list"}
 
 
+def broadcast_problems(m: Mission, mode: str | None = None) -> list[str]:
+    """Why the mission cannot fly in broadcast mode (``mode``, default its own), if it cannot."""
+    if (mode or m.controller.mode) != "broadcast":
+        return []
+    p = []
+    if m.controller.variant not in ("mbc", "pbc"):
+        p.append(f"controller.mode: broadcast needs variant mbc or pbc (BC probes with the vehicles themselves, "
+                 f"Lloyd needs every agent's cell); the variant is {m.controller.variant}")
+    mavsdk = [a.id for a in m.agent_list() if a.backend == "mavsdk"]
+    if mavsdk:
+        p.append(f"controller.mode: broadcast needs backend mavlink (the agent relays MAVLink frames; agents "
+                 f"{', '.join(map(str, mavsdk[:10]))} use mavsdk)")
+    if any(a.id > 255 for a in m.agent_list()):
+        p.append("controller.mode: broadcast carries agent ids 1-255")
+    return p
+
+
 def _semantic_problems(m: Mission) -> list[str]:
     """Checks that need the whole mission: geometry, ids, starts, caps."""
     p: list[str] = []
@@ -653,6 +678,7 @@ def _semantic_problems(m: Mission) -> list[str]:
     if not dom_ok or not fence_ok:
         return p
     c = m.controller
+    p.extend(broadcast_problems(m))
     if m.altitude.policy == "free" and c.dimension == 2:
         p.append("altitude.policy: 'free' (volumetric coverage) needs controller.dimension 3 (got 2)")
     if m.altitude.policy == "target":

@@ -44,6 +44,10 @@ class FlightLog:
     final: dict[str, Any] | None = None
     summary: dict[str, Any] | None = None
     problems: list[str] = field(default_factory=list)
+    broadcasts: dict[int, bytes] = field(default_factory=dict)
+    """Broadcast mode: each iteration's broadcast body as sent (docs/broadcast.md)."""
+    reports: list[dict[str, Any]] = field(default_factory=list)
+    """Broadcast mode: the agents' reports as received (``from``: the sender's system id, ``payload``)."""
 
     @property
     def complete(self) -> bool:
@@ -98,6 +102,15 @@ def _read_records(path: Path, log: FlightLog) -> None:
         kind = rec.get("kind", "iteration")
         if kind == "start":
             log.start = rec
+            continue
+        if kind in ("broadcast", "report"):
+            try:
+                if kind == "broadcast":
+                    log.broadcasts[int(rec["iteration"])] = bytes.fromhex(rec["body"])
+                else:
+                    log.reports.append({"t": float(rec["t"]), "from": int(rec["from"]), "payload": bytes.fromhex(rec["payload"])})
+            except (KeyError, TypeError, ValueError):
+                log.problems.append(f"iterations.jsonl: line {k} is not a valid {kind} record; skipped")
             continue
         if kind == "final":
             try:
@@ -195,10 +208,14 @@ def log_metrics(log: FlightLog) -> dict[str, Any] | None:
 
 def verify(log: FlightLog) -> tuple[bool, str]:
     """Re-run the controller offline on the recorded measured positions and active sets, with the
-    recorded seed; the commanded positions must equal the log's exactly.
+    recorded seed; the commanded positions must equal the log's exactly. A broadcast-mode log's
+    broadcasts must equal the re-run's byte for byte, and every agent report's step must be the
+    one recomputed from its iteration's broadcast, its position and its state (within 1e-6 m).
 
     Returns (identical, message).
     """
+    from .agentcore import ground_broadcast
+    from .broadcast import encode_body
     from .engine import Engine
 
     if log.mission is None:
@@ -209,9 +226,11 @@ def verify(log: FlightLog) -> tuple[bool, str]:
     planned = (log.start or {}).get("iterations")
     engine = Engine(log.mission, seed=seed, iterations=int(planned) if isinstance(planned, int) and planned > 0 else None)
     ids = log.ids
+    same = 0
     for rec in log.records:
         pos = np.array(rec["measured_enu"], dtype=float)
         active = np.array([aid in set(rec["active"]) for aid in ids])
+        relocating = set(engine.transit)
         r = engine.step(pos, active)
         want = np.array(rec["commanded_enu"], dtype=float)
         diff = np.flatnonzero(np.any(r.targets != want, axis=1))
@@ -219,7 +238,55 @@ def verify(log: FlightLog) -> tuple[bool, str]:
             k = int(diff[0])
             return False, (f"iteration {rec['iteration']}, vehicle {ids[k]}: logged {want[k].tolist()}, "
                            f"re-run {r.targets[k].tolist()} (|d| = {float(np.linalg.norm(r.targets[k] - want[k])):.3g} m)")
-    return True, f"{len(log.records)} iterations re-run: every commanded position identical"
+        sent = log.broadcasts.get(int(rec["iteration"]))
+        if sent is not None:
+            if encode_body(ground_broadcast(r, ids, relocating)) != sent:
+                return False, f"iteration {rec['iteration']}: the logged broadcast differs from the re-run's"
+            same += 1
+    msg = f"{len(log.records)} iterations re-run: every commanded position identical"
+    if not log.broadcasts and not log.reports:
+        return True, msg
+    ok, more = _verify_reports(log, int(seed) if isinstance(seed, int) else log.mission.controller.seed)
+    return ok, f"{msg}; {same} broadcasts identical; {more}" if ok else more
+
+
+def _verify_reports(log: FlightLog, seed: int) -> tuple[bool, str]:
+    """Every agent report of a broadcast-mode log against the broadcast of its iteration."""
+    from .agentcore import StepVerifier
+    from .broadcast import BroadcastError, decode_body, decode_report
+    from .flight.broadcasting import MISMATCH_LIMIT_M
+
+    assert log.mission is not None
+    check = StepVerifier(log.mission, seed, window=256)  # reports are in time order
+    decoded: dict[int, Any] = {}
+    worst, checked, holding = 0.0, 0, 0
+    for k, rec in enumerate(log.reports, 1):
+        try:
+            rep = decode_report(rec["payload"])
+        except BroadcastError as e:
+            return False, f"report {k} (t = {rec['t']:.1f} s): {e}"
+        if rep.agent_id != rec["from"]:
+            return False, f"report {k}: names agent {rep.agent_id} but came from system {rec['from']}"
+        if rep.status != 0:
+            holding += 1
+            continue
+        body = log.broadcasts.get(rep.iteration)
+        if body is None:
+            return False, f"report {k}: agent {rep.agent_id} applied iteration {rep.iteration}, which no logged broadcast carries"
+        if rep.iteration not in decoded:
+            try:
+                decoded[rep.iteration] = decode_body(rep.iteration, body)
+            except BroadcastError as e:
+                return False, f"the logged broadcast of iteration {rep.iteration} does not decode: {e}"
+        mis = check.mismatch(decoded[rep.iteration], rep)
+        if mis is None:
+            continue
+        checked += 1
+        worst = max(worst, mis)
+        if mis > MISMATCH_LIMIT_M:
+            return False, (f"report {k}: agent {rep.agent_id}, iteration {rep.iteration}: its step is {mis:.3g} m from the "
+                           "one recomputed from the broadcast, its position and its state")
+    return True, f"{checked} agent reports match their steps (largest difference {worst:.2g} m; {holding} holding reports)"
 
 
 # -- the tlog ------------------------------------------------------------------------------------

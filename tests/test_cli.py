@@ -101,6 +101,21 @@ def test_validate_reports_every_file(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert "4agents.yaml: ok" in err.out
     assert "domain: required field is missing" in err.err
     assert "agents: required field is missing" in err.err
+    assert "broadcast mode" not in err.out
+
+
+def test_validate_says_broadcast_mode_and_refuses_what_it_cannot_fly(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import yaml
+
+    raw = yaml.safe_load((MISSIONS / "4agents.yaml").read_text())
+    raw["controller"]["mode"] = "broadcast"
+    (tmp_path / "b.yaml").write_text(yaml.safe_dump(raw))
+    raw["controller"]["variant"] = "bc"
+    (tmp_path / "bc.yaml").write_text(yaml.safe_dump(raw))
+    assert main(["validate", str(tmp_path / "b.yaml")]) == 0
+    assert "seed 1, flown in broadcast mode" in capsys.readouterr().out
+    assert main(["validate", str(tmp_path / "bc.yaml")]) == 2
+    assert "controller.mode: broadcast needs variant mbc or pbc" in capsys.readouterr().err
 
 
 def test_schema_prints_json(capsys: pytest.CaptureFixture[str]) -> None:

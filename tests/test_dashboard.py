@@ -39,6 +39,10 @@ def test_render_shows_every_column_and_vehicle() -> None:
                  "mavsdk", "6.20 LAG", "9 %", "vehicle_failsafe  vehicle=7 mode=RTL"):
         assert text in out, text
     assert re.search(r"│\s*1 │ mavlink │ offboard", out)
+    assert "broadcast mode" not in out
+    con = Console(record=True, width=200, color_system=None)
+    con.print(render({**STATUS, "mode": "broadcast"}))
+    assert "mbc  broadcast mode  t 42.0 s" in con.export_text()
 
 
 def test_render_shows_the_preflight_wait_and_rejected_frames() -> None:

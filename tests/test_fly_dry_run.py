@@ -29,6 +29,11 @@ def test_dry_run_four_agents_full_mission(tmp_path: Path) -> None:
     assert summary["j_ratio"] <= 1.02
     assert summary["separation_violations"] == 0 and summary["geofence_violations"] == 0 and summary["obstacle_violations"] == 0
     assert summary["iterations"] == 300 and summary["source"] == "telemetry"
+    # central mode: the radio carries every vehicle's set-points (4 x 10 per iteration), heartbeats on each link
+    assert summary["mode"] == "central" and "broadcast" not in summary
+    per = summary["downlink_bytes_by_message"]
+    assert per["set_position_target_local_ned"] >= 4 * 10 * 50 and per["heartbeat"] >= 4 * 21 * 0.9
+    assert summary["downlink_bytes_per_iteration"] >= sum(per.values()) * 0.9
     # the log: iterations.jsonl: a start record, a line per iteration, the final positions; the
     # mission copy, a tlog pymavlink reads
     recs = [json.loads(line) for line in (run / "iterations.jsonl").read_text().splitlines()]

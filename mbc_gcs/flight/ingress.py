@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..ingest import CHECKS, Bindings, PositionGate
-from ..link import Link, LinkError, MavCodec, create_link
+from ..link import Link, LinkError, MavCodec, UdpLink, create_link
 from ..telemetry import VehicleTelemetry
 from ..vehicle import MavlinkVehicle
 from .context import FlightContext
@@ -33,6 +33,8 @@ class Links:
 
     def __init__(self, ctx: FlightContext, flog: FlightRecorder) -> None:
         self.fleet, self.clock, self.opts, self.say = ctx.fleet, ctx.clock, ctx.opts, ctx.say
+        self.relayed = (ctx.opts.mode or ctx.mission.controller.mode) == "broadcast"
+        """Broadcast mode: every frame goes through an agent (two more hops to each vehicle)."""
         self.flog = flog
         events = ctx.events
         self.bindings = Bindings(accept=frozenset(ctx.fleet.ids), gcs_sysid=GCS_SYSID,
@@ -50,6 +52,8 @@ class Links:
         self._ids = frozenset(ctx.fleet.ids)
         self.rejected: dict[str, Counter[str]] = {}
         """Frames dropped, per vehicle (or 'other' for ids outside the mission) and reason."""
+        self.on_tunnel: Any = None
+        """Called with every TUNNEL frame a vehicle's side sent (broadcast mode: the agents' reports)."""
         self.watcher_commands: dict[int, tuple[float, str]] = {}
         """Per vehicle: (mission time, watcher URL) of the last mode / land command a watcher sent it."""
 
@@ -67,6 +71,8 @@ class Links:
                 continue
             if url not in self.links:
                 link = create_link(url, codec, self._on_message, self.flog.tlog, self.bindings)
+                if isinstance(link, UdpLink):  # a link the vehicles share reads for all of them
+                    link.read_batch = 16 * sum(1 for u in urls.values() if u == url)
                 link.screen = self._screen
                 link.on_reject = self._on_reject
                 if self.opts.forward:  # a call per received frame only when someone watches
@@ -79,7 +85,7 @@ class Links:
             tel = self.fleet.cache.vehicles.get(aid)
             self.fleet.link_of[aid] = self.links[url]
             self.fleet.vehicles[aid] = MavlinkVehicle(aid, self.links[url], tel, self.clock,  # type: ignore[arg-type]
-                                                      command_timeout_s=0.15 if self.opts.dry_run else 0.5)
+                                                      command_timeout_s=0.15 if self.opts.dry_run and not self.relayed else 0.5)
 
     async def _open_mavsdk(self, aid: int, url: str) -> None:
         from ..mavsdk_backend import MavsdkHub, MavsdkVehicle
@@ -109,6 +115,10 @@ class Links:
         self.flog.rejected(raw)
 
     def _on_message(self, msg: Any, now: float) -> None:
+        if msg.get_type() == "TUNNEL":  # an agent's, not the autopilot's: it does not make the vehicle heard
+            if self.on_tunnel is not None:
+                self.on_tunnel(msg)
+            return
         v = self.fleet.cache.feed(msg, self.clock.to_mission(now))
         if v is None:
             return

@@ -17,6 +17,7 @@ import contextlib
 import math
 import pickle
 import sys
+from collections import Counter
 from typing import Any
 
 import numpy as np
@@ -25,6 +26,7 @@ from scipy.spatial.distance import pdist
 from ..engine import Engine
 from ..metrics import j_opt
 from ..states import LagDetector
+from .broadcasting import GroundBroadcast
 from .context import FlightContext
 from .record import FlightRecorder
 from .supervisor import Supervisor
@@ -70,7 +72,7 @@ async def j_opt_beside(grid: Any, n: int) -> float:
 class MbcLoop:
     """The controller. Keeps its history so a cancelled loop still has a record."""
 
-    def __init__(self, ctx: FlightContext, flog: FlightRecorder, supervisor: Supervisor) -> None:
+    def __init__(self, ctx: FlightContext, flog: FlightRecorder, supervisor: Supervisor, links: Any = None) -> None:
         self.m, self.opts, self.fleet, self.clock, self.events = ctx.mission, ctx.opts, ctx.fleet, ctx.clock, ctx.events
         self.targets, self.outcome, self.say = ctx.targets, ctx.outcome, ctx.say
         self.flog = flog
@@ -87,6 +89,24 @@ class MbcLoop:
         self.js: list[float] = []
         self.engine: Engine | None = None
         self._prepared: asyncio.Future[tuple[Engine, float]] | None = None
+        self.links = links
+        self.mode = ctx.opts.mode or ctx.mission.controller.mode
+        self.bcast = GroundBroadcast(ctx, flog, links) if self.mode == "broadcast" else None
+        self.downlink: list[Counter[str]] = []
+        """Bytes the ground station sent per iteration (from one iteration's start to the next's), by message."""
+        self._tx_last: Counter[str] | None = None
+
+    def _count_downlink(self) -> None:
+        if self.links is None:
+            return
+        now: Counter[str] = Counter()
+        for link in self.links.links.values():
+            now.update(link.tx_bytes)
+        if self._tx_last is not None:
+            d = now.copy()
+            d.subtract(self._tx_last)
+            self.downlink.append(+d)
+        self._tx_last = now
 
     def start_preparing(self) -> None:
         """Build the engine (a worker thread) and J_opt (a worker process), beside the bring-up."""
@@ -123,12 +143,26 @@ class MbcLoop:
         self.outcome.phase = "mbc"
         self.flog.record({"kind": "start", "t": round(self.clock.now(), 3), "seed": engine.seed, "ids": ids,
                           "active": flying, "speedup": self.clock.speedup, "dry_run": self.opts.dry_run,
-                          "iterations": iters, "period_s": period})
+                          "iterations": iters, "period_s": period, "mode": self.mode})
+        if self.bcast is not None:
+            self.bcast.start(engine.seed)
+        try:
+            await self._iterate(engine, flying, last)
+        finally:
+            if self.bcast is not None:
+                self.bcast.send_end()
+        return self.result()
+
+    async def _iterate(self, engine: Engine, flying: list[int], last: np.ndarray) -> None:
+        fleet, ids = self.fleet, self.fleet.ids
+        iters = self.total
+        period = self.m.timing.iteration_period_s
         watchdog = self.supervisor.watchdog
         watchdog.arm(self.clock.now())
         t_next = self.clock.now()
         for it in range(iters):
             watchdog.beat(self.clock.now())
+            self._count_downlink()
             if self.outcome.stop.is_set():
                 self.events("operator_stop", iteration=it, signal=self.outcome.stopped_by)
                 break
@@ -148,11 +182,14 @@ class MbcLoop:
                 self._nobody_left(flying, it)
                 break
             fleet.last_active = active.copy()
+            relocating = set(engine.transit)
             r = engine.step(pos, active)
             for k, aid in enumerate(ids):
                 if active[k]:
-                    self.targets.ned[aid] = fleet.ned(aid, r.targets[k])
+                    self.targets.ned[aid] = fleet.ned(aid, r.targets[k])  # streamed until its agent takes over
                     self.commanded[aid] = r.targets[k]
+            if self.bcast is not None:
+                self.bcast.send(r, relocating)
             for e in r.events:
                 if e.startswith("no motion"):
                     self.events("no_motion", iteration=it, text=e)
@@ -182,7 +219,7 @@ class MbcLoop:
             t_next += period
             with contextlib.suppress(asyncio.TimeoutError):
                 await asyncio.wait_for(self.outcome.stop.wait(), max(0.0, t_next - self.clock.now()) / self.clock.speedup)
-        return self.result()
+        self._count_downlink()
 
     def _nobody_left(self, flying: list[int], it: int) -> None:
         """The MBC set is empty: an operator stop when every flown vehicle was taken from outside."""
@@ -211,7 +248,9 @@ class MbcLoop:
                           "active": [fleet.ids[k] for k in np.flatnonzero(fleet.active)]})
         # the metrics are over the vehicles that flew the last iteration (all may have left since: an operator stop)
         return {"history": np.array(self.history + [final]), "j": list(self.js), "engine": self.engine,
-                "active": fleet.active.copy() if fleet.active.any() else fleet.last_active.copy()}
+                "active": fleet.active.copy() if fleet.active.any() else fleet.last_active.copy(),
+                "mode": self.mode, "downlink": list(self.downlink),
+                "broadcast": None if self.bcast is None else self.bcast}
 
     def cancel(self) -> None:
         """Stop waiting for the preparation (the engine's thread finishes on its own; the J_opt

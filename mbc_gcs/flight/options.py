@@ -76,3 +76,10 @@ class FlightOptions:
     """URLs every vehicle packet is forwarded to (QGroundControl, MAVProxy, a logger)."""
     forward_readonly: bool = False
     """Drop what the watchers send instead of passing it to the vehicles."""
+    mode: str | None = None
+    """central or broadcast (default: the mission's ``controller.mode``)."""
+    broadcast_loss: float = 0.0
+    """Broadcast-mode dry runs: the probability each vehicle misses a datagram on the shared radio."""
+    broadcast_cut: tuple[float, float] | None = None
+    """Broadcast-mode dry runs: (start, duration) [mission s after the first iteration] the radio's
+    downlink is cut."""

@@ -6,10 +6,13 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections import Counter
 from contextlib import suppress
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from ..console import fmt
 from ..engine import Engine
@@ -65,9 +68,11 @@ class FlightRecorder:
 
 def summary(mission: Mission, res: dict[str, Any] | None, *, dry_run: bool, fleet: Fleet, events: Events,
             outcome: Outcome, final_states: dict[str, str], stalled: bool, rejected: dict[str, Any],
-            mission_s: float, sim_lost_s: float | None, done: bool, wall_s: float) -> dict[str, Any]:
-    """summary.json: the metrics from telemetry (when the MBC loop ran), how it ended, and what
-    was rejected on the links."""
+            mission_s: float, sim_lost_s: float | None, done: bool, wall_s: float,
+            agents: list[dict[str, Any]] | None = None, radio: dict[str, Any] | None = None) -> dict[str, Any]:
+    """summary.json: the metrics from telemetry (when the MBC loop ran), how it ended, what was
+    rejected on the links, and the radio traffic (broadcast mode: the broadcasts and reports;
+    ``agents`` and ``radio``: a broadcast-mode dry run's agents and shared channel)."""
     out: dict[str, Any] = {
         "mission": mission.display_name, "variant": mission.controller.variant, "dimension": mission.controller.dimension,
         "agents": len(fleet.ids), "iterations": len(res["j"]) if res else 0, "dry_run": dry_run,
@@ -106,6 +111,29 @@ def summary(mission: Mission, res: dict[str, Any] | None, *, dry_run: bool, flee
         # the same records as a plan's summary.json (the events say when each move arrived)
         "relocations": list(res["engine"].relocations) if res is not None and res.get("engine") is not None else [],
     })
+    out.update(radio_summary(mission, res, agents, radio))
+    return out
+
+
+def radio_summary(mission: Mission, res: dict[str, Any] | None, agents: list[dict[str, Any]] | None,
+                  radio: dict[str, Any] | None) -> dict[str, Any]:
+    """The mode and what went over the radio: the median bytes the ground station sent per
+    iteration (every message counted, once however many vehicles hear it), by message; in
+    broadcast mode the overrides, the reports and the largest step mismatch."""
+    down: list[Counter[str]] = list(res.get("downlink", [])) if res else []
+    totals = sorted(sum(c.values()) for c in down)
+    kinds = sorted({k for c in down for k in c})
+    out: dict[str, Any] = {
+        "mode": (res or {}).get("mode") or mission.controller.mode,
+        "downlink_bytes_per_iteration": float(np.median(totals)) if totals else None,
+        "downlink_bytes_by_message": {k: float(np.median([c.get(k, 0) for c in down])) for k in kinds},
+    }
+    gb = (res or {}).get("broadcast")
+    if gb is not None:
+        s = gb.summary()
+        out["broadcast_overrides"] = sum(s["overrides_by_kind"].values())
+        out["agent_step_mismatch_max_m"] = gb.mismatch_max_m if s["reports"].get("checked") else None
+        out["broadcast"] = {**s, **({"agents": agents} if agents else {}), **({"radio": radio} if radio else {})}
     return out
 
 
@@ -118,6 +146,12 @@ SUMMARY_KEYS = ("j_ratio", "converged_iteration_5pct", "mean_path_m", "path_rati
 def summary_lines(out: dict[str, Any], logdir: Path) -> list[str]:
     """The lines ``mbc-gcs fly`` prints at the end: the key figures, what was rejected, who stopped it, the log."""
     lines = [f"{k}: {fmt(out.get(k))}" for k in SUMMARY_KEYS]
+    lines.append(f"mode: {out.get('mode')}, downlink {fmt(out.get('downlink_bytes_per_iteration'))} bytes per iteration")
+    if out.get("mode") == "broadcast":
+        b = out.get("broadcast") or {}
+        lines.append(f"broadcast: {b.get('broadcasts')} sent, {out.get('broadcast_overrides')} overrides, reports "
+                     f"{(b.get('reports') or {}).get('checked', 0)} checked, step mismatch max "
+                     f"{fmt(out.get('agent_step_mismatch_max_m'))} m")
     # telemetry that came before a vehicle's first heartbeat is dropped as a matter of course: not shown
     shown = {who: {why: n for why, n in c.items() if why != "before_heartbeat"} for who, c in (out.get("rejected") or {}).items()}
     if any(shown.values()):

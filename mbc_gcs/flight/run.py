@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from ..link import LinkError
-from ..mission import Mission
+from ..mission import Mission, broadcast_problems
 from ..vehicle import Clock
 from .bringup import Preflight, start_simulator, take_off
 from .context import Events, Fleet, FlightContext, Outcome, Targets
@@ -53,8 +53,12 @@ class Flight:
         self.links = Links(ctx, self.flog)
         self.supervisor = Supervisor(ctx, self.links.gate, self.links.watcher_commands)
         self.preflight = Preflight(ctx, self.links)
-        self.loop = MbcLoop(ctx, self.flog, self.supervisor)
+        self.loop = MbcLoop(ctx, self.flog, self.supervisor, self.links)
         self.sim: Any = None
+        self.radio: Any = None
+        """Broadcast-mode dry runs: the shared radio channel (sim.radio.RadioChannel)."""
+        self.agents: list[Any] = []
+        """Broadcast-mode dry runs: the agents beside the simulated vehicles."""
         self._tasks: list[asyncio.Task[None]] = []
 
     def say(self, line: str) -> None:
@@ -102,7 +106,7 @@ class Flight:
             })
         jr = None if loop.j_now is None or not loop.j_opt_n else loop.j_now / loop.j_opt_n
         deadline = self.preflight.deadline
-        return {"mission": self.m.display_name, "phase": phase, "t": round(now, 1), "iteration": loop.iteration,
+        return {"mission": self.m.display_name, "phase": phase, "mode": loop.mode, "t": round(now, 1), "iteration": loop.iteration,
                 "total": loop.total, "j": loop.j_now, "j_ratio": jr, "min_separation_m": loop.min_sep_m,
                 "active": int(fleet.active.sum()), "vehicles": rows, "events": self.events.items[-5:],
                 "rejected_other": self.links.rejected_count("other"),
@@ -117,7 +121,8 @@ class Flight:
                        outcome=self.outcome, final_states=self.supervisor.final_states(),
                        stalled=self.supervisor.stalled.is_set(), rejected=self.links.rejected_summary(),
                        mission_s=self.clock.now(), sim_lost_s=self.sim.clock.lost_s if self.sim is not None else None,
-                       done=done, wall_s=wall_s)
+                       done=done, wall_s=wall_s, agents=[a.stats() for a in self.agents],
+                       radio=None if self.radio is None else dataclasses.asdict(self.radio.stats))
 
     async def close(self) -> None:
         self.loop.cancel()
@@ -127,6 +132,10 @@ class Flight:
             with contextlib.suppress(asyncio.CancelledError):
                 await t
         await self.links.close()
+        for agent in self.agents:
+            await agent.stop()
+        if self.radio is not None:
+            self.radio.close()
         if self.sim is not None:
             await self.sim.stop()
         self.flog.close()
@@ -136,6 +145,8 @@ async def _bring_up(f: Flight) -> list[int]:
     """Links, tasks, preflight: the vehicles ready to take off."""
     if f.opts.dry_run:
         f.sim, urls = await start_simulator(f.fleet, f.clock, f.opts)
+        if f.loop.mode == "broadcast":
+            urls = await _start_agents(f, urls)
     else:
         urls = {a.id: a.url or "" for a in f.fleet.agents}
     missing = [aid for aid, u in urls.items() if not u]
@@ -152,9 +163,33 @@ async def _bring_up(f: Flight) -> list[int]:
     return await f.preflight.run()
 
 
+async def _start_agents(f: Flight, sim_urls: dict[int, str]) -> dict[int, str]:
+    """A broadcast-mode dry run: the shared radio channel on the loopback and an agent per
+    simulated vehicle (its own link to its vehicle, its radio side on the channel). Returns the
+    ground station's URL per vehicle: every one is the channel's ground side (one radio)."""
+    from sim.radio import RadioChannel
+
+    from ..agent import Agent
+
+    f.radio = RadioChannel(loss=f.opts.broadcast_loss, seed=f.m.controller.seed, clock=f.sim.clock.now)
+    f.radio.open()
+    for aid, url in sim_urls.items():
+        agent = Agent(f.m, aid, url, f"udpout://127.0.0.1:{f.radio.air_port}", clock=f.clock,
+                      signing_key=f.opts.signing_key, say=f.say)
+        await agent.start()
+        f.agents.append(agent)
+    loss = f" (each vehicle loses {f.opts.broadcast_loss:.0%} of the downlink)" if f.opts.broadcast_loss else ""
+    f.say(f"radio: a shared channel on 127.0.0.1, ground side {f.radio.ground_port}, vehicle side {f.radio.air_port}{loss}")
+    return dict.fromkeys(sim_urls, f"udpout://127.0.0.1:{f.radio.ground_port}")
+
+
 async def _fly_mbc(f: Flight, flying: list[int]) -> dict[str, Any] | None:
     """The MBC loop, raced against the watchdog: a stalled controller is cancelled, its record kept."""
     f.events("mbc_start", vehicles=flying)
+    if f.radio is not None and f.opts.broadcast_cut is not None:
+        at, dur = f.opts.broadcast_cut
+        f.radio.cut(f.clock.now() + at, dur)
+        f.events("radio_cut_scheduled", start_s=at, duration_s=dur)
     loop_task = asyncio.create_task(f.loop.run(flying), name="mbc-controller")
     stall = asyncio.create_task(f.supervisor.stalled.wait(), name="watchdog")
     res: dict[str, Any] | None = None
@@ -188,6 +223,9 @@ async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], Pa
         log.warning("MAVSDK backend: the dry run runs at %gx instead of %gx (MAVSDK drops telemetry callbacks "
                     "beyond that on this clock)", MAVSDK_MAX_SPEEDUP, opts.speedup)
         opts = dataclasses.replace(opts, speedup=MAVSDK_MAX_SPEEDUP)
+    bad = broadcast_problems(mission, opts.mode)
+    if bad:
+        raise FlightError(bad)
     f = Flight(mission, opts)
     outcome = f.outcome
     t0 = time.monotonic()

@@ -4,7 +4,8 @@
   relays: MAVSDK's own heartbeat is a wall-clock second and does not stop when our controller
   does).
 - :func:`setpoints`: every streamed vehicle's latest target at ``setpoint_rate_hz``, on an
-  absolute schedule (no drift; after a stall it resynchronises instead of bursting).
+  absolute schedule (:meth:`~mbc_gcs.vehicle.Clock.every`: no drift; after a stall it
+  resynchronises instead of bursting).
 
 Both go quiet while the watchdog says the controller stalled: the vehicles' own failsafes (data
 link, offboard loss) then act, as they would if the ground station died.
@@ -37,17 +38,13 @@ async def heartbeat(outputs: Callable[[], list[Any]], watchdog: Watchdog, clock:
 
 async def setpoints(fleet: Fleet, targets: Targets, watchdog: Watchdog, clock: Clock, rate_hz: float) -> None:
     """Stream ``targets`` to their vehicles at ``rate_hz`` while the controller beats."""
-    period = 1.0 / rate_hz
-    t_next = clock.now()
-    while True:
-        if watchdog.healthy(clock.now()):
-            for aid in list(targets.streaming):
-                t = targets.ned.get(aid)
-                if t is not None and aid not in fleet.lost:
-                    with contextlib.suppress(LinkError, OSError, ValueError):
-                        fleet.vehicles[aid].send_position_ned(*t)
-        t_next += period
-        now = clock.now()
-        if t_next < now - period:
-            t_next = now
-        await clock.sleep(t_next - now)
+    async for now in clock.every(1.0 / rate_hz):
+        if watchdog.healthy(now):
+            with contextlib.ExitStack() as batch:  # a link several vehicles share sends one datagram per tick
+                for link in {id(lk): lk for lk in fleet.link_of.values()}.values():
+                    batch.enter_context(link.batch())
+                for aid in list(targets.streaming):
+                    t = targets.ned.get(aid)
+                    if t is not None and aid not in fleet.lost:
+                        with contextlib.suppress(LinkError, OSError, ValueError):
+                            fleet.vehicles[aid].send_position_ned(*t)
