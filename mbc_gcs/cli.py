@@ -116,6 +116,11 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument("--broadcast-cut", metavar="AT:SECONDS",
                      help="broadcast-mode dry run: cut the radio's downlink AT mission seconds after the first "
                           "iteration, for SECONDS")
+    fly.add_argument("--web", nargs="?", const="", metavar="[HOST:]PORT",
+                     help="serve a live browser view of the flight (default 127.0.0.1:8765; port 0: any free port); "
+                          "another address than the loopback needs the token of the printed URL")
+    fly.add_argument("--web-control", action="store_true",
+                     help="--web: show a land-all button (asks for confirmation; does what Ctrl-C does)")
 
     ag = sub.add_parser(
         "agent", help="run a vehicle's broadcast-mode agent (on its companion computer)",
@@ -178,6 +183,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="--refly: wind [m/s, NED]")
     rp.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
                     help="--refly: change the vehicle model (e.g. max_speed_xy_m_s=4, pos_p=0.5); repeatable")
+    rp.add_argument("--web", nargs="?", const="", metavar="[HOST:]PORT",
+                    help="serve the flight in a browser view with play / pause / speed and a time slider "
+                         "(default 127.0.0.1:8765) until Ctrl-C")
     lg = sub.add_parser("logs", help="list the runs in a logs folder", description="List the runs in logs/ "
                         "(or DIR) with mission, date, agents, iterations, duration and outcome.")
     lg.add_argument("dir", nargs="?", default="logs", help="the logs folder (default logs/)")
@@ -386,6 +394,16 @@ def cmd_fly(args: argparse.Namespace) -> int:
             bad.append("--broadcast-cut: AT:SECONDS, two numbers, AT >= 0 and SECONDS > 0")
     if not 0.0 <= args.broadcast_loss <= 0.9:
         bad.append("--broadcast-loss: a share from 0 to 0.9")
+    web = None
+    if args.web is not None:
+        from .web.scene import parse_web_address
+
+        try:
+            web = parse_web_address(args.web)
+        except ValueError as e:
+            bad.append(str(e))
+    elif args.web_control:
+        bad.append("--web-control puts a button on the browser view: give --web too")
     broadcast = (args.mode or mission.controller.mode) == "broadcast"
     if (cut or args.broadcast_loss) and not (broadcast and args.dry_run):
         bad.append("--broadcast-loss and --broadcast-cut shape a broadcast-mode dry run's radio (--dry-run --mode broadcast)")
@@ -419,7 +437,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
                          stop_action=args.on_stop, preflight_timeout_s=args.preflight_timeout, say=say,
                          forward=list(args.forward), forward_readonly=args.forward_readonly,
                          monitor=dash.update if dash is not None else None, mode=args.mode,
-                         broadcast_loss=args.broadcast_loss, broadcast_cut=cut)
+                         broadcast_loss=args.broadcast_loss, broadcast_cut=cut, web=web, web_control=args.web_control)
     try:
         if dash is not None:
             with dash:
@@ -613,6 +631,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     if args.to:
         return _replay_to(args, flog)
+    if args.web is not None:
+        return _replay_web(args, flog)
     if args.verify:
         from .replay import verify
 
@@ -653,6 +673,36 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(json.dumps(rep, indent=1, default=float))
         return EXIT_OK
     print_report(flog, rep, files)
+    return EXIT_OK
+
+
+def _replay_web(args: argparse.Namespace, flog: Any) -> int:
+    import asyncio
+
+    from .web import WebError, WebView, parse_web_address
+    from .web.scene import scene, timeline
+    from .web.server import serve_until_stopped
+
+    try:
+        host, port = parse_web_address(args.web)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    if flog.mission is None:
+        print(f"error: {flog.path}: no readable mission.yaml, so no scene to draw", file=sys.stderr)
+        return EXIT_USAGE
+    for p in flog.problems:
+        print(f"note: {p}", file=sys.stderr)
+    if not flog.records:
+        print(f"error: {flog.path}: the log has no iteration to play", file=sys.stderr)
+        return EXIT_USAGE
+    tl = timeline(flog)
+    try:
+        view = WebView(scene(flog.mission, kind="replay", iterations=tl["total"]), host, port, timeline=tl)
+        asyncio.run(serve_until_stopped(view, lambda line: print(line, file=sys.stderr, flush=True)))
+    except WebError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_FAILED
     return EXIT_OK
 
 

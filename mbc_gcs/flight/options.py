@@ -83,3 +83,9 @@ class FlightOptions:
     broadcast_cut: tuple[float, float] | None = None
     """Broadcast-mode dry runs: (start, duration) [mission s after the first iteration] the radio's
     downlink is cut."""
+    web: tuple[str, int] | None = None
+    """Serve the browser view on (host, port) while the flight runs (port 0: any free port)."""
+    web_control: bool = False
+    """The browser view's land-all button (does what Ctrl-C does)."""
+    web_rate_hz: float = 10.0
+    """Snapshots per second the browser view is sent."""

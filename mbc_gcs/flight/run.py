@@ -16,7 +16,7 @@ import logging
 import math
 import signal
 import time
-from collections.abc import Coroutine
+from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +59,8 @@ class Flight:
         """Broadcast-mode dry runs: the shared radio channel (sim.radio.RadioChannel)."""
         self.agents: list[Any] = []
         """Broadcast-mode dry runs: the agents beside the simulated vehicles."""
+        self.web: Any = None
+        """``--web``: the browser view (mbc_gcs.web.WebView)."""
         self._tasks: list[asyncio.Task[None]] = []
 
     def say(self, line: str) -> None:
@@ -112,6 +114,35 @@ class Flight:
                 "rejected_other": self.links.rejected_count("other"),
                 "wait_left_s": None if deadline is None else max(0.0, round(deadline - time.monotonic(), 1))}
 
+    def web_snapshot(self) -> dict[str, Any]:
+        """What the browser view is sent: the dashboard's status, J_opt and the J series."""
+        from ..web.scene import live_snapshot
+
+        return live_snapshot(self.status(), self.loop.j_opt_n, self.loop.js)
+
+    async def start_web(self, control: Callable[[], str] | None) -> None:
+        """Serve the browser view (``opts.web``) in this event loop; ``control`` is the land-all.
+
+        Raises:
+            FlightError: the address cannot be served.
+        """
+        from ..web import SnapshotHub, WebError, WebView
+        from ..web.scene import scene
+
+        assert self.opts.web is not None
+        host, port = self.opts.web
+        try:
+            view = WebView(scene(self.m, kind="live", iterations=self.loop.total), host, port,
+                           hub=SnapshotHub(self.web_snapshot, self.opts.web_rate_hz), control=control)
+            url = await view.start()
+        except WebError as e:
+            raise FlightError([str(e)]) from None
+        self.web = view
+        self.events("web_view", url=url.split("?")[0], control=control is not None, token=view.token is not None)
+        self.say(f"web view: {url}" + ("  (land-all button on)" if control is not None else ""))
+        if view.token is not None:
+            self.say("web view: not on the loopback, so every request must carry the token in that URL")
+
     async def end(self, reason: str, action: str) -> bool:
         return await end_flight(self.ctx, self.supervisor, reason, action)
 
@@ -125,6 +156,9 @@ class Flight:
                        radio=None if self.radio is None else dataclasses.asdict(self.radio.stats))
 
     async def close(self) -> None:
+        if self.web is not None:
+            await self.web.stop()
+            self.web = None
         self.loop.cancel()
         for t in self._tasks:
             t.cancel()
@@ -240,6 +274,14 @@ async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], Pa
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
             loop.add_signal_handler(sig, _stop, sig.name)
+
+    def _web_land_all() -> str:
+        if outcome.stop.is_set():
+            return "already stopping: every vehicle lands"
+        f.events("web_land_all")
+        _stop("web land-all")
+        return "stopping: every vehicle does the stop action"
+
     f.flog.keep_mission(mission)
     landed = False
     res: dict[str, Any] | None = None
@@ -248,6 +290,8 @@ async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], Pa
     flying: list[int] = []
     try:
         try:
+            if opts.web is not None:
+                await f.start_web(_web_land_all if opts.web_control else None)
             ok = await _bring_up(f)
             outcome.phase = "takeoff"
             took_off = True
