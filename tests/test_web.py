@@ -332,10 +332,11 @@ def test_the_live_page_follows_a_dry_run_and_its_land_all_stops_it(page: Any, tm
         assert page.locator("#vehicles tbody tr[data-vehicle-id]").count() == 4
         assert sorted(page.eval_on_selector_all("[data-vehicle-id]", "els => els.map(e => e.dataset.vehicleId)")) == ["1", "2", "3", "4"]
         assert page.eval_on_selector_all("[data-vehicle-id]", "els => els.map(e => e.dataset.state)") == ["offboard"] * 4
-        it0, xy0 = page.evaluate("window.mbcState.iteration"), _vehicles_xy(page)
-        page.wait_for_timeout(1500)
-        it1, xy1 = page.evaluate("window.mbcState.iteration"), _vehicles_xy(page)
+        it0, xy0, n0 = page.evaluate("window.mbcState.iteration"), _vehicles_xy(page), page.evaluate("window.mbcCounts.received")
+        page.wait_for_timeout(2000)
+        it1, xy1, n1 = page.evaluate("window.mbcState.iteration"), _vehicles_xy(page), page.evaluate("window.mbcCounts.received")
         assert it1 > it0 and xy1 != xy0
+        assert n1 - n0 >= 10  # at least 5 snapshots a second (the view sends 10)
         text, it = page.evaluate("[document.getElementById('iteration').textContent, window.mbcState.iteration]")
         assert text == f"{it} / 400"
         ratio, want = page.evaluate("[document.getElementById('jratio').textContent, window.mbcState.j_ratio]")  # the one on screen
@@ -353,6 +354,7 @@ def test_the_live_page_follows_a_dry_run_and_its_land_all_stops_it(page: Any, tm
         summary = json.loads(next(tmp_path.glob("*/summary.json")).read_text())
         assert summary["stopped_by"] == "web land-all" and summary["landed_all"] and summary["iterations"] < 400
         assert any(e["event"] == "web_land_all" for e in summary["events"])
+        assert summary["web"]["pages_max"] == 1 and summary["web"]["land_all"] == 1 and summary["web"]["snapshots"] > 20
     finally:
         proc.stop()
 

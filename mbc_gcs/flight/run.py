@@ -148,12 +148,15 @@ class Flight:
 
     def summary(self, res: dict[str, Any] | None, done: bool, wall_s: float) -> dict[str, Any]:
         self.supervisor.update(self.clock.now())  # the last telemetry, not the last supervisor tick
-        return summary(self.m, res, dry_run=self.opts.dry_run, fleet=self.fleet, events=self.events,
+        out = summary(self.m, res, dry_run=self.opts.dry_run, fleet=self.fleet, events=self.events,
                        outcome=self.outcome, final_states=self.supervisor.final_states(),
                        stalled=self.supervisor.stalled.is_set(), rejected=self.links.rejected_summary(),
                        mission_s=self.clock.now(), sim_lost_s=self.sim.clock.lost_s if self.sim is not None else None,
                        done=done, wall_s=wall_s, agents=[a.stats() for a in self.agents],
                        radio=None if self.radio is None else dataclasses.asdict(self.radio.stats))
+        if self.web is not None:
+            out["web"] = self.web.stats()
+        return out
 
     async def close(self) -> None:
         if self.web is not None:

@@ -70,6 +70,7 @@ class SnapshotHub:
         self.seq = 0
         self.text = ""
         self.clients = 0
+        self.clients_max = 0
         self.built = 0
         self.build_s = 0.0
         """Time spent building and encoding snapshots [s]: the view's cost to the flight's loop."""
@@ -106,6 +107,7 @@ class SnapshotHub:
     @contextlib.contextmanager
     def client(self) -> Iterator[None]:
         self.clients += 1
+        self.clients_max = max(self.clients_max, self.clients)
         self._wake.set()
         try:
             yield
@@ -209,6 +211,16 @@ class WebView:
             Route("/api/land-all", self._land_all, methods=["POST"]), WebSocketRoute("/ws", self._ws),
         ]
         self.app = _Guard(Starlette(routes=routes), self)
+
+    def stats(self) -> dict[str, Any]:
+        """What the view did (summary.json's ``web``): snapshots built and their cost, pages, refusals."""
+        hub = self.hub
+        out: dict[str, Any] = {"url": self.url.split("?")[0], "token": self.token is not None, "control": self.control is not None,
+                               "refused": self.refused, "land_all": self.land_all_calls}
+        if hub is not None:
+            out.update(snapshots=hub.built, snapshot_ms_mean=round(1000.0 * hub.build_s / hub.built, 3) if hub.built else None,
+                       snapshot_s_total=round(hub.build_s, 3), pages_max=hub.clients_max)
+        return out
 
     # -- the address ---------------------------------------------------------------------------
     @property

@@ -18,6 +18,7 @@
   const trails = new Map();   // live: id -> [[x, y, z], ...]
   const rows = new Map();     // id -> <tr>
   window.mbcState = null;
+  window.mbcCounts = { received: 0, drawn: 0, drawMs: 0 };  // snapshots received and drawn, time spent drawing
 
   const fmt = (x, d) => (x === null || x === undefined || !Number.isFinite(x)) ? "-" : Number(x).toFixed(d);
 
@@ -203,7 +204,14 @@
     dirty = true;
   }
   setInterval(() => {
-    if (dirty && latest && scene) { dirty = false; window.mbcState = latest; draw(latest); }
+    if (dirty && latest && scene) {
+      dirty = false;
+      window.mbcState = latest;
+      const t0 = performance.now();
+      draw(latest);
+      window.mbcCounts.drawn += 1;
+      window.mbcCounts.drawMs += performance.now() - t0;
+    }
   }, DRAW_MS);
 
   // -- live: snapshots over the WebSocket ----------------------------------------------------
@@ -214,6 +222,7 @@
       ws.onopen = () => { wait = 250; $("link").textContent = "live"; };
       ws.onmessage = (ev) => {
         const s = JSON.parse(ev.data);
+        window.mbcCounts.received += 1;
         for (const v of s.vehicles) {
           if (!v.pos_enu) continue;
           const t = trails.get(v.id) || [];
