@@ -12,6 +12,7 @@ Pure numpy; arrays of points have shape (..., 3).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -117,16 +118,32 @@ def ned_to_enu(ned: FloatArray) -> FloatArray:
     return np.stack([n[..., 1], n[..., 0], -n[..., 2]], axis=-1)
 
 
+@functools.lru_cache(maxsize=4096)
+def _plane_to_plane(src: Geodetic, dst: Geodetic) -> tuple[FloatArray, FloatArray]:
+    """The map from ENU at ``src`` to ENU at ``dst``: ``enu_dst = enu_src @ r + t``.
+
+    Exact (to rounding), since both are the same ECEF point: ecef = O_src + enu_src @ B_src and
+    enu_dst = (ecef - O_dst) @ B_dst.T, so r = B_src @ B_dst.T and t = (O_src - O_dst) @ B_dst.T.
+    Cached per pair of origins: a flight converts every vehicle's position many times a second.
+    """
+    b_src, b_dst = _enu_basis(src), _enu_basis(dst)
+    d = geodetic_to_ecef(src.lat_deg, src.lon_deg, src.alt_m) - geodetic_to_ecef(dst.lat_deg, dst.lon_deg, dst.alt_m)
+    r, t = b_src @ b_dst.T, d @ b_dst.T
+    r.setflags(write=False)
+    t.setflags(write=False)
+    return r, t
+
+
 def mission_to_vehicle_ned(mission_origin: Geodetic, vehicle_origin: Geodetic, enu: FloatArray) -> FloatArray:
     """Mission ENU points [m] as a vehicle's LOCAL_NED set-points [m] (from its local origin)."""
-    lat, lon, alt = enu_to_geodetic(mission_origin, enu)
-    return enu_to_ned(geodetic_to_enu(vehicle_origin, lat, lon, alt))
+    r, t = _plane_to_plane(mission_origin, vehicle_origin)
+    return enu_to_ned(np.asarray(enu, dtype=float) @ r + t)
 
 
 def vehicle_ned_to_mission(mission_origin: Geodetic, vehicle_origin: Geodetic, ned: FloatArray) -> FloatArray:
     """A vehicle's LOCAL_POSITION_NED [m] as mission ENU [m]."""
-    lat, lon, alt = enu_to_geodetic(vehicle_origin, ned_to_enu(ned))
-    return geodetic_to_enu(mission_origin, lat, lon, alt)
+    r, t = _plane_to_plane(vehicle_origin, mission_origin)
+    return ned_to_enu(ned) @ r + t
 
 
 def origin_from_home(home: Geodetic, home_ned: FloatArray) -> Geodetic:

@@ -63,3 +63,15 @@ def test_mission_point_in_a_vehicle_frame() -> None:
     ned = mission_to_vehicle_ned(ZURICH, vo, target)
     np.testing.assert_allclose(ned, [200.0, 0.0, -50.0], atol=0.05)  # curvature: a few cm at 125 m
     np.testing.assert_allclose(vehicle_ned_to_mission(ZURICH, vo, ned), target, atol=1e-6)
+
+
+@pytest.mark.parametrize("offset_m", [[125.0, 0.0, 0.0], [-3000.0, 4000.0, 12.0], [40_000.0, -25_000.0, 300.0]])
+def test_the_cached_plane_to_plane_map_equals_the_geodetic_route(offset_m: list[float]) -> None:
+    vo = Geodetic(*[float(v) for v in enu_to_geodetic(ZURICH, np.array(offset_m))])
+    rng = np.random.default_rng(3)
+    ned = rng.uniform([-500, -500, -120], [500, 500, 0], size=(50, 3))
+    via_geodetic = geodetic_to_enu(ZURICH, *enu_to_geodetic(vo, ned_to_enu(ned)))
+    np.testing.assert_allclose(vehicle_ned_to_mission(ZURICH, vo, ned), via_geodetic, atol=1e-6)
+    enu = rng.uniform([-500, -500, 0], [500, 500, 120], size=(50, 3))
+    np.testing.assert_allclose(mission_to_vehicle_ned(ZURICH, vo, enu), enu_to_ned(geodetic_to_enu(vo, *enu_to_geodetic(ZURICH, enu))), atol=1e-6)
+    np.testing.assert_allclose(vehicle_ned_to_mission(ZURICH, vo, mission_to_vehicle_ned(ZURICH, vo, enu)), enu, atol=1e-9)
