@@ -21,13 +21,14 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import websockets
 import yaml
 from conftest import MISSIONS, ROOT
 
 from mbc_gcs.web import SnapshotHub, WebError, WebView, parse_web_address
-from mbc_gcs.web.scene import SERIES_MAX, clean, is_loopback, live_snapshot, scene, timeline
+from mbc_gcs.web.scene import SERIES_MAX, clean, is_loopback, live_snapshot, scene, timeline, to_json
 from mbc_gcs.web.server import plotly_js
 
 CHROMIUM = os.environ.get("MBC_GCS_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
@@ -57,10 +58,12 @@ def test_snapshots_hold_no_nan_and_stride_long_series() -> None:
     s = clean({"a": math.nan, "b": [1.0, math.inf, {"c": -math.inf}], "d": (1, 2)})
     assert s == {"a": None, "b": [1.0, None, {"c": None}], "d": [1, 2]}
     js = [float(k) for k in range(5 * SERIES_MAX + 3)]
-    snap = live_snapshot({"iteration": len(js), "vehicles": []}, 2.0, js)
+    snap = live_snapshot({"iteration": len(js), "vehicles": [], "j": math.nan, "min_separation_m": np.float64(math.inf)}, 2.0, js)
     assert len(snap["j_series"]) <= SERIES_MAX + 1
     assert snap["j_series"][-1] == js[-1] and snap["j_series"][1] == js[snap["j_series_stride"]]
-    json.dumps(snap, allow_nan=False)
+    back = json.loads(to_json(snap))  # what the WebSocket sends
+    assert back["j"] is None and back["min_separation_m"] is None and back["j_series"] == snap["j_series"]
+    assert json.loads(to_json({"n": np.int64(3), "a": np.array([1.5, 2.5]), "b": np.bool_(True)})) == {"n": 3, "a": [1.5, 2.5], "b": True}
 
 
 def test_the_scene_holds_the_missions_geometry() -> None:

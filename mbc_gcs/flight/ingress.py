@@ -146,8 +146,10 @@ class Links:
         return out
 
     def rejected_count(self, key: str) -> int:
-        """Frames dropped for a vehicle id (as a string) or 'other'."""
-        return sum(self.rejected.get(key, {}).values())
+        """Frames dropped for a vehicle id (as a string) or 'other', as the dashboard and the web
+        view show them: without those that came before the vehicle's first heartbeat (a vehicle
+        streams before it is discovered; summary.json counts them as ``before_heartbeat``)."""
+        return sum(n for why, n in self.rejected.get(key, {}).items() if why != "before_heartbeat")
 
     # -- the watchers ------------------------------------------------------------------------
     async def open_forwarding(self) -> None:

@@ -7,12 +7,15 @@
   what the WebSocket pushes and ``window.mbcState`` holds.
 - :func:`timeline`: a recorded flight (:class:`~mbc_gcs.replay.FlightLog`) as frames for the
   replay player, in the same shape as the live snapshots.
-- :func:`clean`: non-finite floats to ``None`` (JSON has no NaN), recursively.
+- :func:`clean`: non-finite floats to ``None`` (JSON has no NaN), recursively; :func:`to_json`
+  encodes with it only when there is a non-finite float (a snapshot at 100 vehicles is 1,500
+  numbers, 10 times a second, in the flight's event loop).
 """
 
 from __future__ import annotations
 
 import ipaddress
+import json
 import math
 from typing import TYPE_CHECKING, Any
 
@@ -24,7 +27,7 @@ if TYPE_CHECKING:
     from ..replay import FlightLog
 
 __all__ = ("DEFAULT_HOST", "DEFAULT_PORT", "SERIES_MAX", "clean", "is_loopback", "live_snapshot", "parse_web_address", "scene",
-           "timeline")
+           "timeline", "to_json")
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
@@ -87,6 +90,27 @@ def clean(obj: Any) -> Any:
     return obj
 
 
+def _plain(obj: Any) -> Any:
+    """JSON for what ``json`` cannot encode by itself (numpy values)."""
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON")
+
+
+def to_json(obj: Any) -> str:
+    """Compact JSON of ``obj`` with every non-finite float as ``null`` (numpy values allowed)."""
+    try:
+        return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_plain)
+    except ValueError:  # a NaN or an infinity somewhere (rare): the slow, recursive way
+        return json.dumps(clean(obj), separators=(",", ":"), allow_nan=False)
+
+
 def _box(b: Any, **extra: Any) -> dict[str, Any]:
     return {"min": [float(v) for v in b.min], "max": [float(v) for v in b.max], **extra}
 
@@ -125,10 +149,10 @@ def _series(js: list[float]) -> tuple[list[float], int]:
 
 
 def live_snapshot(status: dict[str, Any], j_opt: float | None, js: list[float]) -> dict[str, Any]:
-    """A live snapshot: the dashboard's status with J_opt and the J series (J per iteration, m^2)."""
+    """A live snapshot: the dashboard's status with J_opt and the J series (J per iteration, m^2);
+    encode it with :func:`to_json` (it may hold NaN and numpy values)."""
     pts, step = _series(js)
-    out: dict[str, Any] = clean({**status, "kind": "live", "j_opt": j_opt, "j_series": pts, "j_series_stride": step})
-    return out
+    return {**status, "kind": "live", "j_opt": j_opt, "j_series": pts, "j_series_stride": step}
 
 
 def _state_changes(events: list[dict[str, Any]], ids: list[int]) -> dict[str, list[list[Any]]]:
@@ -155,7 +179,7 @@ def timeline(log: FlightLog) -> dict[str, Any]:
     rejected: dict[str, int] = {}
     for key, counts in (summary.get("rejected") or {}).items():
         if isinstance(counts, dict):
-            rejected[str(key)] = int(sum(v for v in counts.values() if isinstance(v, int | float)))
+            rejected[str(key)] = int(sum(v for why, v in counts.items() if isinstance(v, int | float) and why != "before_heartbeat"))
     final = None
     if log.final is not None:
         final = {"t": float(log.final["t"]), "measured_enu": log.final["measured_enu"], "active": list(log.final["active"])}

@@ -33,7 +33,7 @@ from starlette.routing import Route, WebSocketRoute
 from starlette.types import ASGIApp, Receive, Scope, Send
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
-from .scene import is_loopback
+from .scene import is_loopback, to_json
 
 __all__ = ("MAX_CLIENTS", "SnapshotHub", "WebError", "WebView", "plotly_js", "serve_until_stopped")
 
@@ -81,7 +81,7 @@ class SnapshotHub:
     def snapshot(self) -> str:
         """Build, encode and publish one snapshot now; returns its JSON text."""
         t0 = time.perf_counter()
-        self.text = json.dumps(self.build(), separators=(",", ":"), allow_nan=False)
+        self.text = to_json(self.build())
         self.build_s += time.perf_counter() - t0
         self.built += 1
         self.seq += 1

@@ -11,6 +11,8 @@
   };
   const TRAIL = 40;           // points of each vehicle's trail
   const DRAW_MS = 100;        // the page redraws at most 10 times a second
+  const RATIO_TICKS = [0.9, 0.95, 0.98, 0.99, 1, 1.01, 1.02, 1.05, 1.1, 1.2, 1.5, 2, 3, 5, 10, 20, 50, 100, 200, 500, 1000, 1e4, 1e5];
+  const LABELS_MAX = 25;      // more vehicles: no id labels on the plots (hover shows them; labels are costly to draw)
   const $ = (id) => document.getElementById(id);
   let scene = null;
   let latest = null;
@@ -18,7 +20,14 @@
   const trails = new Map();   // live: id -> [[x, y, z], ...]
   const rows = new Map();     // id -> <tr>
   window.mbcState = null;
-  window.mbcCounts = { received: 0, drawn: 0, drawMs: 0 };  // snapshots received and drawn, time spent drawing
+  // snapshots received and drawn, the time spent drawing [ms] in all and per part
+  window.mbcCounts = { received: 0, drawn: 0, drawMs: 0, partMs: { scene3d: 0, topview: 0, jchart: 0, table: 0 }, partN: { scene3d: 0, topview: 0, jchart: 0, table: 0 } };
+  const timed = (part, f) => {
+    const t0 = performance.now();
+    f();
+    window.mbcCounts.partMs[part] += performance.now() - t0;
+    window.mbcCounts.partN[part] += 1;
+  };
 
   const fmt = (x, d) => (x === null || x === undefined || !Number.isFinite(x)) ? "-" : Number(x).toFixed(d);
 
@@ -89,7 +98,7 @@
   // -- drawing -----------------------------------------------------------------------------
   function colourOf(v) { return v.active === false && v.state === "offboard" ? "#9e9e9e" : (COLOUR[v.state] || "#455a64"); }
 
-  function draw(s) {
+  function draw3d(s) {
     const vs = s.vehicles.filter((v) => v.pos_enu);
     const tg = vs.filter((v) => v.target_enu);
     const trailXYZ = [[], [], []], stepXYZ = [[], [], []];
@@ -106,7 +115,7 @@
       { type: "scatter3d", mode: "lines", name: "step", x: stepXYZ[0], y: stepXYZ[1], z: stepXYZ[2], line: { color: "#ff7043", width: 4 }, hoverinfo: "skip" },
       { type: "scatter3d", mode: "markers", name: "target", x: tg.map((v) => v.target_enu[0]), y: tg.map((v) => v.target_enu[1]),
         z: tg.map((v) => v.target_enu[2]), marker: { symbol: "diamond-open", size: 4, color: "#ff7043" }, text: tg.map((v) => "target " + v.id), hoverinfo: "text" },
-      { type: "scatter3d", mode: "markers+text", name: "vehicles", x: vs.map((v) => v.pos_enu[0]), y: vs.map((v) => v.pos_enu[1]),
+      { type: "scatter3d", mode: vs.length <= LABELS_MAX ? "markers+text" : "markers", name: "vehicles", x: vs.map((v) => v.pos_enu[0]), y: vs.map((v) => v.pos_enu[1]),
         z: vs.map((v) => v.pos_enu[2]), text: ids, textposition: "top center", marker: { size: 5, color: vs.map(colourOf) },
         hovertext: vs.map((v) => "vehicle " + v.id + ": " + v.state), hoverinfo: "text" },
     ];
@@ -115,7 +124,12 @@
       showlegend: true, legend: { x: 0, y: 1, font: { size: 10 } },
       scene: { aspectmode: "data", xaxis: { title: { text: "east [m]" } }, yaxis: { title: { text: "north [m]" } }, zaxis: { title: { text: "up [m]" } } },
     }, { displaylogo: false, responsive: true });
+  }
 
+  function drawTop(s) {
+    const vs = s.vehicles.filter((v) => v.pos_enu);
+    const tg = vs.filter((v) => v.target_enu);
+    const ids = vs.map((v) => String(v.id));
     const act = vs.filter((v) => v.active !== false);
     const polys = cells(act.map((v) => [v.pos_enu[0], v.pos_enu[1]]), scene.domain);
     const cx = [], cy = [];
@@ -127,7 +141,7 @@
       { type: "scatter", mode: "lines", name: "Voronoi cells", x: cx, y: cy, line: { color: "#5c6bc0", width: 1 }, hoverinfo: "skip" },
       { type: "scatter", mode: "markers", name: "targets", x: tg.map((v) => v.target_enu[0]), y: tg.map((v) => v.target_enu[1]),
         marker: { symbol: "diamond-open", size: 7, color: "#ff7043" }, hoverinfo: "skip" },
-      { type: "scatter", mode: "markers+text", name: "vehicles", x: vs.map((v) => v.pos_enu[0]), y: vs.map((v) => v.pos_enu[1]),
+      { type: "scatter", mode: vs.length <= LABELS_MAX ? "markers+text" : "markers", name: "vehicles", x: vs.map((v) => v.pos_enu[0]), y: vs.map((v) => v.pos_enu[1]),
         text: ids, textposition: "top right", marker: { size: 8, color: vs.map(colourOf) }, hoverinfo: "text",
         hovertext: vs.map((v) => "vehicle " + v.id + ": " + v.state) },
     ], {
@@ -135,7 +149,9 @@
       showlegend: false, xaxis: { title: { text: "east [m]" }, range: [scene.domain.min[0], scene.domain.max[0]], constrain: "domain" },
       yaxis: { title: { text: "north [m]" }, range: [scene.domain.min[1], scene.domain.max[1]], scaleanchor: "x", scaleratio: 1 },
     }, { displaylogo: false, responsive: true });
+  }
 
+  function drawJ(s) {
     const js = s.j_series || [], stride = s.j_series_stride || 1, n = js.length;
     const its = js.map((_, k) => (k === n - 1 ? (s.iteration || n) - 1 : k * stride));
     // one J curve on a log axis; the right axis reads the same curve as J/J_opt, the dashed line is J_opt
@@ -151,15 +167,26 @@
       const l2 = Math.log10(s.j_opt);
       lay.yaxis.range = [lo, hi];
       lay.yaxis.autorange = false;
-      lay.yaxis2 = { title: { text: "J/J_opt" }, type: "log", overlaying: "y", side: "right", showgrid: false, range: [lo - l2, hi - l2], autorange: false };
+      const r0 = Math.pow(10, lo - l2), r1 = Math.pow(10, hi - l2);
+      let ticks = RATIO_TICKS.filter((r) => r >= r0 && r <= r1);
+      while (ticks.length > 8) ticks = ticks.filter((_, k) => k % 2 === 0);
+      lay.yaxis2 = { title: { text: "J/J_opt" }, type: "log", overlaying: "y", side: "right", showgrid: false, range: [lo - l2, hi - l2], autorange: false,
+                     tickvals: ticks, ticktext: ticks.map((r) => String(r)) };
       jchart.push({ type: "scatter", mode: "lines", name: "J_opt", x: [0, Math.max(1, s.total || n)], y: [s.j_opt, s.j_opt],
                     line: { color: "#2e7d32", dash: "dash", width: 1.5 }, hoverinfo: "skip" });
       jchart.push({ type: "scatter", mode: "lines", name: "J/J_opt", x: its, y: js.map((j) => j / s.j_opt), yaxis: "y2",
                     line: { width: 0 }, showlegend: false, hovertemplate: "J/J_opt %{y:.4f}<extra></extra>" });
     }
     Plotly.react("jchart", jchart, lay, { displaylogo: false, responsive: true });
+  }
 
-    drawTable(s);
+  let jKey = "";  // the J chart changes once per iteration: redrawn only then
+  function draw(s) {
+    timed("scene3d", () => draw3d(s));
+    timed("topview", () => drawTop(s));
+    const key = [s.iteration, (s.j_series || []).length, s.j_series_stride, s.total, s.j_opt].join(",");
+    if (key !== jKey) { jKey = key; timed("jchart", () => drawJ(s)); }
+    timed("table", () => drawTable(s));
     $("iteration").textContent = (s.iteration ?? "-") + (s.total ? " / " + s.total : "");
     $("jvalue").textContent = fmt(s.j, 1);
     $("jratio").textContent = fmt(s.j_ratio, 4);
@@ -199,20 +226,23 @@
     }
   }
 
-  function show(s) {   // the newest snapshot; drawn at the next tick (at most every DRAW_MS)
+  function show(s) {   // the newest snapshot; drawn at the next tick (at most every DRAW_MS, and idle at least as long as a draw took)
     latest = s;
     dirty = true;
   }
+  let calm = 0;  // no draw before this time: a slow machine spends at most half its time drawing
   setInterval(() => {
-    if (dirty && latest && scene) {
+    if (dirty && latest && scene && performance.now() >= calm) {
       dirty = false;
       window.mbcState = latest;
       const t0 = performance.now();
       draw(latest);
+      const t1 = performance.now();
+      calm = Math.max(t0 + DRAW_MS - 5, t1 + (t1 - t0));
       window.mbcCounts.drawn += 1;
-      window.mbcCounts.drawMs += performance.now() - t0;
+      window.mbcCounts.drawMs += t1 - t0;
     }
-  }, DRAW_MS);
+  }, DRAW_MS / 2);
 
   // -- live: snapshots over the WebSocket ----------------------------------------------------
   function live() {
