@@ -168,8 +168,13 @@
       lay.yaxis.range = [lo, hi];
       lay.yaxis.autorange = false;
       const r0 = Math.pow(10, lo - l2), r1 = Math.pow(10, hi - l2);
-      let ticks = RATIO_TICKS.filter((r) => r >= r0 && r <= r1);
-      while (ticks.length > 8) ticks = ticks.filter((_, k) => k % 2 === 0);
+      const gap = (hi - lo) / 10;   // ticks at least a tenth of the axis apart (log units), 1 always among them
+      const ticks = [];
+      for (const r of RATIO_TICKS.filter((q) => q >= r0 && q <= r1)) {
+        const l = Math.log10(r);
+        if (r === 1) { while (ticks.length && l - Math.log10(ticks[ticks.length - 1]) < gap) ticks.pop(); ticks.push(r); }
+        else if (!ticks.length || l - Math.log10(ticks[ticks.length - 1]) >= gap) ticks.push(r);
+      }
       lay.yaxis2 = { title: { text: "J/J_opt" }, type: "log", overlaying: "y", side: "right", showgrid: false, range: [lo - l2, hi - l2], autorange: false,
                      tickvals: ticks, ticktext: ticks.map((r) => String(r)) };
       jchart.push({ type: "scatter", mode: "lines", name: "J_opt", x: [0, Math.max(1, s.total || n)], y: [s.j_opt, s.j_opt],
