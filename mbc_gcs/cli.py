@@ -10,7 +10,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
+import os
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -64,7 +67,24 @@ def _parser() -> argparse.ArgumentParser:
     val = sub.add_parser("validate", help="check a mission file", description="Check mission files; print every problem, one line each.")
     val.add_argument("mission", nargs="+", help="mission file(s)")
 
-    sub.add_parser("schema", help="print the mission JSON schema", description="Print the JSON schema of mission files (for editors).")
+    sc = sub.add_parser("schema", help="print the mission (or study) JSON schema",
+                        description="Print the JSON schema of mission files, or of study files with --study (for editors).")
+    sc.add_argument("--study", action="store_true", help="the schema of study files (mbc-gcs sweep)")
+
+    sw = sub.add_parser(
+        "sweep", help="run a study: a mission over a grid of fields, on Dask",
+        description="Run every combination of a study file's grid (plans or dry runs) as Dask tasks, on a local cluster "
+                    "(one worker process per core) or an existing one, and write results.parquet, results.csv, summary.md "
+                    "and plots to sweeps/<name>/.",
+        epilog="Exit codes: 0 every run ok; 1 some runs failed (their rows say why); 2 a bad study file or arguments; "
+               "130 interrupted (the rows so far are kept: --resume goes on).")
+    sw.add_argument("study", help="study file (YAML; mbc-gcs schema --study)")
+    sw.add_argument("--out", metavar="DIR", help="output folder (default sweeps/<name>/)")
+    sw.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler (tcp://HOST:8786) instead of a local cluster")
+    sw.add_argument("--workers", type=int, help="local cluster: worker processes (default: one per core)")
+    sw.add_argument("--resume", action="store_true", help="skip the runs the output folder already has a result for (same hash)")
+    sw.add_argument("--no-plots", action="store_true", help="skip the plots")
+    sw.add_argument("--dry", action="store_true", help="validate and list the runs; run nothing")
 
     cmp_ = sub.add_parser(
         "compare",
@@ -116,6 +136,11 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument("--broadcast-cut", metavar="AT:SECONDS",
                      help="broadcast-mode dry run: cut the radio's downlink AT mission seconds after the first "
                           "iteration, for SECONDS")
+    fly.add_argument("--sim-packet-loss", type=float, default=0.0, metavar="P",
+                     help="dry run: every simulated vehicle loses this share of its packets, both ways (0-0.9)")
+    fly.add_argument("--sim-wind", type=float, nargs=3, metavar=("N", "E", "D"), help="dry run: mean wind [m/s, NED]")
+    fly.add_argument("--sim-gusts", type=float, default=0.0, metavar="M_S", help="dry run: gust standard deviation [m/s]")
+    fly.add_argument("--sim-noise", type=float, default=0.0, metavar="M", help="dry run: position noise standard deviation [m]")
     fly.add_argument("--web", nargs="?", const="", metavar="[HOST:]PORT",
                      help="serve a live browser view of the flight (default 127.0.0.1:8765; port 0: any free port); "
                           "another address than the loopback needs the token of the printed URL")
@@ -348,10 +373,94 @@ def describe_mission(m: Any) -> str:
 
 
 def cmd_schema(args: argparse.Namespace) -> int:
+    if getattr(args, "study", False):
+        from .study import study_schema
+
+        print(json.dumps(study_schema(), indent=2))
+        return EXIT_OK
     from .mission import mission_schema
 
     print(json.dumps(mission_schema(), indent=2))
     return EXIT_OK
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from .study import StudyError, load_study
+
+    if args.workers is not None and args.workers < 1:
+        print("error: --workers must be at least 1", file=sys.stderr)
+        return EXIT_USAGE
+    if args.scheduler and args.workers:
+        print("error: --workers sizes a local cluster; an existing one (--scheduler) has its own workers", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        study = load_study(args.study)
+    except StudyError as err:
+        return _report_mission_error(err)
+    out = Path(args.out) if args.out else Path("sweeps") / study.spec.name
+    if args.dry:
+        for r in study.runs:
+            print(f"run {r.index} {r.key}: " + (", ".join(f"{k} = {v}" for k, v in r.values.items()) or "(the base mission)"))
+        print(f"{len(study.runs)} runs of {study.spec.runs}, every mission valid; results would go to {out}")
+        return EXIT_OK
+    from rich.console import Console
+
+    from .sweep import SweepError, sweep
+
+    con = Console(stderr=True)
+    live = con.is_terminal
+    bar: Any = None
+    last = [0.0]
+
+    def progress(state: dict[str, Any]) -> None:
+        eta = state["eta_s"]
+        text = (f"{state['done']}/{state['total']} done, {state['running']} running, {state['failed']} failed"
+                + (f", ETA {_duration(eta)}" if eta is not None and state["done"] < state["total"] else "")
+                + f" ({state['workers']} workers)")
+        if bar is not None:
+            bar.update(task, completed=state["done"], total=state["total"], info=text)
+        elif state["done"] in (0, state["total"]) or time.monotonic() - last[0] >= 10.0:
+            last[0] = time.monotonic()
+            print(f"sweep: {text}", file=sys.stderr, flush=True)
+
+    print(f"sweep {study.spec.name}: {len(study.runs)} runs of {study.spec.runs} -> {out}"
+          + (f" on {args.scheduler}" if args.scheduler else f" on a local Dask cluster ({args.workers or os.cpu_count()} workers)"),
+          file=sys.stderr, flush=True)
+    try:
+        if live:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+            with Progress(TextColumn("runs"), BarColumn(), TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=con,
+                          transient=True) as bar:
+                task = bar.add_task("runs", total=len(study.runs), info="starting the cluster")
+                rep = sweep(study, out, scheduler=args.scheduler, workers=args.workers, resume=args.resume,
+                            plots=not args.no_plots, progress=progress)
+        else:
+            rep = sweep(study, out, scheduler=args.scheduler, workers=args.workers, resume=args.resume,
+                        plots=not args.no_plots, progress=progress)
+    except SweepError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        print(f"interrupted: the rows so far are in {out / 'results.jsonl'}; mbc-gcs sweep {args.study} --resume goes on",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
+    print(f"{rep.ran} runs ran ({rep.skipped} already done), {rep.failed} failed, in {_duration(rep.wall_s)} on "
+          f"{rep.workers} workers ({rep.scheduler})", file=sys.stderr)
+    for row in rep.rows:
+        if row.get("status") != "ok":
+            print(f"failed: run {row.get('run')}: {row.get('error')}", file=sys.stderr)
+    print(f"wrote {', '.join(str(p) for p in rep.written)}")
+    return EXIT_FAILED if rep.failed else EXIT_OK
+
+
+def _duration(s: float) -> str:
+    s = max(0.0, float(s))
+    if s < 90:
+        return f"{s:.0f} s"
+    if s < 5400:
+        return f"{s / 60:.1f} min"
+    return f"{s / 3600:.1f} h"
 
 
 def cmd_fly(args: argparse.Namespace) -> int:
@@ -404,6 +513,15 @@ def cmd_fly(args: argparse.Namespace) -> int:
             bad.append(str(e))
     elif args.web_control:
         bad.append("--web-control puts a button on the browser view: give --web too")
+    wind = tuple(args.sim_wind) if args.sim_wind else (0.0, 0.0, 0.0)
+    sim_given = args.sim_packet_loss or args.sim_gusts or args.sim_noise or args.sim_wind
+    if sim_given and not args.dry_run:
+        bad.append("--sim-packet-loss, --sim-wind, --sim-gusts and --sim-noise shape the simulated vehicles of a dry run (--dry-run)")
+    if not 0.0 <= args.sim_packet_loss <= 0.9:
+        bad.append("--sim-packet-loss: a share from 0 to 0.9")
+    if not all(math.isfinite(v) for v in wind) or not (math.isfinite(args.sim_gusts) and args.sim_gusts >= 0) \
+            or not (math.isfinite(args.sim_noise) and args.sim_noise >= 0):
+        bad.append("--sim-wind needs finite numbers; --sim-gusts and --sim-noise are >= 0")
     broadcast = (args.mode or mission.controller.mode) == "broadcast"
     if (cut or args.broadcast_loss) and not (broadcast and args.dry_run):
         bad.append("--broadcast-loss and --broadcast-cut shape a broadcast-mode dry run's radio (--dry-run --mode broadcast)")
@@ -437,7 +555,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
                          stop_action=args.on_stop, preflight_timeout_s=args.preflight_timeout, say=say,
                          forward=list(args.forward), forward_readonly=args.forward_readonly,
                          monitor=dash.update if dash is not None else None, mode=args.mode,
-                         broadcast_loss=args.broadcast_loss, broadcast_cut=cut, web=web, web_control=args.web_control)
+                         broadcast_loss=args.broadcast_loss, broadcast_cut=cut, web=web, web_control=args.web_control,
+                         sim_packet_loss=args.sim_packet_loss, sim_wind_ned=wind, sim_gusts_m_s=args.sim_gusts, sim_noise_m=args.sim_noise)
     try:
         if dash is not None:
             with dash:
@@ -804,6 +923,7 @@ COMMANDS = {
     "plan": cmd_plan,
     "validate": cmd_validate,
     "schema": cmd_schema,
+    "sweep": cmd_sweep,
     "compare": cmd_compare,
     "fly": cmd_fly,
     "agent": cmd_agent,

@@ -239,7 +239,7 @@ def j_opt(
         if use_cache:
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(".tmp")
+                tmp = path.with_suffix(f".{os.getpid()}.tmp")  # workers of a sweep may write the same key at once
                 tmp.write_text(json.dumps({"j_opt": best, "n": n, "restarts": restarts, "seed": seed}))
                 tmp.replace(path)
             except OSError:

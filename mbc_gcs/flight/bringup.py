@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import time
 from typing import Any
 
@@ -33,7 +34,8 @@ async def start_simulator(fleet: Fleet, clock: Clock, opts: FlightOptions) -> tu
     """A dry run's simulated fleet: the server and each agent's URL to it."""
     from sim.autopilots import VehicleConfig
     from sim.fleet import FleetConfig
-    from sim.server import FleetServer
+    from sim.quad import Wind
+    from sim.server import Faults, FleetServer
 
     cfgs = []
     for a in fleet.agents:
@@ -46,9 +48,15 @@ async def start_simulator(fleet: Fleet, clock: Clock, opts: FlightOptions) -> tu
                                           # through MAVSDK (its threads and the relay add gaps
                                           # of up to 136 ms, measured; 100 ms tripped it in CI)
                                           "COM_OF_LOSS_T": max(1.0, (0.25 if a.backend == "mavsdk" else 0.1)
-                                                               * clock.speedup)}))
-    sim = FleetServer(FleetConfig(cfgs), layout="udp-server", speedup=clock.speedup,
-                      signing_key=opts.signing_key, faults=opts.sim_faults)
+                                                               * clock.speedup)},
+                                  position_noise_m=opts.sim_noise_m))
+    faults = dict(opts.sim_faults)
+    if opts.sim_packet_loss:
+        for i in range(len(cfgs)):
+            faults[i] = dataclasses.replace(faults.get(i) or Faults(), packet_loss=opts.sim_packet_loss)
+    wind = Wind(mean_ned=opts.sim_wind_ned, gust_m_s=opts.sim_gusts_m_s)
+    sim = FleetServer(FleetConfig(cfgs, wind=wind), layout="udp-server", speedup=clock.speedup,
+                      signing_key=opts.signing_key, faults=faults)
     await sim.start()
     clock.follow(sim.clock)  # mission time = simulated time
     return sim, {a.id: f"udpout://127.0.0.1:{port}" for a, port in zip(fleet.agents, sim.ports)}

@@ -65,6 +65,14 @@ class FlightOptions:
     monitor: Callable[[dict[str, Any]], Any] | None = None
     """Called with status snapshots (a dict) about 4 times a wall second: the dashboard."""
     sim_faults: dict[int, Any] = field(default_factory=dict)
+    sim_packet_loss: float = 0.0
+    """Dry runs: the share of packets every simulated vehicle loses, both ways."""
+    sim_wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Dry runs: the mean wind [m/s, NED]."""
+    sim_gusts_m_s: float = 0.0
+    """Dry runs: the gusts' standard deviation [m/s]."""
+    sim_noise_m: float = 0.0
+    """Dry runs: the position noise's standard deviation [m]."""
     stop_action: str | None = None
     """On Ctrl-C / SIGTERM / a stalled controller: land, rtl or hold (default: the mission's
     ``stop_action``)."""
