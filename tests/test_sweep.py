@@ -315,3 +315,22 @@ def test_eight_dry_runs_two_at_a_time_without_port_clashes_or_cross_talk(tmp_pat
 def test_fly_refuses_bad_simulator_conditions(args: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["fly", str(MISSIONS / "4agents.yaml"), "--no-tui", *args]) == 2
     assert message in capsys.readouterr().err
+
+
+async def test_the_simulator_conditions_reach_the_simulated_vehicles() -> None:
+    from mbc_gcs.flight import FlightOptions
+    from mbc_gcs.flight.bringup import start_simulator
+    from mbc_gcs.flight.context import Fleet
+    from mbc_gcs.mission import load_mission
+    from mbc_gcs.vehicle import Clock
+
+    fleet = Fleet(load_mission(MISSIONS / "4agents.yaml"))
+    opts = FlightOptions(dry_run=True, sim_packet_loss=0.2, sim_wind_ned=(3.0, -1.0, 0.0), sim_gusts_m_s=1.5, sim_noise_m=0.3)
+    sim, urls = await start_simulator(fleet, Clock(25.0), opts)
+    try:
+        assert len(urls) == 4
+        assert sorted(sim.faults) == [0, 1, 2, 3] and all(f.packet_loss == 0.2 for f in sim.faults.values())
+        assert sim.cfg.wind.mean_ned == (3.0, -1.0, 0.0) and sim.cfg.wind.gust_m_s == 1.5
+        assert all(v.position_noise_m == 0.3 for v in sim.cfg.vehicles)
+    finally:
+        await sim.stop()
