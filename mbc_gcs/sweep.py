@@ -45,7 +45,7 @@ SKIP = {"mission_file", "overrides", "final_positions_enu", "events", "warnings"
 """Summary fields that are not a run's result (paths, echoes of the mission, long lists)."""
 
 COLUMNS_FIRST = ("run", "mission_hash", "status", "error")
-COLUMNS_LAST = ("worker", "run_wall_s")
+COLUMNS_LAST = ("worker", "run_wall_s", "started_at", "finished_at")
 
 
 class SweepError(Exception):
@@ -122,6 +122,7 @@ def _dry_run(task: dict[str, Any]) -> dict[str, Any]:
 def execute(task: dict[str, Any]) -> dict[str, Any]:
     """Run one study run (on a Dask worker, or anywhere) and return its row."""
     t0 = time.perf_counter()
+    started = time.time()
     row: dict[str, Any] = {"run": task["index"], "mission_hash": task["key"], **{k: _cell(v) for k, v in task["values"].items()}}
     try:
         summ = _plan(task) if task["kind"] == "plan" else _dry_run(task)
@@ -133,6 +134,8 @@ def execute(task: dict[str, Any]) -> dict[str, Any]:
         row["error"] = f"{type(e).__name__}: {e}"
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     row["run_wall_s"] = round(time.perf_counter() - t0, 3)
+    row["started_at"] = round(started, 3)
+    row["finished_at"] = round(time.time(), 3)
     return row
 
 
