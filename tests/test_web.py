@@ -337,9 +337,12 @@ def test_the_live_page_follows_a_dry_run_and_its_land_all_stops_it(page: Any, tm
         assert page.eval_on_selector_all("[data-vehicle-id]", "els => els.map(e => e.dataset.state)") == ["offboard"] * 4
         it0, xy0, n0 = page.evaluate("window.mbcState.iteration"), _vehicles_xy(page), page.evaluate("window.mbcCounts.received")
         page.wait_for_timeout(2000)
-        it1, xy1, n1 = page.evaluate("window.mbcState.iteration"), _vehicles_xy(page), page.evaluate("window.mbcCounts.received")
-        assert it1 > it0 and xy1 != xy0
+        n1 = page.evaluate("window.mbcCounts.received")
         assert n1 - n0 >= 10  # at least 5 snapshots a second (the view sends 10)
+        # what is on screen moves on (a loaded machine may draw less often than it receives)
+        page.wait_for_function(f"window.mbcState.iteration > {it0}", timeout=20_000)
+        it1, xy1 = page.evaluate("window.mbcState.iteration"), _vehicles_xy(page)
+        assert it1 > it0 and xy1 != xy0
         text, it = page.evaluate("[document.getElementById('iteration').textContent, window.mbcState.iteration]")
         assert text == f"{it} / 400"
         ratio, want = page.evaluate("[document.getElementById('jratio').textContent, window.mbcState.j_ratio]")  # the one on screen

@@ -235,7 +235,7 @@
     latest = s;
     dirty = true;
   }
-  let calm = 0;  // no draw before this time: a slow machine spends at most half its time drawing
+  let calm = 0;  // no draw before this time: a slow machine spends about half its time drawing, not all of it
   setInterval(() => {
     if (dirty && latest && scene && performance.now() >= calm) {
       dirty = false;
@@ -243,7 +243,8 @@
       const t0 = performance.now();
       draw(latest);
       const t1 = performance.now();
-      calm = Math.max(t0 + DRAW_MS - 5, t1 + (t1 - t0));
+      // idle as long as the draw took (at most 400 ms; the first draw, which sets plotly up, not counted)
+      calm = window.mbcCounts.drawn === 0 ? 0 : Math.max(t0 + DRAW_MS - 5, t1 + Math.min(t1 - t0, 400));
       window.mbcCounts.drawn += 1;
       window.mbcCounts.drawMs += t1 - t0;
     }
