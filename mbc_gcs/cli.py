@@ -390,6 +390,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         print("error: --workers must be at least 1", file=sys.stderr)
         return EXIT_USAGE
+    if args.scheduler and args.scheduler.startswith("tcp://") and not args.scheduler.rpartition(":")[2].isdigit():
+        print(f"error: --scheduler {args.scheduler}: expected tcp://HOST:PORT (a Dask scheduler's address)", file=sys.stderr)
+        return EXIT_USAGE
     if args.scheduler and args.workers:
         print("error: --workers sizes a local cluster; an existing one (--scheduler) has its own workers", file=sys.stderr)
         return EXIT_USAGE

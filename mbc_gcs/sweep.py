@@ -251,6 +251,21 @@ def sweep(study: Study, out: Path, *, scheduler: str | None = None, workers: int
     return rep
 
 
+def _reachable(address: str) -> None:
+    """Fail at once, with one line, when nothing listens at a tcp:// scheduler address (Dask itself
+    retries for its whole timeout)."""
+    if not address.startswith("tcp://"):
+        return
+    host, _, port = address[len("tcp://"):].rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=5.0):
+            pass
+    except ValueError:
+        raise SweepError(f"--scheduler {address}: expected tcp://HOST:PORT") from None
+    except OSError as e:
+        raise SweepError(f"--scheduler {address}: cannot reach the Dask scheduler ({e.strerror or e})") from None
+
+
 def _run_on_dask(todo: Iterable[Any], rows: list[dict[str, Any]], rep: SweepReport, jl: Path, scheduler: str | None,
                  workers: int | None, progress: Callable[[dict[str, Any]], None] | None, t0: float) -> None:
     import dask.distributed
@@ -261,6 +276,7 @@ def _run_on_dask(todo: Iterable[Any], rows: list[dict[str, Any]], rep: SweepRepo
     cluster = None
     try:
         if scheduler:
+            _reachable(scheduler)
             try:
                 client = Client(scheduler, timeout="10s")
             except (OSError, TimeoutError) as e:

@@ -287,6 +287,8 @@ def test_no_scheduler_there_is_a_clear_error(tmp_path: Path, capsys: pytest.Capt
     s.close()
     assert main(["sweep", str(_study(tmp_path)), "--out", str(tmp_path / "o"), "--scheduler", f"tcp://127.0.0.1:{port}"]) == 1
     assert "cannot reach the Dask scheduler" in capsys.readouterr().err
+    assert main(["sweep", str(_study(tmp_path)), "--scheduler", "tcp://127.0.0.1:http"]) == 2
+    assert "expected tcp://HOST:PORT" in capsys.readouterr().err
 
 
 # -- dry runs, two at a time -------------------------------------------------------------------------
