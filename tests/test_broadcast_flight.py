@@ -197,7 +197,9 @@ async def test_a_broadcast_dry_run_through_a_lossy_radio_that_is_cut_for_5_s(tmp
     from mbc_gcs.replay import load_log, verify
 
     m = load_mission(_broadcast_mission(tmp_path, 40))
-    opts = FlightOptions(dry_run=True, speedup=25, logs=tmp_path / "logs", broadcast_loss=0.1, broadcast_cut=(12.0, 5.0))
+    # at 10 x the 5-s cut is 0.5 s of wall time: at 25 x (0.2 s) a loaded machine's event-loop stall
+    # could outlast the agents' chance to notice it (seen once in CI: two agents never held)
+    opts = FlightOptions(dry_run=True, speedup=10, logs=tmp_path / "logs", broadcast_loss=0.1, broadcast_cut=(12.0, 5.0))
     summary, run = await fly(m, opts)
     assert summary["mode"] == "broadcast" and summary["landed_all"] and summary["end_action_done"]
     assert summary["separation_violations"] == summary["geofence_violations"] == summary["obstacle_violations"] == 0
