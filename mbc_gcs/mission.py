@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -50,6 +51,7 @@ __all__ = (
     "VARIANT_DEFAULTS",
     "derive",
     "load_mission",
+    "read_yaml",
     "mission_schema",
     "parse_mission",
 )
@@ -784,19 +786,28 @@ def load_mission(path: str | Path) -> Mission:
         MissionError: the file cannot be read, is not YAML, or is not a valid mission.
     """
     path = Path(path)
+    data, raw = read_yaml(path)
+    return parse_mission(raw, str(path), hashlib.sha256(data).hexdigest())
+
+
+def read_yaml(path: Path, error: Callable[[str, list[str]], Exception] = MissionError) -> tuple[bytes, Any]:
+    """A YAML file's bytes and data (mission and study files alike).
+
+    Raises:
+        error: (the file's path, one problem) when it cannot be read or is not YAML.
+    """
     src = str(path)
     try:
         data = path.read_bytes()
     except OSError as e:
-        raise MissionError(src, [f"cannot read the file: {e.strerror or e}"]) from None
+        raise error(src, [f"cannot read the file: {e.strerror or e}"]) from None
     try:
-        raw = yaml.safe_load(data)
+        return data, yaml.safe_load(data)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
         problem = getattr(e, "problem", None) or str(e)
-        raise MissionError(src, [f"{where}YAML syntax error: {problem}"]) from None
-    return parse_mission(raw, src, hashlib.sha256(data).hexdigest())
+        raise error(src, [f"{where}YAML syntax error: {problem}"]) from None
 
 
 def mission_schema() -> dict[str, Any]:

@@ -40,10 +40,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from .mission import MissionError, _format_errors, _short, derive, load_mission
+from .mission import MissionError, _format_errors, _short, derive, load_mission, read_yaml
 
 __all__ = ("SIM_FIELDS", "Run", "Study", "StudyError", "StudySpec", "load_study", "parse_study", "run_hash", "study_schema")
 
@@ -319,18 +318,8 @@ def load_study(path: str | Path) -> Study:
         StudyError: the file cannot be read, is not YAML, or a run's mission is not valid.
     """
     path = Path(path)
-    src = str(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise StudyError(src, [f"cannot read the file: {e.strerror or e}"]) from None
-    try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
-        raise StudyError(src, [f"{where}YAML syntax error: {getattr(e, 'problem', None) or e}"]) from None
-    return parse_study(raw, src, path.resolve().parent)
+    _, raw = read_yaml(path, StudyError)
+    return parse_study(raw, str(path), path.resolve().parent)
 
 
 def study_schema() -> dict[str, Any]:
