@@ -160,19 +160,24 @@ class SweepReport:
 
 def load_rows(out: Path) -> list[dict[str, Any]]:
     """The rows a study folder already holds (results.jsonl, else results.parquet)."""
-    rows: list[dict[str, Any]] = []
+    rows: list[Any] = []
     jl = out / "results.jsonl"
+    pq = out / "results.parquet"
     if jl.is_file():
-        for line in jl.read_text().splitlines():
+        for line in jl.read_text(errors="replace").splitlines():
             with contextlib.suppress(ValueError):
                 rows.append(json.loads(line))
-        return rows
-    pq = out / "results.parquet"
-    if pq.is_file():
+    elif pq.is_file():
+        import pyarrow as pa
         import pyarrow.parquet as papq
 
-        return list(papq.read_table(pq).to_pylist())
-    return rows
+        try:
+            rows = list(papq.read_table(pq).to_pylist())
+        except (OSError, pa.ArrowException):
+            rows = []
+    # a row counts only as what sweep writes: a mapping with its run's hash (a line cut short by a
+    # crash, or anything else in the file, is not a result)
+    return [r for r in rows if isinstance(r, dict) and isinstance(r.get("mission_hash"), str)]
 
 
 def _columns(rows: list[dict[str, Any]], axes: list[str]) -> list[str]:
@@ -294,7 +299,8 @@ def _run_on_dask(todo: Iterable[Any], rows: list[dict[str, Any]], rep: SweepRepo
     try:
         rep.scheduler = str(client.scheduler.address)
         rep.workers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
-        futures = client.map(execute, [r.task() for r in todo], key=[f"mbc-run-{r.index}-{r.key}" for r in todo], pure=False)
+        by_key = {f"mbc-run-{r.index}-{r.key}": r for r in todo}
+        futures = client.map(execute, [r.task() for r in by_key.values()], key=list(by_key), pure=False)
         state: dict[str, Any] = {"total": len(todo), "done": 0, "failed": 0, "running": 0, "eta_s": None, "workers": rep.workers,
                  "scheduler": rep.scheduler}
         if progress:
@@ -304,8 +310,8 @@ def _run_on_dask(todo: Iterable[Any], rows: list[dict[str, Any]], rep: SweepRepo
                 try:
                     row = fut.result()
                 except Exception as e:  # noqa: BLE001 - a task Dask gave up on (its workers kept dying)
-                    idx = next(r for r in todo if fut.key == f"mbc-run-{r.index}-{r.key}")
-                    row = {"run": idx.index, "mission_hash": idx.key, **{k: _cell(v) for k, v in idx.values.items()},
+                    run = by_key[fut.key]
+                    row = {"run": run.index, "mission_hash": run.key, **{k: _cell(v) for k, v in run.values.items()},
                            "status": "failed", "error": f"{type(e).__name__}: {e}"}
                 rows.append(row)
                 f.write(json.dumps(row) + "\n")

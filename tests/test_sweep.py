@@ -176,6 +176,23 @@ def test_resume_skips_what_is_done_and_runs_what_is_new(local_sweep: tuple[Path,
             assert r["run_wall_s"] == before[r["mission_hash"]]["run_wall_s"] and r["j_final"] == before[r["mission_hash"]]["j_final"]
 
 
+def test_resume_takes_only_real_rows_from_a_damaged_results_file(local_sweep: tuple[Path, Path], tmp_path: Path) -> None:
+    study_path, out = local_sweep
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    jl = copy / "results.jsonl"
+    lines = jl.read_text().splitlines()
+    garbage = ["5", "not json", '{"status": "ok"}', '{"status": "ok", "mission_hash": 7}', '["a"]', "\x00\xff", lines[3][:40]]
+    jl.write_text("\n".join(lines[:3] + garbage + lines[4:]) + "\n")  # row 3 cut short by a crash, strangers' lines around it
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        assert main(["sweep", str(study_path), "--out", str(copy), "--workers", "1", "--resume", "--no-plots"]) == 0
+    assert "1 runs ran (11 already done), 0 failed" in err.getvalue()
+    rows = _rows(copy)
+    assert [r["run"] for r in rows] == list(range(12)) and all(r["status"] == "ok" for r in rows)
+    assert len(jl.read_text().splitlines()) == 12  # rewritten from the real rows only
+
+
 def test_a_failed_run_is_a_row_with_its_error(tmp_path: Path) -> None:
     from mbc_gcs.sweep import execute
 
