@@ -60,3 +60,30 @@ def write(name: str, data: dict[str, Any]) -> Path:
     data = {"machine": machine(), **data}
     path.write_text(json.dumps(data, indent=2) + "\n")
     return path
+
+
+def deadlines(arrivals: list[Any], window: tuple[float, float], period_s: float) -> dict[str, Any]:
+    """Set-point deadlines of one stream per vehicle over a window: a deadline is missed for every
+    period a vehicle goes without a new set-point beyond half a period of grace (the window's
+    edges count as gaps too; a vehicle with fewer than two set-points missed them all). Also the
+    gaps between set-points (p50, p99, max) and the set-points per vehicle and second."""
+    import numpy as np
+
+    w0, w1 = window
+    wall = w1 - w0
+    gaps_all, counts, missed = [], [], 0
+    for a in arrivals:
+        t = np.array([x for x in a if w0 <= x <= w1])
+        counts.append(len(t))
+        if len(t) < 2:
+            missed += int(wall / period_s)
+            continue
+        g = np.diff(np.concatenate([[w0], t, [w1]]))
+        gaps_all.append(np.diff(t))
+        missed += int(np.sum(np.maximum(0.0, np.ceil((g - 1.5 * period_s) / period_s))))
+    gaps = np.concatenate(gaps_all) if gaps_all else np.array([np.nan])
+    expected = len(arrivals) * wall / period_s
+    return {"deadlines_met_pct": round(100.0 * (1.0 - missed / expected), 3), "missed": missed,
+            "setpoints_per_vehicle_s": round(float(np.mean(counts)) / wall, 2),
+            "gap_p50_ms": round(float(np.percentile(gaps, 50)) * 1e3, 2), "gap_p99_ms": round(float(np.percentile(gaps, 99)) * 1e3, 2),
+            "gap_max_ms": round(float(np.max(gaps)) * 1e3, 2), "gaps": gaps}

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import write  # noqa: E402
+from _common import deadlines, write  # noqa: E402
 
 PERIOD_S = 0.1
 STREAMS_HZ = {0: 1.0, 1: 1.0, 32: 20.0, 33: 5.0, 30: 5.0, 85: 1.0, 242: 1.0, 245: 2.0, 147: 1.0}
@@ -217,33 +217,15 @@ def gcs_mavsdk(ports: list[int], seconds: float, out_q: Any) -> None:
 def analyse(res: dict[str, Any], arrivals: list[list[float]], n: int) -> dict[str, Any]:
     w0, w1 = res["window"]
     wall = w1 - w0
-    gaps_all = []
-    missed = 0
-    counts = []
-    for a in arrivals:
-        t = np.array([x for x in a if w0 <= x <= w1])
-        counts.append(len(t))
-        if len(t) < 2:
-            missed += int(wall / PERIOD_S)
-            continue
-        # the edges count as gaps too (a vehicle silent at the start or end of the window)
-        edges = np.concatenate([[w0], t, [w1]])
-        g = np.diff(edges)
-        gaps_all.append(np.diff(t))
-        missed += int(np.sum(np.maximum(0.0, np.ceil((g - 1.5 * PERIOD_S) / PERIOD_S))))
-    gaps = np.concatenate(gaps_all) if gaps_all else np.array([np.nan])
-    expected = n * wall / PERIOD_S
+    d = deadlines(arrivals, (w0, w1), PERIOD_S)
+    gaps = d.pop("gaps")
     cpu_frac = res["cpu_s"] / wall
     out = {
         "backend": res["backend"], "vehicles": n, "connected": res["connected"], "discovery_s": round(res["discovery_s"], 2),
         "window_s": round(wall, 2), "cpu_core_fraction": round(cpu_frac, 3),
         "cpu_us_per_vehicle_s": round(res["cpu_s"] / wall / n * 1e6, 1),
         "rss_mb": round(res["rss_mb"], 1), "rss_per_vehicle_kb": round((res["rss_mb"] - res["rss_base_mb"]) * 1024 / n, 1),
-        "setpoints_per_vehicle_s": round(float(np.mean(counts)) / wall, 2),
-        "gap_p50_ms": round(float(np.percentile(gaps, 50)) * 1e3, 2),
-        "gap_p99_ms": round(float(np.percentile(gaps, 99)) * 1e3, 2),
-        "gap_max_ms": round(float(np.max(gaps)) * 1e3, 2),
-        "deadlines_met_pct": round(100.0 * (1.0 - missed / expected), 3),
+        **{k: d[k] for k in ("setpoints_per_vehicle_s", "gap_p50_ms", "gap_p99_ms", "gap_max_ms", "deadlines_met_pct")},
         "vehicles_per_core_at_10hz": int(n / cpu_frac) if cpu_frac > 0 else None,
     }
     if res["backend"] == "mbc":  # a single 10 Hz stream (MAVSDK adds its own 20 Hz re-sends)

@@ -43,7 +43,7 @@ import numpy as np
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import write  # noqa: E402
+from _common import deadlines, write  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 PERIOD_S = 0.1
@@ -118,7 +118,7 @@ class Run:
         return None
 
 
-def deadlines(tlog: Path, window: tuple[float, float], ids: list[int]) -> dict[str, Any]:
+def sent_deadlines(tlog: Path, window: tuple[float, float], ids: list[int]) -> dict[str, Any]:
     """Set-point deadlines from what the ground station sent (flight.tlog)."""
     from pymavlink.dialects.v20 import ardupilotmega as apm
 
@@ -132,19 +132,9 @@ def deadlines(tlog: Path, window: tuple[float, float], ids: list[int]) -> dict[s
         if sysid == GCS_SYSID and msgid == 84 and window[0] <= t <= window[1]:
             msg = mav.decode(bytearray(raw))
             sends.setdefault(msg.target_system, []).append(t)
-    w0, w1 = window
-    missed, gaps = 0, []
-    for a in ids:
-        ts = np.array(sends.get(a, []))
-        g = np.diff(np.concatenate([[w0], ts, [w1]]))
-        gaps.append(np.diff(ts))
-        missed += int(np.sum(np.maximum(0.0, np.ceil((g - 1.5 * PERIOD_S) / PERIOD_S))))
-    allg = np.concatenate([g for g in gaps if len(g)]) if any(len(g) for g in gaps) else np.array([np.nan])
-    expected = len(ids) * (w1 - w0) / PERIOD_S
-    return {"deadlines_met_pct": round(100.0 * (1.0 - missed / expected), 3), "missed": missed,
-            "setpoints_per_vehicle_s": round(float(np.mean([len(sends.get(a, [])) for a in ids])) / (w1 - w0), 2),
-            "gap_p50_ms": round(float(np.percentile(allg, 50)) * 1e3, 2), "gap_p99_ms": round(float(np.percentile(allg, 99)) * 1e3, 2),
-            "gap_max_ms": round(float(np.max(allg)) * 1e3, 2)}
+    out = deadlines([sends.get(a, []) for a in ids], window, PERIOD_S)
+    del out["gaps"]
+    return out
 
 
 def open_pages(url: str, n: int, chromium: str, nice: int = 0) -> tuple[Any, Any, list[Any]]:
@@ -232,7 +222,7 @@ def one(n: int, iterations: int, pages: int, chromium: str | None, readers: int 
             "cpu_core_fraction": round((run.cpu_at(w1) - run.cpu_at(w0)) / (w1 - w0), 3),
             "j_ratio": summary.get("j_ratio"),
             "landed_all": summary.get("landed_all"),
-            **deadlines(logdir / "flight.tlog", (w0, w1), [a["id"] for a in mission(n, iterations, ports)["agents"]]),
+            **sent_deadlines(logdir / "flight.tlog", (w0, w1), [a["id"] for a in mission(n, iterations, ports)["agents"]]),
         }
         if readers:
             out["web"] = summary.get("web")
