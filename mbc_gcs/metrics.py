@@ -200,7 +200,10 @@ def j_opt(
     Args:
         grid: the coverage grid.
         n: number of agents.
-        restarts: random restarts (default: 24 up to 16 agents, fewer beyond; 8 in 3D).
+        restarts: random restarts (default: 24 up to 16 agents, fewer beyond but never under 8;
+            8 in 3D, never under 4). The restarts of a large team differ by under 2 % (100
+            agents: 1.8 % between the best and the worst of 12), and docs/scaling.md checks
+            the result against the hexagonal bound.
         seed: seed of the restarts.
         extra_starts: more starts to polish, shape (n, grid.n) each.
         use_cache: read and write the cache (``$MBC_GCS_CACHE`` or ``~/.cache/mbc-gcs``).
@@ -208,7 +211,8 @@ def j_opt(
     """
     if restarts is None:
         base = 24 if grid.n == 2 else 8
-        restarts = max(2, base if n <= 16 else int(base * 16 / n) + 2)
+        floor = 8 if grid.n == 2 else 4
+        restarts = base if n <= 16 else max(floor, int(base * 16 / n) + 2)
     key = _grid_key(grid, n, restarts, seed)
     path = _cache_dir() / "jopt" / f"{key}.json"
     cached: float | None = None

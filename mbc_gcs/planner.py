@@ -224,6 +224,7 @@ def history_metrics(mission: Mission, hist: FloatArray, j: Any, jopt_value: floa
         "j_opt": float(jopt_value),
         "j_ratio": float(j[-1] / jopt_value),
         "converged_iteration_5pct": converged_iteration(j, jopt_value, 0.05),
+        "converged_iteration_2pct": converged_iteration(j, jopt_value, 0.02),
         "converged_iteration_1pct": converged_iteration(j, jopt_value, 0.01),
         "mean_path_m": float(paths.mean()),
         "path_lower_bound_m": bound,
@@ -240,7 +241,8 @@ def _metrics(mission: Mission, run: RunTrace, ref: RunTrace | None, jopt_value: 
     m = run.final_mass
     base = history_metrics(mission, run.history, run.j, jopt_value)
     out: dict[str, Any] = {
-        **{k: base[k] for k in ("j_final", "j_opt", "j_ratio", "converged_iteration_5pct", "converged_iteration_1pct")},
+        **{k: base[k] for k in ("j_final", "j_opt", "j_ratio")},
+        **{k: base[k] for k in ("converged_iteration_5pct", "converged_iteration_2pct", "converged_iteration_1pct")},
         "lloyd_converged_iteration_5pct": converged_iteration(ref.j, jopt_value, 0.05) if ref else None,
         "lloyd_converged_iteration_1pct": converged_iteration(ref.j, jopt_value, 0.01) if ref else None,
         **{k: base[k] for k in ("mean_path_m", "path_lower_bound_m", "path_ratio")},

@@ -19,6 +19,7 @@ import json
 import logging
 import math
 import os
+import random
 import socket
 import subprocess
 import sys
@@ -37,8 +38,8 @@ __all__ = ("KEY_METRICS", "SweepError", "SweepReport", "execute", "load_rows", "
 
 log = logging.getLogger("mbc_gcs").getChild("sweep")
 
-KEY_METRICS = ("j_ratio", "converged_iteration_5pct", "converged_iteration_1pct", "path_ratio", "mean_path_m", "min_separation_m",
-               "per_iteration_ms", "wall_s", "landed_all", "sim_lost_s")
+KEY_METRICS = ("j_ratio", "converged_iteration_5pct", "converged_iteration_2pct", "converged_iteration_1pct", "path_ratio", "mean_path_m",
+               "min_separation_m", "per_iteration_ms", "wall_s", "landed_all", "sim_lost_s")
 """The metrics summary.md and the plots show, where the runs have them."""
 
 SKIP = {"mission_file", "overrides", "final_positions_enu", "events", "warnings", "relocations", "tuning"}
@@ -276,6 +277,10 @@ def _run_on_dask(todo: Iterable[Any], rows: list[dict[str, Any]], rep: SweepRepo
     import dask.distributed
 
     dd: Any = dask.distributed  # (untyped)
+    if not log.isEnabledFor(logging.DEBUG):
+        # distributed sets its own loggers' levels when it is imported; its start-up chatter
+        # (scheduler, nanny, stale scratch folders) is not news to a sweep's user (-v shows it)
+        logging.getLogger("distributed").setLevel(logging.WARNING)
     Client, LocalCluster, as_completed = dd.Client, dd.LocalCluster, dd.as_completed
     todo = list(todo)
     cluster = None
@@ -288,7 +293,11 @@ def _run_on_dask(todo: Iterable[Any], rows: list[dict[str, Any]], rep: SweepRepo
                 raise SweepError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({e})") from None
         else:
             n = workers or os.cpu_count() or 1
+            # No dashboard; the scheduler's HTTP server (its health routes) starts anyway, on
+            # 8787 unless told: an ephemeral loopback port, so two sweeps (or a user's own
+            # cluster) never clash over it.
             cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                                   scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
                                    silence_logs=logging.ERROR, host="127.0.0.1")
             client = Client(cluster)
     except SweepError:
@@ -299,7 +308,11 @@ def _run_on_dask(todo: Iterable[Any], rows: list[dict[str, Any]], rep: SweepRepo
     try:
         rep.scheduler = str(client.scheduler.address)
         rep.workers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
-        by_key = {f"mbc-run-{r.index}-{r.key}": r for r in todo}
+        # submitted in a shuffled (fixed) order: a grid lists its small runs before its large
+        # ones, and the ETA (the mean run so far) should not take the first ones as typical
+        order = list(todo)
+        random.Random(len(order)).shuffle(order)
+        by_key = {f"mbc-run-{r.index}-{r.key}": r for r in order}
         futures = client.map(execute, [r.task() for r in by_key.values()], key=list(by_key), pure=False)
         state: dict[str, Any] = {"total": len(todo), "done": 0, "failed": 0, "running": 0, "eta_s": None, "workers": rep.workers,
                  "scheduler": rep.scheduler}
@@ -320,8 +333,12 @@ def _run_on_dask(todo: Iterable[Any], rows: list[dict[str, Any]], rep: SweepRepo
                 state["done"] += 1
                 state["failed"] += row.get("status") != "ok"
                 with contextlib.suppress(Exception):
-                    state["running"] = sum(len(v) for v in client.processing().values())
-                    state["workers"] = len(client.scheduler_info(n_workers=-1).get("workers", {}))
+                    info = client.scheduler_info(n_workers=-1).get("workers", {})
+                    # the scheduler hands a worker a task ahead of its free thread: running is
+                    # what the threads can hold, not what is queued on them
+                    threads = sum(int(w.get("nthreads", 1)) for w in info.values())
+                    state["running"] = min(sum(len(v) for v in client.processing().values()), threads)
+                    state["workers"] = len(info)
                 elapsed = time.monotonic() - t0
                 state["eta_s"] = elapsed / state["done"] * (state["total"] - state["done"])
                 if progress:

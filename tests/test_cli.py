@@ -15,7 +15,7 @@ from mbc_gcs.cli import main
 
 REQUIRED_KEYS = {
     "mission", "variant", "dimension", "agents", "iterations", "seed", "j_final", "j_opt", "j_ratio",
-    "converged_iteration_5pct", "converged_iteration_1pct", "lloyd_converged_iteration_5pct",
+    "converged_iteration_5pct", "converged_iteration_2pct", "converged_iteration_1pct", "lloyd_converged_iteration_5pct",
     "mean_path_m", "path_lower_bound_m", "path_ratio", "wall_s", "per_iteration_ms",
     "min_separation_m", "separation_violations", "obstacle_violations", "geofence_violations",
 }

@@ -26,7 +26,8 @@ def test_dry_run_four_agents_full_mission(tmp_path: Path) -> None:
     (run,) = list(logs.iterdir())
     summary = json.loads((run / "summary.json").read_text())
     assert summary["landed_all"] is True
-    assert summary["j_ratio"] <= 1.02
+    # J_opt polishes the flown end too, so no flight reports beating the optimum
+    assert 1.0 - 1e-9 <= summary["j_ratio"] <= 1.02
     assert summary["separation_violations"] == 0 and summary["geofence_violations"] == 0 and summary["obstacle_violations"] == 0
     assert summary["iterations"] == 300 and summary["source"] == "telemetry"
     # central mode: the radio carries every vehicle's set-points (4 x 10 per iteration), heartbeats on each link

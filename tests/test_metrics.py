@@ -66,3 +66,19 @@ def test_j_opt_finds_the_lattice_and_caches(tmp_path, monkeypatch) -> None:
     again = j_opt(grid, 4, restarts=4)
     assert again.source == "cache" and again.value == first.value
     assert list(tmp_path.glob("jopt/*.json"))
+
+
+def test_j_opt_keeps_enough_restarts_for_a_large_team(tmp_path, monkeypatch) -> None:
+    """Above 16 agents the restarts thin out with N, but never below 8 on a plane (a 100-agent
+    reference from 5 restarts was 0.3 % off the best of 12); and no J_opt beats the hexagonal
+    bound of Fejes Toth's theorem (5 / (18 sqrt 3) A / N on a square, uniform density)."""
+    monkeypatch.setenv("MBC_GCS_CACHE", str(tmp_path))
+    grid = CoverageGrid([0, 0], [100, 100], 2.0)
+    for n in (20, 100):
+        jo = j_opt(grid, n)
+        assert jo.restarts == (max(8, int(24 * 16 / n) + 2)) and jo.restarts >= 8
+        hex_bound = 5.0 / (18.0 * np.sqrt(3.0)) * 100.0 * 100.0 / n
+        # the grid's cells are points: J on it may sit below the continuous bound by at most the
+        # cells' own second moment (cell^2 / 6)
+        assert jo.value >= hex_bound - 2.0**2 / 6, (n, jo.value, hex_bound)
+        assert jo.value < 1.08 * hex_bound, (n, jo.value, hex_bound)  # and the restarts got near it

@@ -30,7 +30,7 @@ from mbc_gcs.study import StudyError, load_study, parse_study
 pytest.importorskip("distributed")
 pytest.importorskip("pyarrow")
 
-COMPARED = ("j_final", "j_opt", "j_ratio", "converged_iteration_5pct", "converged_iteration_1pct", "path_ratio", "mean_path_m",
+COMPARED = ("j_final", "j_opt", "j_ratio", "converged_iteration_5pct", "converged_iteration_2pct", "converged_iteration_1pct", "path_ratio", "mean_path_m",
             "min_separation_m", "separation_violations", "geofence_violations", "obstacle_violations", "safety_holds", "k_effective")
 """The metrics a sweep row must share with `mbc-gcs plan` (not the times)."""
 

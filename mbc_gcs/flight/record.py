@@ -80,7 +80,10 @@ def summary(mission: Mission, res: dict[str, Any] | None, *, dry_run: bool, flee
     if res is not None:
         hist = res["history"]
         engine: Engine = res["engine"]
-        jo = j_opt(engine.grid, int(res["active"].sum())).value
+        act = np.asarray(res["active"], dtype=bool)
+        # the flown end polished too, as a plan's: a team that found a better minimum than the
+        # restarts did is measured against that minimum, not reported below 1
+        jo = j_opt(engine.grid, int(act.sum()), extra_starts=[hist[-1][act, : engine.nc]]).value
         jf, j_alt, _ = final_j(engine, hist[-1], res["active"])
         out["seed"] = engine.seed
         out.update(history_metrics(mission, hist, list(res["j"]) + [jf + j_alt], jo))

@@ -1,0 +1,21 @@
+# The scalability study (scaling.yaml) at 256 and 1,024 agents: the same box, starts 6 m apart
+# from the south edge, the four controllers, 2D and 3D, 500 iterations, with two seeds (not ten: a
+# 1,024-agent MBC plan takes about 8 minutes on one core here, so ten seeds of the whole grid are
+# hours; on a cluster, widen controller.seed and pass --scheduler). 32 plans.
+# Results in docs/scaling.md.
+fileversion: 1
+name: scaling-large
+description: "MBC against BC, PBC and capped Lloyd at 256 and 1,024 agents, thesis setup, 2D and 3D, 2 seeds."
+base: ../missions/9agents.yaml
+runs: plan
+grid:
+  zip:
+    agents.count:        [256, 1024]
+    agents.layout.x:     [[55, 145], [7, 193]]
+    agents.layout.y:     [[0, 90], [0, 186]]
+    controller.grid_m:   [1, 0.5]
+  controller.variant: [bc, pbc, mbc, lloyd]
+  controller.dimension: [2, 3]
+  controller.seed: {range: [0, 2]}
+set:
+  controller.iterations: 500
