@@ -23,6 +23,7 @@ Pure numpy/scipy; no I/O, no clock.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -348,13 +349,22 @@ def _exit_point(x: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
     return out
 
 
+@functools.lru_cache(maxsize=64)
+def _triu(n: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """The pairs i < j of n agents (cached: the filter asks three times per iteration)."""
+    iu, ju = np.triu_indices(n, 1)
+    iu.flags.writeable = False
+    ju.flags.writeable = False
+    return iu, ju
+
+
 def _pairs_within(p: FloatArray, r: float) -> NDArray[np.intp]:
     """Index pairs (i < j) closer than r, shape (P, 2)."""
     n = len(p)
     if n < 2:
         return np.zeros((0, 2), dtype=np.intp)
     if n <= 48:
-        iu, ju = np.triu_indices(n, 1)
+        iu, ju = _triu(n)
         d2 = np.sum((p[iu] - p[ju]) ** 2, axis=1)
         keep = d2 < r * r
         return np.stack([iu[keep], ju[keep]], axis=1)

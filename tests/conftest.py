@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import re
+import signal
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +39,55 @@ def start_sim_process(count: int, *extra: str) -> tuple[subprocess.Popen[str], l
         sim.wait()
         raise
     return sim, ports
+
+
+class LineProc:
+    """A command in a process group of its own whose output (stdout and stderr together) is read
+    line by line as it comes (a full pipe would stall it); ``stop`` ends the whole group."""
+
+    def __init__(self, args: list[str]) -> None:
+        self.p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+                                  start_new_session=True)
+        self.lines: list[str] = []
+        self.reader = threading.Thread(target=self._read, daemon=True)
+        self.reader.start()
+
+    def _read(self) -> None:
+        assert self.p.stdout is not None
+        for line in self.p.stdout:
+            self.lines.append(line)
+
+    def wait_for(self, pattern: str, timeout_s: float = 60.0) -> re.Match[str]:
+        """The first line matching ``pattern``, waiting for it while the process runs."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            for line in list(self.lines):
+                if m := re.search(pattern, line):
+                    return m
+            if self.p.poll() is not None and not self.reader.is_alive():
+                break
+            time.sleep(0.1)
+        raise AssertionError(f"no {pattern!r} in: {''.join(self.lines[-20:])}")
+
+    def wait(self, timeout_s: float) -> int:
+        rc = self.p.wait(timeout_s)
+        self.reader.join(10)
+        return rc
+
+    def stop(self) -> None:
+        if self.p.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.p.pid, signal.SIGTERM)
+            try:
+                self.p.wait(20)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.p.pid, signal.SIGKILL)
+                self.p.wait(10)
+        with contextlib.suppress(ProcessLookupError):  # what the process group left behind (a worker's children)
+            os.killpg(self.p.pid, signal.SIGKILL)
+        self.reader.join(10)
+        if self.p.stdout is not None:
+            self.p.stdout.close()
 
 
 @pytest.fixture(autouse=True)

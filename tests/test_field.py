@@ -51,6 +51,7 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "mbc_gcs", *args]
 
 
+@pytest.mark.xdist_group("fixed-ports")  # the mission's own ports (14540-14543, 14550): one test at a time holds them
 def test_a_mission_file_flies_unchanged_against_sim_mission_and_land_all_is_an_operator_stop(tmp_path: Path) -> None:
     """missions/4agents.yaml (url_template udp://127.0.0.1:{port}, ports 14540-14543), `sim --mission`
     and `fly` both at their defaults; land-all from a third terminal during the flight.

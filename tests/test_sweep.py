@@ -12,9 +12,7 @@ import os
 import re
 import shutil
 import signal
-import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,7 +20,7 @@ from typing import Any
 
 import pytest
 import yaml
-from conftest import MISSIONS, ROOT
+from conftest import MISSIONS, LineProc
 
 from mbc_gcs.cli import main
 from mbc_gcs.study import StudyError, load_study, parse_study
@@ -204,57 +202,17 @@ def test_a_failed_run_is_a_row_with_its_error(tmp_path: Path) -> None:
 
 
 # -- an external cluster that loses a worker ------------------------------------------------------
-class _Proc:
-    def __init__(self, args: list[str]) -> None:
-        self.p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
-                                  start_new_session=True)
-        self.lines: list[str] = []
-        self.reader = threading.Thread(target=self._read, daemon=True)
-        self.reader.start()
-
-    def _read(self) -> None:
-        assert self.p.stdout is not None
-        for line in self.p.stdout:
-            self.lines.append(line)
-
-    def wait_for(self, pattern: str, timeout_s: float = 60.0) -> re.Match[str]:
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            for line in list(self.lines):
-                if m := re.search(pattern, line):
-                    return m
-            if self.p.poll() is not None:
-                break
-            time.sleep(0.1)
-        raise AssertionError(f"no {pattern!r} in: {''.join(self.lines[-20:])}")
-
-    def stop(self) -> None:
-        if self.p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(self.p.pid, signal.SIGTERM)
-            try:
-                self.p.wait(20)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.p.pid, signal.SIGKILL)
-                self.p.wait(10)
-        with contextlib.suppress(ProcessLookupError):  # what the process group left behind (a worker's children)
-            os.killpg(self.p.pid, signal.SIGKILL)
-        self.reader.join(10)
-        if self.p.stdout is not None:
-            self.p.stdout.close()
-
-
 @pytest.fixture
-def cluster() -> Iterator[tuple[str, list[_Proc]]]:
+def cluster() -> Iterator[tuple[str, list[LineProc]]]:
     dask = shutil.which("dask", path=str(Path(sys.executable).parent)) or shutil.which("dask")
     if dask is None:
         pytest.skip("no dask command")
-    procs: list[_Proc] = []
+    procs: list[LineProc] = []
     try:
-        sched = _Proc([dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--no-show"])
+        sched = LineProc([dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--no-show"])
         procs.append(sched)
         address = sched.wait_for(r"Scheduler at:\s+(tcp://127\.0\.0\.1:\d+)").group(1)
-        workers = [_Proc([dask, "worker", address, "--nthreads", "1", "--nworkers", "1", "--no-dashboard", "--host", "127.0.0.1",
+        workers = [LineProc([dask, "worker", address, "--nthreads", "1", "--nworkers", "1", "--no-dashboard", "--host", "127.0.0.1",
                           "--name", f"w{k}"]) for k in range(2)]
         procs += workers
         for w in workers:
@@ -266,11 +224,11 @@ def cluster() -> Iterator[tuple[str, list[_Proc]]]:
 
 
 def test_an_external_cluster_gives_the_same_table_and_a_killed_worker_loses_no_run(
-        local_sweep: tuple[Path, Path], cluster: tuple[str, list[_Proc]], tmp_path: Path) -> None:
+        local_sweep: tuple[Path, Path], cluster: tuple[str, list[LineProc]], tmp_path: Path) -> None:
     address, workers = cluster
     study_path, local_out = local_sweep
     out = tmp_path / "ext"
-    sweep = _Proc([sys.executable, "-m", "mbc_gcs", "sweep", str(study_path), "--out", str(out), "--scheduler", address, "--no-plots"])
+    sweep = LineProc([sys.executable, "-m", "mbc_gcs", "sweep", str(study_path), "--out", str(out), "--scheduler", address, "--no-plots"])
     try:
         jl = out / "results.jsonl"
         end = time.monotonic() + 120

@@ -8,13 +8,11 @@ import asyncio
 import json
 import math
 import os
-import re
 import shutil
 import signal
 import socket
 import subprocess
 import sys
-import threading
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
@@ -25,7 +23,7 @@ import numpy as np
 import pytest
 import websockets
 import yaml
-from conftest import MISSIONS, ROOT
+from conftest import MISSIONS, ROOT, LineProc
 
 from mbc_gcs.web import SnapshotHub, WebError, WebView, parse_web_address
 from mbc_gcs.web.scene import SERIES_MAX, clean, is_loopback, live_snapshot, scene, timeline, to_json
@@ -279,55 +277,15 @@ def _offline(pg: Any, origin: str) -> dict[str, list[str]]:
     return seen
 
 
-class _Proc:
-    """A command-line run whose stderr is read as it comes (a full pipe would stall it)."""
-
-    def __init__(self, *args: str) -> None:
-        self.p = subprocess.Popen([sys.executable, "-m", "mbc_gcs", *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                  text=True, cwd=ROOT)
-        self.lines: list[str] = []
-        self._url = threading.Event()
-        self.thread = threading.Thread(target=self._read, daemon=True)
-        self.thread.start()
-
-    def _read(self) -> None:
-        assert self.p.stderr is not None
-        for line in self.p.stderr:
-            self.lines.append(line)
-            if "web view: http" in line:
-                self._url.set()
-        self._url.set()
-
-    def url(self, deadline_s: float = 60.0) -> str:
-        self._url.wait(deadline_s)
-        for line in self.lines:
-            if m := re.search(r"web view: (http://\S+)", line):
-                return m.group(1)
-        raise AssertionError("no web view URL printed:\n" + "".join(self.lines[-20:]))
-
-    def wait(self, timeout_s: float) -> int:
-        rc = self.p.wait(timeout_s)
-        self.thread.join(10)
-        return rc
-
-    def stop(self) -> None:
-        if self.p.poll() is None:
-            self.p.kill()
-        self.p.wait(10)
-        self.thread.join(10)
-        assert self.p.stderr is not None
-        self.p.stderr.close()
-
-
 def _vehicles_xy(pg: Any) -> list[list[float]]:
     return pg.evaluate("window.mbcState.vehicles.map(v => v.pos_enu)")  # type: ignore[no-any-return]
 
 
 def test_the_live_page_follows_a_dry_run_and_its_land_all_stops_it(page: Any, tmp_path: Path) -> None:
-    proc = _Proc("fly", "--dry-run", str(MISSIONS / "4agents.yaml"), "--no-tui", "--speedup", "5", "--iterations", "400",
-                 "--web", "127.0.0.1:0", "--web-control", "--logs", str(tmp_path))
+    proc = LineProc([sys.executable, "-m", "mbc_gcs", "fly", "--dry-run", str(MISSIONS / "4agents.yaml"), "--no-tui", "--speedup", "5", "--iterations", "400",
+                     "--web", "127.0.0.1:0", "--web-control", "--logs", str(tmp_path)])
     try:
-        url = proc.url()
+        url = proc.wait_for(r"web view: (http://\S+)").group(1)
         origin = url.rstrip("/")
         seen = _offline(page, origin)
         page.goto(url)
@@ -366,9 +324,9 @@ def test_the_live_page_follows_a_dry_run_and_its_land_all_stops_it(page: Any, tm
 
 
 def test_the_replay_page_plays_a_log_and_the_slider_moves_the_scene(page: Any, flown: Path) -> None:
-    proc = _Proc("replay", str(flown), "--web", "127.0.0.1:0")
+    proc = LineProc([sys.executable, "-m", "mbc_gcs", "replay", str(flown), "--web", "127.0.0.1:0"])
     try:
-        url = proc.url()
+        url = proc.wait_for(r"web view: (http://\S+)").group(1)
         seen = _offline(page, url.rstrip("/"))
         page.goto(url)
         page.wait_for_function("window.mbcState && window.mbcState.kind === 'replay'", timeout=30_000)
