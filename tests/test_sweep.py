@@ -20,7 +20,7 @@ from typing import Any
 
 import pytest
 import yaml
-from conftest import MISSIONS, LineProc
+from conftest import MISSIONS, ROOT, LineProc
 
 from mbc_gcs.cli import main
 from mbc_gcs.study import StudyError, load_study, parse_study
@@ -311,3 +311,11 @@ async def test_the_simulator_conditions_reach_the_simulated_vehicles() -> None:
         assert all(v.position_noise_m == 0.3 for v in sim.cfg.vehicles)
     finally:
         await sim.stop()
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "studies").glob("*.yaml")), ids=lambda p: p.name)
+def test_every_shipped_study_is_valid(path: Path) -> None:
+    """The studies docs/scaling.md reports on load, and every run's mission in them validates."""
+    study = load_study(path)
+    assert study.runs and all(r.mission for r in study.runs)
+    assert len({r.key for r in study.runs}) == len(study.runs)  # no two runs are the same run
