@@ -85,6 +85,9 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--resume", action="store_true", help="skip the runs the output folder already has a result for (same hash)")
     sw.add_argument("--no-plots", action="store_true", help="skip the plots")
     sw.add_argument("--dry", action="store_true", help="validate and list the runs; run nothing")
+    sw.add_argument("--only", action="append", default=[], metavar="AXIS=V1[,V2...]",
+                    help="run only the runs with these values of a grid axis (repeatable; with --resume the folder keeps "
+                         "every result it has, so a big study can be run a slice at a time)")
 
     cmp_ = sub.add_parser(
         "compare",
@@ -385,7 +388,7 @@ def cmd_schema(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from .study import StudyError, load_study
+    from .study import StudyError, load_study, select_runs
 
     if args.workers is not None and args.workers < 1:
         print("error: --workers must be at least 1", file=sys.stderr)
@@ -401,10 +404,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     except StudyError as err:
         return _report_mission_error(err)
     out = Path(args.out) if args.out else Path("sweeps") / study.spec.name
+    try:
+        chosen = select_runs(study, args.only)
+    except StudyError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_USAGE
     if args.dry:
-        for r in study.runs:
+        for r in chosen:
             print(f"run {r.index} {r.key}: " + (", ".join(f"{k} = {v}" for k, v in r.values.items()) or "(the base mission)"))
-        print(f"{len(study.runs)} runs of {study.spec.runs}, every mission valid; results would go to {out}")
+        print(f"{len(chosen)} runs of {study.spec.runs}" + (f" (of {len(study.runs)})" if args.only else "")
+              + f", every mission valid; results would go to {out}")
         return EXIT_OK
     from rich.console import Console
 
@@ -426,7 +435,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             last[0] = time.monotonic()
             print(f"sweep: {text}", file=sys.stderr, flush=True)
 
-    print(f"sweep {study.spec.name}: {len(study.runs)} runs of {study.spec.runs} -> {out}"
+    print(f"sweep {study.spec.name}: {len(chosen)} runs of {study.spec.runs}" + (f" (of {len(study.runs)}, --only)" if args.only else "")
+          + f" -> {out}"
           + (f" on {args.scheduler}" if args.scheduler else f" on a local Dask cluster ({args.workers or os.cpu_count()} workers)"),
           file=sys.stderr, flush=True)
     try:
@@ -435,12 +445,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
             with Progress(TextColumn("runs"), BarColumn(), TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=con,
                           transient=True) as bar:
-                task = bar.add_task("runs", total=len(study.runs), info="starting the cluster")
+                task = bar.add_task("runs", total=len(chosen), info="starting the cluster")
                 rep = sweep(study, out, scheduler=args.scheduler, workers=args.workers, resume=args.resume,
-                            plots=not args.no_plots, progress=progress)
+                            plots=not args.no_plots, progress=progress, only={r.key for r in chosen})
         else:
             rep = sweep(study, out, scheduler=args.scheduler, workers=args.workers, resume=args.resume,
-                        plots=not args.no_plots, progress=progress)
+                        plots=not args.no_plots, progress=progress, only={r.key for r in chosen})
     except SweepError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_FAILED

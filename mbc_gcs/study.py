@@ -36,15 +36,17 @@ import hashlib
 import itertools
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .mission import MissionError, _format_errors, _short, derive, load_mission, read_yaml
 
-__all__ = ("SIM_FIELDS", "Run", "Study", "StudyError", "StudySpec", "load_study", "parse_study", "run_hash", "study_schema")
+__all__ = ("SIM_FIELDS", "Run", "Study", "StudyError", "StudySpec", "load_study", "parse_study", "run_hash", "select_runs", "study_schema")
 
 SIM_FIELDS: dict[str, str] = {
     "packet_loss": "share of packets each simulated vehicle loses, both ways (0 to 0.9)",
@@ -309,6 +311,40 @@ def parse_study(raw: Any, source: str, base_dir: Path) -> Study:
     if problems:
         raise StudyError(source, problems)
     return study
+
+
+def select_runs(study: Study, only: Sequence[str]) -> list[Run]:
+    """The runs matching every ``AXIS=V1[,V2...]`` of ``only`` (values read as YAML scalars).
+
+    Raises:
+        StudyError: an item is not AXIS=VALUES, names no axis of the grid, or no run matches.
+    """
+    runs = list(study.runs)
+    for item in only:
+        axis, eq, values = item.partition("=")
+        axis = axis.strip()
+        if not eq or not axis or not values.strip():
+            raise StudyError("--only", [f"{item!r}: expected AXIS=VALUE[,VALUE...], for example controller.seed=0,1"])
+        if axis not in study.axes:
+            raise StudyError("--only", [f"{item!r}: {axis} is not an axis of this study's grid (axes: {', '.join(study.axes) or 'none'})"])
+        wanted = []
+        for text in values.split(","):
+            try:
+                wanted.append(yaml.safe_load(text.strip()))
+            except yaml.YAMLError:
+                wanted.append(text.strip())
+        runs = [r for r in runs if any(_same(r.values.get(axis), w) for w in wanted)]
+    if not runs:
+        raise StudyError("--only", [f"{' '.join(only)}: no run of the study has these values"])
+    return runs
+
+
+def _same(value: Any, wanted: Any) -> bool:
+    if isinstance(value, bool) or isinstance(wanted, bool):
+        return value is wanted
+    if isinstance(value, int | float) and isinstance(wanted, int | float):
+        return float(value) == float(wanted)
+    return value == wanted or str(value) == str(wanted)
 
 
 def load_study(path: str | Path) -> Study:

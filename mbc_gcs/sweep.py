@@ -223,8 +223,11 @@ def write_outputs(study: Study, rows: list[dict[str, Any]], out: Path, plots: bo
 
 
 def sweep(study: Study, out: Path, *, scheduler: str | None = None, workers: int | None = None, resume: bool = False,
-          plots: bool = True, progress: Callable[[dict[str, Any]], None] | None = None) -> SweepReport:
-    """Run every run of ``study`` on Dask; write the results to ``out``.
+          plots: bool = True, progress: Callable[[dict[str, Any]], None] | None = None,
+          only: set[str] | None = None) -> SweepReport:
+    """Run every run of ``study`` on Dask (or the runs whose hash is in ``only``); write the
+    results to ``out``. With ``resume`` the folder keeps every result it has for the study, in
+    ``only`` or not.
 
     Raises:
         SweepError: the output folder cannot be written, or the cluster cannot be reached or started.
@@ -237,8 +240,8 @@ def sweep(study: Study, out: Path, *, scheduler: str | None = None, workers: int
     rep = SweepReport(out=out)
     previous = load_rows(out) if resume else []
     done = {r["mission_hash"]: r for r in previous if r.get("status") == "ok"}
-    todo = [r for r in study.runs if r.key not in done]
-    rep.skipped = len(study.runs) - len(todo)
+    todo = [r for r in study.runs if r.key not in done and (only is None or r.key in only)]
+    rep.skipped = sum(1 for r in study.runs if r.key in done and (only is None or r.key in only))
     rows: list[dict[str, Any]] = [dict(done[r.key], run=r.index) for r in study.runs if r.key in done]
     jl = out / "results.jsonl"
     with jl.open("w") as f:  # the rows kept, then every new one as it arrives

@@ -174,6 +174,32 @@ def test_resume_skips_what_is_done_and_runs_what_is_new(local_sweep: tuple[Path,
             assert r["run_wall_s"] == before[r["mission_hash"]]["run_wall_s"] and r["j_final"] == before[r["mission_hash"]]["j_final"]
 
 
+def test_only_runs_a_slice_and_resume_keeps_every_result(local_sweep: tuple[Path, Path], tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """--only runs the runs with the given axis values; with --resume the other results stay, so
+    a study too big for one sitting is run a slice at a time."""
+    study_path, out = local_sweep
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    bigger = yaml.safe_load(study_path.read_text())
+    bigger["grid"]["controller.seed"] = {"range": [0, 4]}  # seed 3 is new: 4 runs, 2 of them mbc
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(bigger))
+    assert main(["sweep", str(tmp_path / "s.yaml"), "--dry", "--only", "controller.seed=3", "--only", "controller.variant=mbc"]) == 0
+    assert "2 runs of plan (of 16), every mission valid" in capsys.readouterr().out
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        assert main(["sweep", str(tmp_path / "s.yaml"), "--out", str(copy), "--workers", "1", "--resume", "--no-plots",
+                     "--only", "controller.seed=3", "--only", "controller.variant=mbc"]) == 0
+    assert "2 runs ran (0 already done), 0 failed" in err.getvalue()
+    rows = _rows(copy)
+    assert len(rows) == 14 and all(r["status"] == "ok" for r in rows)
+    assert sorted((r["controller.seed"], r["controller.variant"]) for r in rows if r["controller.seed"] == 3) == [(3, "mbc"), (3, "mbc")]
+    for bad, message in (("controller.sed=1", "is not an axis of this study's grid"), ("controller.seed=9", "no run of the study"),
+                         ("controller.seed", "expected AXIS=VALUE")):
+        assert main(["sweep", str(tmp_path / "s.yaml"), "--dry", "--only", bad]) == 2
+        assert message in capsys.readouterr().err
+
+
 def test_resume_takes_only_real_rows_from_a_damaged_results_file(local_sweep: tuple[Path, Path], tmp_path: Path) -> None:
     study_path, out = local_sweep
     copy = tmp_path / "out"
