@@ -138,7 +138,7 @@ def plots(rows: list[dict[str, Any]], tag: str) -> list[Path]:
             for n in ns:
                 g = [r["j_ratio"] for r in by(rows, **{"agents.count": n, "controller.dimension": dim, "controller.variant": v})]
                 if g:
-                    q = sorted(g)
+                    q = sorted(max(v - 1.0, 1e-5) for v in g)  # the excess over the optimum (log axis)
                     xs.append(n)
                     ms.append(statistics.median(q))
                     lo.append(q[0])
@@ -146,14 +146,16 @@ def plots(rows: list[dict[str, Any]], tag: str) -> list[Path]:
             if xs:
                 line = ax.plot(xs, ms, marker="o", label=v.upper() if v != "lloyd" else "capped Lloyd")[0]
                 ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.15)
-        ax.axhline(1.02, color="k", lw=0.8, ls="--")
-        ax.axhline(1.05, color="k", lw=0.8, ls=":")
+        ax.axhline(0.02, color="k", lw=0.8, ls="--")
+        ax.axhline(0.05, color="k", lw=0.8, ls=":")
+        ax.text(xs[0] if xs else 4, 0.021, "2 %", fontsize=8)
+        ax.text(xs[0] if xs else 4, 0.052, "5 %", fontsize=8)
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("agents N")
         ax.set_title(f"{dim}D, 500 iterations (median; band: min-max over seeds)")
         ax.grid(True, which="both", alpha=0.3)
-    axes[0].set_ylabel("J / J_opt")
+    axes[0].set_ylabel("J / J_opt - 1 (floored at 1e-5)")
     axes[0].legend()
     fig.tight_layout()
     p = FIG / f"scaling-{tag}jratio.png"
@@ -175,7 +177,7 @@ def plots(rows: list[dict[str, Any]], tag: str) -> list[Path]:
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("agents N")
-    ax.set_ylabel("ms per iteration (3D, one core)")
+    ax.set_ylabel("ms per iteration (3D; grid 2 m, 1 m from 100, 0.5 m at 1,024)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -186,39 +188,54 @@ def plots(rows: list[dict[str, Any]], tag: str) -> list[Path]:
     return made
 
 
-def reach_table(rows: list[dict[str, Any]], out: dict[str, Any]) -> None:
-    print("\n### 100 agents, 3D, 2,000 iterations: what reaches J/J_opt <= 1.02\n")
-    print("| controller | step gain | J/J_opt at 2,000 (median, max) | iterations to 5 % | to 2 % (median, reached) | to 1 % "
-          "| path / bound |")
-    print("|---|---|---|---|---|---|---|")
+def config(r: dict[str, Any]) -> tuple[Any, Any, Any]:
+    """A reach study's controller setting: variant, codes (the default when not an axis), annealing."""
+    return r["controller.variant"], r.get("controller.perturbation", "foldover"), r.get("controller.anneal")
+
+
+def reach_table(rows: list[dict[str, Any]], out: dict[str, Any], name: str) -> None:
+    n, its = rows[0]["agents"], rows[0]["iterations"]
+    print(f"\n### {n:,} agents, 3D, {its:,} iterations: what reaches J/J_opt <= 1.02\n")
+    print(f"| controller | step gain | J/J_opt at {its:,} (median, max) | iterations to 5 % | to 2 % (median, reached) | to 1 % "
+          "| path / bound | ms per iteration |")
+    print("|---|---|---|---|---|---|---|---|")
     agg = {}
     configs = []
     for r in rows:
-        c = (r["controller.variant"], r["controller.perturbation"], r["controller.anneal"])
+        c = config(r)
         if c not in configs:
             configs.append(c)
     for var, pert, ann in configs:
-        label = "capped Lloyd" if var == "lloyd" else f"MBC, {pert}" + (", no annealing" if ann in (None, "null") else "")
+        codes = pert if rows[0]["agents"] <= 511 else "random signs, K = 20"  # the codes give way above 511 agents
+        label = "capped Lloyd" if var == "lloyd" else f"MBC, {codes}" + (", no annealing" if ann in (None, "null") else "")
         for gain in sorted({r["controller.gains.step_gain"] for r in rows}):
-            g = [r for r in rows if (r["controller.variant"], r["controller.perturbation"], r["controller.anneal"]) == (var, pert, ann)
+            g = [r for r in rows if config(r) == (var, pert, ann)
                  and r["controller.gains.step_gain"] == gain]
             if not g:
                 continue
             jr = [r["j_ratio"] for r in g]
             print(f"| {label} | {gain:g} | {f4(med(jr))}, {max(jr):.4f} | {conv_med(g, 'converged_iteration_5pct')} | "
                   f"{conv_med(g, 'converged_iteration_2pct')} | {conv_med(g, 'converged_iteration_1pct')} | "
-                  f"{f2(med([r['path_ratio'] for r in g]))} |")
+                  f"{f2(med([r['path_ratio'] for r in g]))} | {f2(med([r['per_iteration_ms'] for r in g]))} |")
             agg[f"{label}/{gain:g}"] = {"runs": len(g), "j_ratio_median": med(jr), "j_ratio_max": max(jr),
                                          "conv2": [r.get("converged_iteration_2pct") for r in g],
                                          "conv5": [r.get("converged_iteration_5pct") for r in g],
                                          "path_ratio_median": med([r["path_ratio"] for r in g])}
-    out["reach_100"] = agg
+    out[name.replace("-", "_")] = agg
+
+
+def speedup(r: dict[str, Any]) -> float:
+    """The speed-up a dry run reached: the simulator's clock stands still (sim_lost_s) while the
+    machine cannot keep up, so mission_s simulated seconds took (mission_s + lost) / asked."""
+    asked = 25.0
+    mission, lost = float(r.get("mission_s") or 0.0), float(r.get("sim_lost_s") or 0.0)
+    return asked * mission / (mission + lost) if mission + lost > 0 else 0.0
 
 
 def flights_table(rows: list[dict[str, Any]], out: dict[str, Any]) -> None:
     print("\n### Dry-run flights (3D MBC, 500 iterations, simulated PX4 vehicles over MAVLink), per run\n")
     print("| N | packet loss | seed | J/J_opt (telemetry) | 5 % at | 2 % at | path / bound | min separation [m] | "
-          "violations (sep., obst., fence) | landed | wall [s] | clock stood still [s of mission] |")
+          "violations (sep., obst., fence) | landed | wall [s] | speed-up reached (of 25) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     agg = []
     for r in sorted(rows, key=lambda r: (r["agents.count"], r["sim.packet_loss"], r["controller.seed"])):
@@ -229,11 +246,11 @@ def flights_table(rows: list[dict[str, Any]], out: dict[str, Any]) -> None:
         print(f"| {r['agents.count']} | {r['sim.packet_loss']:.0%} | {r['controller.seed']} | {f4(r.get('j_ratio'))} | "
               f"{r.get('converged_iteration_5pct') or '-'} | {r.get('converged_iteration_2pct') or '-'} | {f2(r.get('path_ratio'))} | "
               f"{f2(r.get('min_separation_m'))} | {viol} | {r.get('landed_all')} | {r.get('run_wall_s', 0):.0f} | "
-              f"{r.get('sim_lost_s') or 0:.0f} of {r.get('mission_s') or 0:.0f} |")
+              f"{speedup(r):.1f} |")
         agg.append({k: r.get(k) for k in ("agents.count", "sim.packet_loss", "controller.seed", "j_ratio", "converged_iteration_5pct",
                                           "converged_iteration_2pct", "path_ratio", "min_separation_m", "separation_violations",
                                           "obstacle_violations", "geofence_violations", "landed_all", "run_wall_s", "sim_lost_s",
-                                          "mission_s", "exit_code")})
+                                          "mission_s", "exit_code")} | {"speedup_reached": speedup(r)})
     out["flights"] = agg
 
 
@@ -245,14 +262,17 @@ def main() -> int:
     out: dict[str, Any] = {}
     FIG.mkdir(parents=True, exist_ok=True)
     small = ok(load_rows(base / "scaling")) if (base / "scaling").exists() else []
-    large = ok(load_rows(base / "scaling-large")) if (base / "scaling-large").exists() else []
+    # the large study is run a slice at a time (--only): the tables report seed 0, which every
+    # controller has, so that a cell never mixes one seed with several
+    large = [r for r in ok(load_rows(base / "scaling-large")) if r.get("controller.seed") == 0] if (base / "scaling-large").exists() else []
     both = small + large
     if both:
         scaling_tables(both, out)
         for p in plots(both, ""):
             print(f"\nwrote {p.relative_to(ROOT)}")
-    if (base / "reach-100").exists():
-        reach_table(ok(load_rows(base / "reach-100")), out)
+    for name in ("reach-100", "reach-1024"):
+        if (base / name).exists() and ok(load_rows(base / name)):
+            reach_table(ok(load_rows(base / name)), out, name)
     if (base / "scaling-flights").exists():
         flights_table(load_rows(base / "scaling-flights"), out)
     print(f"\nwrote {write('scaling', out)}")
