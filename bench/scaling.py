@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from _common import write  # noqa: E402
 
-from mbc_gcs.sweep import load_rows  # noqa: E402
+from mbc_gcs.sweep import DRY_RUN_SPEEDUP, load_rows  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 FIG = ROOT / "docs" / "figures"
@@ -227,7 +227,7 @@ def reach_table(rows: list[dict[str, Any]], out: dict[str, Any], name: str) -> N
 def speedup(r: dict[str, Any]) -> float:
     """The speed-up a dry run reached: the simulator's clock stands still (sim_lost_s) while the
     machine cannot keep up, so mission_s simulated seconds took (mission_s + lost) / asked."""
-    asked = 25.0
+    asked = float(r.get("sim.speedup") or DRY_RUN_SPEEDUP)
     mission, lost = float(r.get("mission_s") or 0.0), float(r.get("sim_lost_s") or 0.0)
     return asked * mission / (mission + lost) if mission + lost > 0 else 0.0
 
@@ -235,7 +235,7 @@ def speedup(r: dict[str, Any]) -> float:
 def flights_table(rows: list[dict[str, Any]], out: dict[str, Any]) -> None:
     print("\n### Dry-run flights (3D MBC, 500 iterations, simulated PX4 vehicles over MAVLink), per run\n")
     print("| N | packet loss | seed | J/J_opt (telemetry) | 5 % at | 2 % at | path / bound | min separation [m] | "
-          "violations (sep., obst., fence) | landed | wall [s] | speed-up reached (of 25) |")
+          "violations (sep., obst., fence) | landed | wall [s] | speed-up reached (of the one asked) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     agg = []
     for r in sorted(rows, key=lambda r: (r["agents.count"], r["sim.packet_loss"], r["controller.seed"])):

@@ -435,6 +435,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             last[0] = time.monotonic()
             print(f"sweep: {text}", file=sys.stderr, flush=True)
 
+    only = {r.key for r in chosen} if args.only else None
     print(f"sweep {study.spec.name}: {len(chosen)} runs of {study.spec.runs}" + (f" (of {len(study.runs)}, --only)" if args.only else "")
           + f" -> {out}"
           + (f" on {args.scheduler}" if args.scheduler else f" on a local Dask cluster ({args.workers or os.cpu_count()} workers)"),
@@ -447,10 +448,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                           transient=True) as bar:
                 task = bar.add_task("runs", total=len(chosen), info="starting the cluster")
                 rep = sweep(study, out, scheduler=args.scheduler, workers=args.workers, resume=args.resume,
-                            plots=not args.no_plots, progress=progress, only={r.key for r in chosen})
+                            plots=not args.no_plots, progress=progress, only=only)
         else:
             rep = sweep(study, out, scheduler=args.scheduler, workers=args.workers, resume=args.resume,
-                        plots=not args.no_plots, progress=progress, only={r.key for r in chosen})
+                        plots=not args.no_plots, progress=progress, only=only)
     except SweepError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_FAILED

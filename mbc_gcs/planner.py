@@ -241,8 +241,8 @@ def _metrics(mission: Mission, run: RunTrace, ref: RunTrace | None, jopt_value: 
     m = run.final_mass
     base = history_metrics(mission, run.history, run.j, jopt_value)
     out: dict[str, Any] = {
-        **{k: base[k] for k in ("j_final", "j_opt", "j_ratio")},
-        **{k: base[k] for k in ("converged_iteration_5pct", "converged_iteration_2pct", "converged_iteration_1pct")},
+        **{k: base[k] for k in ("j_final", "j_opt", "j_ratio",
+                                "converged_iteration_5pct", "converged_iteration_2pct", "converged_iteration_1pct")},
         "lloyd_converged_iteration_5pct": converged_iteration(ref.j, jopt_value, 0.05) if ref else None,
         "lloyd_converged_iteration_1pct": converged_iteration(ref.j, jopt_value, 0.01) if ref else None,
         **{k: base[k] for k in ("mean_path_m", "path_lower_bound_m", "path_ratio")},

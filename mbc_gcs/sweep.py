@@ -34,13 +34,16 @@ import yaml
 
 from .study import Study
 
-__all__ = ("KEY_METRICS", "SweepError", "SweepReport", "execute", "load_rows", "sweep", "write_outputs")
+__all__ = ("DRY_RUN_SPEEDUP", "KEY_METRICS", "SweepError", "SweepReport", "execute", "load_rows", "sweep", "write_outputs")
 
 log = logging.getLogger("mbc_gcs").getChild("sweep")
 
 KEY_METRICS = ("j_ratio", "converged_iteration_5pct", "converged_iteration_2pct", "converged_iteration_1pct", "path_ratio", "mean_path_m",
                "min_separation_m", "per_iteration_ms", "wall_s", "landed_all", "sim_lost_s")
 """The metrics summary.md and the plots show, where the runs have them."""
+
+DRY_RUN_SPEEDUP = 25.0
+"""A dry-run study's simulator speed-up unless its sim.speedup says otherwise."""
 
 SKIP = {"mission_file", "overrides", "final_positions_enu", "events", "warnings", "relocations", "tuning"}
 """Summary fields that are not a run's result (paths, echoes of the mission, long lists)."""
@@ -98,7 +101,7 @@ def _dry_run(task: dict[str, Any]) -> dict[str, Any]:
         path = Path(tmp) / "mission.yaml"
         path.write_text(yaml.safe_dump(task["mission"], sort_keys=False))
         args = [sys.executable, "-m", "mbc_gcs", "fly", "--dry-run", str(path), "--no-tui", "--logs", str(Path(tmp) / "logs"),
-                "--speedup", str(sim.get("speedup", 25.0))]
+                "--speedup", str(sim.get("speedup", DRY_RUN_SPEEDUP))]
         if sim.get("packet_loss"):
             args += ["--sim-packet-loss", str(sim["packet_loss"])]
         if sim.get("wind"):
@@ -240,8 +243,9 @@ def sweep(study: Study, out: Path, *, scheduler: str | None = None, workers: int
     rep = SweepReport(out=out)
     previous = load_rows(out) if resume else []
     done = {r["mission_hash"]: r for r in previous if r.get("status") == "ok"}
-    todo = [r for r in study.runs if r.key not in done and (only is None or r.key in only)]
-    rep.skipped = sum(1 for r in study.runs if r.key in done and (only is None or r.key in only))
+    chosen = [r for r in study.runs if only is None or r.key in only]
+    todo = [r for r in chosen if r.key not in done]
+    rep.skipped = len(chosen) - len(todo)
     rows: list[dict[str, Any]] = [dict(done[r.key], run=r.index) for r in study.runs if r.key in done]
     jl = out / "results.jsonl"
     with jl.open("w") as f:  # the rows kept, then every new one as it arrives

@@ -84,7 +84,7 @@ def summary(mission: Mission, res: dict[str, Any] | None, *, dry_run: bool, flee
         # the flown end polished too, as a plan's: a team that found a better minimum than the
         # restarts did is measured against that minimum, not reported below 1
         jo = j_opt(engine.grid, int(act.sum()), extra_starts=[hist[-1][act, : engine.nc]]).value
-        jf, j_alt, _ = final_j(engine, hist[-1], res["active"])
+        jf, j_alt, _ = final_j(engine, hist[-1], act)
         out["seed"] = engine.seed
         out.update(history_metrics(mission, hist, list(res["j"]) + [jf + j_alt], jo))
         out["lloyd_converged_iteration_5pct"] = None
