@@ -257,8 +257,15 @@ def test_an_external_cluster_gives_the_same_table_and_a_killed_worker_loses_no_r
     sweep = LineProc([sys.executable, "-m", "mbc_gcs", "sweep", str(study_path), "--out", str(out), "--scheduler", address, "--no-plots"])
     try:
         jl = out / "results.jsonl"
+
+        def finished_by() -> list[str]:  # the worker of every row so far (a line still being written is not one)
+            return [row["worker"] for row in (json.loads(line) for line in jl.read_text().splitlines() if line.endswith("}"))] \
+                if jl.is_file() else []
+
         end = time.monotonic() + 120
-        while time.monotonic() < end and not (jl.is_file() and jl.read_text().count("\n") >= 2):
+        # kill once both workers have finished a run (on a busy machine one of them may take the
+        # first few alone) and at least two rows are in
+        while time.monotonic() < end and not (len(finished_by()) >= 2 and len(set(finished_by())) == 2):
             time.sleep(0.05)
         done_at_kill = jl.read_text().count("\n")
         os.killpg(workers[0].p.pid, signal.SIGKILL)  # mid-study: its running task goes to the other worker
