@@ -6,12 +6,15 @@ revision and then for this checkout,
 - ``bench/simulator.py`` (100 vehicles, both telemetry sets): the simulator's speed-up,
 - ``bench/streaming.py --backends mbc`` (100 vehicles at 10 Hz): CPU, jitter, deadlines,
 - ``mbc-gcs fly --dry-run missions/9agents.yaml``: wall time and the flight's figures,
+- ``engine``: the controller loop of a plan (engine step + safety filter, perfect tracking) on
+  the thesis setup (9 agents, 3D, 500 iterations; best of 5) and on 1,024 agents (the
+  bench/compute.py scaling case, 500 iterations), with J at the end,
 
 each from its own tree (a git worktree of the base revision, imported through PYTHONPATH), so
 both arms see the same machine load. The spread over the repetitions is what a difference has
 to beat.
 
-    python bench/sidebyside.py --base fdb01c1 [--reps 3] [--only simulator,streaming,dry-run] [--name NAME]
+    python bench/sidebyside.py --base fdb01c1 [--reps 3] [--only simulator,streaming,dry-run,engine] [--name NAME]
 
 Writes bench/results/sidebyside.json (or NAME.json).
 """
@@ -69,6 +72,28 @@ def dry_run(tree: Path, logs: Path) -> dict[str, Any]:
             "dry_sim_lost_s": summary["sim_lost_s"], "dry_landed_all": summary["landed_all"]}
 
 
+ENGINE = """
+import json, sys, numpy as np, yaml
+from mbc_gcs.mission import load_mission, parse_mission
+from mbc_gcs.planner import run_trace
+m = load_mission("missions/9agents.yaml")
+walls = [run_trace(m, seed=0) for _ in range(5)]
+out = {"engine_9x500_s": min(t.wall_s for t in walls), "engine_9x500_j_end": float(walls[0].j[-1])}
+raw = yaml.safe_load(open("missions/9agents.yaml").read())
+raw["agents"] = {"count": 1024, "layout": {"kind": "grid", "x": [5, 195], "y": [5, 195], "z": 0}}
+raw["controller"]["iterations"] = 500
+raw["safety"]["min_separation_m"] = min(5.0, 0.5 * 190 / 31)
+tr = run_trace(parse_mission(raw, source="<1024>"), seed=0)
+out.update({"engine_1024x500_s": tr.wall_s, "engine_1024x500_j_end": float(tr.j[-1]), "engine_1024x500_holds": tr.held})
+print(json.dumps(out))
+"""
+
+
+def engine(tree: Path) -> dict[str, Any]:
+    out: dict[str, Any] = json.loads(_run(tree, ["-c", ENGINE]).splitlines()[-1])
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--base", required=True, help="the revision to compare with (a commit, tag or branch)")
@@ -77,8 +102,9 @@ def main() -> None:
     ap.add_argument("--name", default="sidebyside", help="results file name (bench/results/NAME.json)")
     args = ap.parse_args()
     only = set(args.only.split(","))
-    if not only <= {"simulator", "streaming", "dry-run"}:
-        ap.error(f"--only: unknown benchmark(s) {sorted(only - {'simulator', 'streaming', 'dry-run'})}")
+    known = {"simulator", "streaming", "dry-run", "engine"}
+    if not only <= known:
+        ap.error(f"--only: unknown benchmark(s) {sorted(only - known)}")
     base_rev = subprocess.run(["git", "rev-parse", "--short", args.base], cwd=HERE, capture_output=True, text=True,
                               check=True).stdout.strip()
     with tempfile.TemporaryDirectory() as tmp:
@@ -95,6 +121,8 @@ def main() -> None:
                         row.update(streaming(tree, str(Path(tmp) / f"streaming-{arm}-{k}")))
                     if "dry-run" in only:
                         row.update(dry_run(tree, Path(tmp) / f"logs-{arm}-{k}"))
+                    if "engine" in only:
+                        row.update(engine(tree))
                     arms[arm].append(row)
                     print(f"{arm} #{k + 1}: {row}", flush=True)
         finally:

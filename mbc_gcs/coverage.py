@@ -81,6 +81,9 @@ class PassResult:
     """sum w |q - x_i|^2 over each agent's cell (midpoint rule) [m^2 x mass], shape (N,)."""
     tree: Any = None
     """The k-d tree of the positions, when the pass used one (many agents)."""
+    near: tuple[FloatArray, NDArray[np.intp]] | None = None
+    """With the tree: each cell's distances to its three nearest agents and their indices, shape
+    (M, 3) each (the chain's candidates for most cells near a boundary)."""
 
 
 def _axis_overlap(edges: FloatArray, lo: float, hi: float) -> FloatArray:
@@ -222,8 +225,11 @@ class CoverageGrid:
         from scipy.spatial import cKDTree
 
         tree = cKDTree(x)
-        d, idx = tree.query(self.points, k=2)
-        return self._finish_pass(x, idx[:, 0].astype(np.intp), (d[:, 0] ** 2).astype(np.float32), d[:, 1] - d[:, 0], tree)
+        d, idx = tree.query(self.points, k=3 if len(x) >= 3 else 2)
+        res = self._finish_pass(x, idx[:, 0].astype(np.intp), (d[:, 0] ** 2).astype(np.float32), d[:, 1] - d[:, 0], tree)
+        if d.shape[1] == 3:
+            res.near = (d, idx.astype(np.intp, copy=False))
+        return res
 
     def _finish_pass(
         self, x: FloatArray, owner: NDArray[np.intp], best32: NDArray[np.floating[Any]], gap: FloatArray, tree: Any = None
@@ -257,33 +263,67 @@ class CoverageGrid:
         )
 
     def _unsafe_tree(
-        self, x: FloatArray, pos: FloatArray, q: FloatArray, wu: FloatArray, base: PassResult, d_max: float
+        self, x: FloatArray, pos: FloatArray, q: FloatArray, wu: FloatArray, base: PassResult, d_max: float,
+        cells: NDArray[np.intp] | None = None,
     ) -> FloatArray:
         """Unsafe cells' part of J for many agents: only the agents that can be nearest count.
 
         A cell's candidates are its k nearest agents at the base; they are complete when the
         (k+1)-th is farther than the nearest by more than 2 d_max (distances move by at most
-        d_max). Cells where that fails are done against every agent.
+        d_max). Cells where that fails are done against every agent. ``cells``: the indices of
+        the cells ``q``, to take the three nearest from the base pass where it has them.
         """
         from scipy.spatial import cKDTree
 
         tree = base.tree if base.tree is not None else cKDTree(x)
         nagents = x.shape[0]
         kc = min(nagents, CANDIDATES)
-        d, cand = tree.query(q, k=min(nagents, kc + 1))
-        if d.ndim == 1:
-            d, cand = d[:, None], cand[:, None]
-        complete = np.ones(len(q), dtype=bool) if d.shape[1] <= kc else d[:, kc] - d[:, 0] > 2.0 * d_max + 1e-3
+        reach = 2.0 * d_max + 1e-3
+        if base.near is not None and cells is not None and kc >= 3:
+            # most cells near a boundary have only two candidates, which the base pass's three
+            # nearest show; the k-d tree is asked again for the others only
+            d3, i3 = base.near[0][cells], base.near[1][cells]
+            d = np.full((len(q), kc + 1), np.inf)
+            cand = np.zeros((len(q), kc + 1), dtype=np.intp)
+            d[:, :3], cand[:, :3] = d3, i3
+            more = np.flatnonzero(d3[:, 2] - d3[:, 0] <= reach)
+            if more.size:
+                dm, cm = tree.query(q[more], k=min(nagents, kc + 1))
+                d[more, : dm.shape[1]], cand[more, : dm.shape[1]] = dm, cm
+        else:
+            d, cand = tree.query(q, k=min(nagents, kc + 1))
+            if d.ndim == 1:
+                d, cand = d[:, None], cand[:, None]
+        complete = np.ones(len(q), dtype=bool) if d.shape[1] <= kc else d[:, kc] - d[:, 0] > reach
         cand = cand[:, :kc]
         out = np.zeros(pos.shape[0])
         ok = np.flatnonzero(complete)
         if ok.size:
             qc, wc, cc = q[ok], wu[ok], cand[ok]
+            # A cell needs only its candidates within the nearest's distance + 2 d_max: the
+            # others cannot be nearest in any configuration. Cells are taken in groups by that
+            # count; the minima are those of every candidate, and the sums keep their order.
+            need = np.maximum(np.sum(d[ok, :kc] - d[ok, :1] <= reach, axis=1), 1)
+            groups = [(np.flatnonzero(need == k), k) for k in np.unique(need)]
             chunk = max(1, int(4_000_000 // max(1, ok.size * kc * self.n)))
+            best = np.empty((min(chunk, pos.shape[0]), ok.size))
             for start in range(0, pos.shape[0], chunk):
-                pc = pos[start : start + chunk][:, cc]  # (C, M, kc, n)
-                d2 = np.sum((pc - qc[None, :, None, :]) ** 2, axis=3)
-                out[start : start + chunk] += d2.min(axis=2) @ wc
+                block = np.ascontiguousarray(pos[start : start + chunk].transpose(1, 0, 2))  # (N, C, n)
+                rows = best[: block.shape[1]]
+                for sel, k in groups:
+                    qs = qc[sel]
+                    low = None
+                    for col in range(k):  # the running minimum over the cell's candidates
+                        pc = block[cc[sel, col]]  # (M_k, C, n)
+                        d2 = pc[..., 0] - qs[:, 0:1]
+                        d2 *= d2
+                        for dim in range(1, self.n):
+                            e = pc[..., dim] - qs[:, dim : dim + 1]
+                            e *= e
+                            d2 += e
+                        low = d2 if low is None else np.minimum(low, d2, out=low)
+                    rows[:, sel] = low.T
+                out[start : start + chunk] += rows @ wc
         rest = np.flatnonzero(~complete)
         if rest.size:
             qr, wr = q[rest], wu[rest]
@@ -409,7 +449,7 @@ class CoverageGrid:
             wu = w[unsafe_idx]
             pos = x[None, :, :] + disp  # (C, N, n)
             if nagents > CANDIDATES_ABOVE:
-                j_unsafe = self._unsafe_tree(x, pos, q, wu, base, d_max)
+                j_unsafe = self._unsafe_tree(x, pos, q, wu, base, d_max, unsafe_idx)
                 j = j_safe + j_unsafe + self.total_mass * self.cell_second_moment
                 return j, base
             q2 = np.sum(q * q, axis=1)

@@ -31,6 +31,7 @@ from .mission import Mission
 from .safety import SafetyFilter, SafetyReport
 
 __all__ = (
+    "NUMERICS",
     "Engine",
     "SignSource",
     "StepResult",
@@ -46,6 +47,11 @@ __all__ = (
 )
 
 FloatArray = NDArray[np.float64]
+
+NUMERICS = 2
+"""The engine's floating-point numerics: a log's commanded positions re-run bit for bit only
+with the numerics that flew it (``replay --verify``). 1: before 2026-12-20; 2: the bucketed
+candidate sums of the many-agent chain and the idempotent step cap. Flight logs record it."""
 
 NO_MOTION_WINDOW = 10
 """Iterations of swallowed steps (far from the centroids) before the no-motion warning."""

@@ -216,7 +216,7 @@ def verify(log: FlightLog) -> tuple[bool, str]:
     """
     from .agentcore import ground_broadcast
     from .broadcast import encode_body
-    from .engine import Engine
+    from .engine import NUMERICS, Engine
 
     if log.mission is None:
         return False, "cannot verify: no readable mission.yaml"
@@ -236,8 +236,11 @@ def verify(log: FlightLog) -> tuple[bool, str]:
         diff = np.flatnonzero(np.any(r.targets != want, axis=1))
         if len(diff):
             k = int(diff[0])
+            logged = (log.start or {}).get("numerics", 1)
+            why = (f"; the log was flown with engine numerics {logged} and this is {NUMERICS}: the re-run rounds "
+                   "differently, so only the version that flew it re-runs it bit for bit") if logged != NUMERICS else ""
             return False, (f"iteration {rec['iteration']}, vehicle {ids[k]}: logged {want[k].tolist()}, "
-                           f"re-run {r.targets[k].tolist()} (|d| = {float(np.linalg.norm(r.targets[k] - want[k])):.3g} m)")
+                           f"re-run {r.targets[k].tolist()} (|d| = {float(np.linalg.norm(r.targets[k] - want[k])):.3g} m){why}")
         sent = log.broadcasts.get(int(rec["iteration"]))
         if sent is not None:
             if encode_body(ground_broadcast(r, ids, relocating)) != sent:

@@ -158,9 +158,11 @@ class SafetyFilter:
         d = p - x
         n = np.sqrt(np.sum(d * d, axis=1))
         over = n > self.cap
-        if np.any(over):
-            d[over] *= (self.cap / n[over])[:, None]
-        return x + d, int(np.count_nonzero(over))
+        if not np.any(over):
+            return p, 0
+        p = p.copy()
+        p[over] = x[over] + d[over] * (self.cap / n[over])[:, None]
+        return p, int(np.count_nonzero(over))
 
     def _fence(self, p: FloatArray) -> tuple[FloatArray, int]:
         q = np.clip(p, self.keep_lo, self.keep_hi)
@@ -222,14 +224,17 @@ class SafetyFilter:
             pushed[j[share_j > 0]] = True
         return p, int(np.count_nonzero(pushed))
 
-    def _move_together(self, x: FloatArray, p: FloatArray) -> FloatArray:
+    def _move_together(self, x: FloatArray, p: FloatArray, near: _Near | None = None) -> tuple[FloatArray, NDArray[np.intp] | None]:
         """Agents whose steps would bring them too close (at the end or along the way) move
         together instead: every group of such pairs takes the group's mean step, so the distances
         inside the group stay as they are. Without this, two agents at the separation distance that
-        both need to climb could hold each other in place for good (each step, both held)."""
-        pairs = self._broken_pairs(x, p)
+        both need to climb could hold each other in place for good (each step, both held).
+
+        Returns the new commands and the broken pairs found (None: no pair was broken, so the
+        commands are ``p`` itself)."""
+        pairs = self._broken_pairs(x, p, near)
         if pairs.size == 0:
-            return p
+            return p, None
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import connected_components
 
@@ -248,23 +253,93 @@ class SafetyFilter:
         for group in groups:
             if np.any(solo[group]):
                 q[group] = p[group]
-        return q
+        return q, pairs
 
-    def _broken_pairs(self, x: FloatArray, p: FloatArray) -> NDArray[np.intp]:
+    def _near(self, x: FloatArray, reach: float, near: _Near | None) -> tuple[NDArray[np.intp], FloatArray]:
+        """Pairs (i < j) of ``x`` closer than ``reach`` and their distances; from ``near`` (the
+        pairs of the same ``x`` within a longer reach, found once per call of :meth:`apply`) when
+        it reaches that far."""
+        if near is not None and reach <= near.reach:
+            keep = near.now < reach
+            return near.pairs[keep], near.now[keep]
+        pairs = _pairs_within(x, reach)
+        now = np.sqrt(np.sum((x[pairs[:, 0]] - x[pairs[:, 1]]) ** 2, axis=1))
+        return pairs, now
+
+    def _broken_pairs(self, x: FloatArray, p: FloatArray, near: _Near | None = None) -> NDArray[np.intp]:
         """Pairs (i < j) whose straight steps x -> p break the separation rule, shape (P, 2)."""
         if self.d_s <= 0 or len(x) < 2:
             return np.zeros((0, 2), dtype=np.intp)
         step = np.sqrt(np.sum((p - x) ** 2, axis=1))
         reach = self.d_s + 2.0 * float(step.max(initial=0.0)) + 1e-6
-        pairs = _pairs_within(x, reach)
+        pairs, now = self._near(x, reach, near)
         if pairs.size == 0:
             return pairs
-        i, j = pairs[:, 0], pairs[:, 1]
-        now = np.sqrt(np.sum((x[i] - x[j]) ** 2, axis=1))
         swept = swept_min_distance(x, p, pairs)
         floor = np.minimum(self.d_s, now) - 1e-9
         broken: NDArray[np.intp] = pairs[swept < floor]
         return broken
+
+    def _hold(self, x: FloatArray, p: FloatArray, held: NDArray[np.bool_], pairs_clean: bool = False,
+              near: _Near | None = None) -> None:
+        """The fallback, in place on ``p`` and ``held``: agents that break a rule on their own
+        hold; then, while a pair breaks the separation, one agent of it holds.
+
+        Pairs only: one agent of a pair holds and the other may go on (both holding would leave
+        two agents that need to pass each other, e.g. at a gap, stuck for good). An agent paired
+        with a held one holds; otherwise the one in the most broken pairs holds (ties: the
+        higher index), and the rest is checked again.
+
+        Whether a pair is broken depends on its two agents only, so after a hold only the pairs
+        of the agents just held are checked again (the candidates are found once: holding
+        shortens steps, so no pair comes within reach). The result is that of checking every
+        pair each round. ``pairs_clean``: the caller found no broken pair in ``p``, so unless an
+        agent holds here (a held agent can be in the way of another), none is checked.
+        """
+        p[held] = x[held]  # held on entry (a NaN proposal): the passes before may have moved it
+        solo = self.solo_violations(x, p) & ~held
+        held |= solo
+        p[solo] = x[solo]
+        # holding never makes an agent's own command break a rule (it stays where it is), so
+        # from here on only pairs can
+        if self.d_s <= 0 or len(x) < 2 or (pairs_clean and not held.any()):
+            return
+        step = np.sqrt(np.sum((p - x) ** 2, axis=1))
+        reach = self.d_s + 2.0 * float(step.max(initial=0.0)) + 1e-6
+        cand, now = self._near(x, reach, near)
+        if cand.size == 0:
+            return
+        n = len(x)
+        ci, cj = cand[:, 0], cand[:, 1]
+        floor = np.minimum(self.d_s, now) - 1e-9
+        broken = swept_min_distance(x, p, cand) < floor
+        if not broken.any():
+            return
+        # each agent's candidate pairs (CSR), to re-check only those of the agents held
+        ends = np.concatenate([ci, cj])
+        order = np.argsort(ends, kind="stable")
+        of_pair = np.concatenate([np.arange(len(cand))] * 2)[order]
+        start = np.searchsorted(ends[order], np.arange(n + 1))
+        while True:
+            bp = np.flatnonzero(broken)
+            if bp.size == 0:
+                return
+            bi, bj = ci[bp], cj[bp]
+            on_held = held[bi] | held[bj]
+            if np.any(on_held):
+                hold = np.unique(np.concatenate([bi[on_held], bj[on_held]]))
+                hold = hold[~held[hold]]
+            else:
+                count = np.bincount(np.concatenate([bi, bj]), minlength=n)
+                hold = np.array([n - 1 - int(np.argmax(count[::-1]))])
+            held[hold] = True
+            p[hold] = x[hold]
+            if hold.size == 1:
+                k = int(hold[0])
+                touched = of_pair[start[k] : start[k + 1]]
+            else:
+                touched = np.unique(np.concatenate([of_pair[start[k] : start[k + 1]] for k in hold]))
+            broken[touched] = swept_min_distance(x, p, cand[touched]) < floor[touched]
 
     # -- the check ---------------------------------------------------------------------------
     def violations(self, x: FloatArray, p: FloatArray) -> NDArray[np.bool_]:
@@ -303,36 +378,31 @@ class SafetyFilter:
         p, rep.slid = self._slide(x, p)
         movable = np.ones(len(x), dtype=bool)
         p, rep.pushed = self._push(p, movable)
-        p, _ = self._cap(x, p)
-        p, _ = self._fence(p)
-        p, _ = self._slide(x, p)
-        p = self._move_together(x, p)
-        held = np.zeros(len(x), dtype=bool)
-        held |= nonfinite
-        for _ in range(len(x) + 1):
-            solo = self.solo_violations(x, p) & ~held
-            if np.any(solo):  # these break a rule on their own: they hold
-                held |= solo
-                p[solo] = x[solo]
-                continue
-            pairs = self._broken_pairs(x, p)
-            if pairs.size == 0:
-                break
-            # Pairs only: one agent of a pair holds and the other may go on (both holding would
-            # leave two agents that need to pass each other, e.g. at a gap, stuck for good). An
-            # agent paired with a held one holds; otherwise the one in the most broken pairs holds
-            # (ties: the higher index), and the rest is checked again.
-            on_held = held[pairs[:, 0]] | held[pairs[:, 1]]
-            if np.any(on_held):
-                hold = pairs[on_held].ravel()
-                hold = hold[~held[hold]]
-            else:
-                count = np.bincount(pairs.ravel(), minlength=len(x))
-                hold = np.array([int(np.lexsort((np.arange(len(x)), count))[-1])])
-            held[hold] = True
-            p[hold] = x[hold]
+        if rep.pushed:  # pushed positions are capped, fenced and slid again
+            p, _ = self._cap(x, p)
+            p, _ = self._fence(p)
+            p, _ = self._slide(x, p)
+        near = None
+        if self.d_s > 0 and len(x) > 48:
+            # the pairs both checks below start from, found once: every step is capped by now
+            # (a longer one, fenced from outside the fence, makes them look again)
+            reach = self.d_s + 2.0 * self.cap + 1e-6
+            pairs = _pairs_within(x, reach)
+            near = _Near(reach, pairs, np.sqrt(np.sum((x[pairs[:, 0]] - x[pairs[:, 1]]) ** 2, axis=1)))
+        p, grouped = self._move_together(x, p, near)
+        held = nonfinite.copy()
+        self._hold(x, p, held, pairs_clean=grouped is None, near=near)
         rep.held = [int(i) for i in np.flatnonzero(held)]
         return p, rep
+
+
+@dataclass(frozen=True)
+class _Near:
+    """The pairs of one set of positions within ``reach`` [m], and their distances [m]."""
+
+    reach: float
+    pairs: NDArray[np.intp]
+    now: FloatArray
 
 
 def _exit_point(x: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:

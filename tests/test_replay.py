@@ -92,6 +92,15 @@ def test_verify_passes_on_the_log_and_fails_on_one_altered_setpoint(flown: Path,
     assert not ok and msg.startswith("iteration 17, vehicle 3:")
     proc = _cli("replay", str(bad), "--verify")
     assert proc.returncode == 1 and "iteration 17, vehicle 3" in proc.stdout
+    assert "numerics" not in msg  # flown with this engine's numerics: the difference is the log's
+    # a log from before the numerics were recorded (numerics 1): the failure says why it may differ
+    start = next(i for i, r in enumerate(recs) if r.get("kind") == "start")
+    from mbc_gcs.engine import NUMERICS
+
+    assert recs[start].pop("numerics") == NUMERICS
+    (bad / "iterations.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    ok, msg = verify(load_log(bad))
+    assert not ok and f"flown with engine numerics 1 and this is {NUMERICS}" in msg
 
 
 def test_pymavlink_reads_the_tlog_every_vehicle(flown: Path) -> None:

@@ -116,3 +116,21 @@ def test_a_pair_at_the_separation_distance_climbs_together_instead_of_holding_ea
     check(f, x, out)
     assert rep.held == []
     np.testing.assert_allclose(out - x, [[0.0, 0.0, 4.0], [0.0, 0.0, 4.0]])
+
+
+def test_a_nan_proposal_holds_exactly_when_neighbours_crowd_it() -> None:
+    # The passes before the fallback (push apart, move together) move every agent, the one with
+    # a NaN proposal too; it must still end where it is, and the commands keep every rule. Random
+    # crowded teams, one NaN proposal each (a filter that let the pushed agent go kept broken
+    # pairs: 16 of 1,500 such calls).
+    rng = np.random.default_rng(3)
+    f = make_filter(obstacles=[], min_separation_m=4.0)
+    for _ in range(40):
+        x = valid_start(rng, make_filter(obstacles=[], min_separation_m=4.0, fence_hi=np.array([30.0, 30.0, 20.0])), 14)
+        p = x + rng.normal(0.0, 3.0, x.shape)
+        k = int(rng.integers(len(x)))
+        p[k] = np.nan
+        out, rep = f.apply(x, p)
+        np.testing.assert_array_equal(out[k], x[k])
+        assert k in rep.held
+        check(f, x, out)

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.distance import pdist
 
-from ..engine import Engine
+from ..engine import NUMERICS, Engine
 from ..metrics import j_opt
 from ..states import LagDetector
 from .broadcasting import GroundBroadcast
@@ -143,7 +143,7 @@ class MbcLoop:
         self.outcome.phase = "mbc"
         self.flog.record({"kind": "start", "t": round(self.clock.now(), 3), "seed": engine.seed, "ids": ids,
                           "active": flying, "speedup": self.clock.speedup, "dry_run": self.opts.dry_run,
-                          "iterations": iters, "period_s": period, "mode": self.mode})
+                          "iterations": iters, "period_s": period, "mode": self.mode, "numerics": NUMERICS})
         if self.bcast is not None:
             self.bcast.start(engine.seed)
         try:
