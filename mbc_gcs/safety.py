@@ -37,6 +37,9 @@ FloatArray = NDArray[np.float64]
 _BACKOFF_M = 1e-3
 """How far before an obstacle face a blocked step stops [m]."""
 
+_BRUTE_MAX = 48
+"""Up to this many agents, pairs are found by checking all of them (above: a k-d tree)."""
+
 
 @dataclass
 class SafetyReport:
@@ -383,7 +386,7 @@ class SafetyFilter:
             p, _ = self._fence(p)
             p, _ = self._slide(x, p)
         near = None
-        if self.d_s > 0 and len(x) > 48:
+        if self.d_s > 0 and len(x) > _BRUTE_MAX:
             # the pairs both checks below start from, found once: every step is capped by now
             # (a longer one, fenced from outside the fence, makes them look again)
             reach = self.d_s + 2.0 * self.cap + 1e-6
@@ -433,7 +436,7 @@ def _pairs_within(p: FloatArray, r: float) -> NDArray[np.intp]:
     n = len(p)
     if n < 2:
         return np.zeros((0, 2), dtype=np.intp)
-    if n <= 48:
+    if n <= _BRUTE_MAX:
         iu, ju = _triu(n)
         d2 = np.sum((p[iu] - p[ju]) ** 2, axis=1)
         keep = d2 < r * r

@@ -45,6 +45,23 @@ def test_chain_values_large_displacements_still_exact() -> None:
     np.testing.assert_allclose(fast, [brute_j(grid, x + d) for d in disp], rtol=1e-12)
 
 
+@pytest.mark.parametrize(("agents", "n", "step_m"), [(30, 2, 0.4), (80, 2, 0.4), (80, 2, 3.0), (60, 3, 1.0)])
+def test_many_agent_chain_equals_brute_force(agents: int, n: int, step_m: float) -> None:
+    # Above 24 agents the cells near a boundary are done against their nearest few agents only
+    # (above 48 taken from the base pass's k-d tree); cells with two, three or more candidates,
+    # and cells whose candidates are incomplete, all occur with these steps.
+    rng = np.random.default_rng(agents + n)
+    grid = CoverageGrid([0.0] * n, [100.0] * n, 2.0 if n == 2 else 5.0, holes=[Box((60.0,) * n, (80.0,) * n)])
+    x = rng.uniform(0, 100, (agents, n))
+    steps = rng.choice([-1.0, 1.0], (9, agents, n)) * step_m
+    disp = np.concatenate([np.zeros((1, agents, n)), np.cumsum(steps, axis=0)])
+    fast, base = grid.chain_values(x, disp)
+    assert (base.near is not None) == (agents > 48)
+    ref = np.array([brute_j(grid, x + d) for d in disp])
+    np.testing.assert_allclose(fast, ref, rtol=1e-12)
+    np.testing.assert_allclose(np.diff(fast), np.diff(ref), rtol=0, atol=1e-9 * np.abs(ref).max())
+
+
 @pytest.mark.parametrize("side", [2, 4])
 def test_lattice_matches_closed_form(side: int) -> None:
     """A side x side lattice on a square of side L: J = L^4 / (6 N)."""
