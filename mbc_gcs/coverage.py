@@ -86,6 +86,17 @@ class PassResult:
     (M, 3) each (the chain's candidates for most cells near a boundary)."""
 
 
+def _sq_dist(pc: FloatArray, q: FloatArray) -> FloatArray:
+    """Squared distances from the points ``pc`` (shape (M, C, n)) to ``q`` (shape (M, n)), shape (M, C)."""
+    d2: FloatArray = pc[..., 0] - q[:, 0:1]
+    d2 *= d2
+    for dim in range(1, q.shape[1]):
+        e = pc[..., dim] - q[:, dim : dim + 1]
+        e *= e
+        d2 += e
+    return d2
+
+
 def _axis_overlap(edges: FloatArray, lo: float, hi: float) -> FloatArray:
     """Fraction of each cell [edges[k], edges[k+1]] that lies inside [lo, hi]."""
     left = np.maximum(edges[:-1], lo)
@@ -312,16 +323,9 @@ class CoverageGrid:
                 rows = best[: block.shape[1]]
                 for sel, k in groups:
                     qs = qc[sel]
-                    low = None
-                    for col in range(k):  # the running minimum over the cell's candidates
-                        pc = block[cc[sel, col]]  # (M_k, C, n)
-                        d2 = pc[..., 0] - qs[:, 0:1]
-                        d2 *= d2
-                        for dim in range(1, self.n):
-                            e = pc[..., dim] - qs[:, dim : dim + 1]
-                            e *= e
-                            d2 += e
-                        low = d2 if low is None else np.minimum(low, d2, out=low)
+                    low = _sq_dist(block[cc[sel, 0]], qs)
+                    for col in range(1, k):  # the running minimum over the cell's candidates
+                        np.minimum(low, _sq_dist(block[cc[sel, col]], qs), out=low)
                     rows[:, sel] = low.T
                 out[start : start + chunk] += rows @ wc
         rest = np.flatnonzero(~complete)
