@@ -269,19 +269,26 @@ class SafetyFilter:
         now = np.sqrt(np.sum((x[pairs[:, 0]] - x[pairs[:, 1]]) ** 2, axis=1))
         return pairs, now
 
+    def _pair_check(
+        self, x: FloatArray, p: FloatArray, near: _Near | None
+    ) -> tuple[NDArray[np.intp], FloatArray, NDArray[np.bool_]]:
+        """The pairs (i < j) close enough for their straight steps x -> p to break the
+        separation rule, shape (P, 2); the distance each must keep [m], shape (P,); and which do
+        break it, shape (P,)."""
+        step = np.sqrt(np.sum((p - x) ** 2, axis=1))
+        reach = self.d_s + 2.0 * float(step.max(initial=0.0)) + 1e-6
+        pairs, now = self._near(x, reach, near)
+        floor = np.minimum(self.d_s, now) - 1e-9
+        broken = swept_min_distance(x, p, pairs) < floor
+        return pairs, floor, broken
+
     def _broken_pairs(self, x: FloatArray, p: FloatArray, near: _Near | None = None) -> NDArray[np.intp]:
         """Pairs (i < j) whose straight steps x -> p break the separation rule, shape (P, 2)."""
         if self.d_s <= 0 or len(x) < 2:
             return np.zeros((0, 2), dtype=np.intp)
-        step = np.sqrt(np.sum((p - x) ** 2, axis=1))
-        reach = self.d_s + 2.0 * float(step.max(initial=0.0)) + 1e-6
-        pairs, now = self._near(x, reach, near)
-        if pairs.size == 0:
-            return pairs
-        swept = swept_min_distance(x, p, pairs)
-        floor = np.minimum(self.d_s, now) - 1e-9
-        broken: NDArray[np.intp] = pairs[swept < floor]
-        return broken
+        pairs, _, broken = self._pair_check(x, p, near)
+        out: NDArray[np.intp] = pairs[broken]
+        return out
 
     def _hold(self, x: FloatArray, p: FloatArray, held: NDArray[np.bool_], pairs_clean: bool = False,
               near: _Near | None = None) -> None:
@@ -307,17 +314,11 @@ class SafetyFilter:
         # from here on only pairs can
         if self.d_s <= 0 or len(x) < 2 or (pairs_clean and not held.any()):
             return
-        step = np.sqrt(np.sum((p - x) ** 2, axis=1))
-        reach = self.d_s + 2.0 * float(step.max(initial=0.0)) + 1e-6
-        cand, now = self._near(x, reach, near)
-        if cand.size == 0:
+        cand, floor, broken = self._pair_check(x, p, near)
+        if not broken.any():
             return
         n = len(x)
         ci, cj = cand[:, 0], cand[:, 1]
-        floor = np.minimum(self.d_s, now) - 1e-9
-        broken = swept_min_distance(x, p, cand) < floor
-        if not broken.any():
-            return
         # each agent's candidate pairs (CSR), to re-check only those of the agents held
         ends = np.concatenate([ci, cj])
         order = np.argsort(ends, kind="stable")
@@ -390,8 +391,7 @@ class SafetyFilter:
             # the pairs both checks below start from, found once: every step is capped by now
             # (a longer one, fenced from outside the fence, makes them look again)
             reach = self.d_s + 2.0 * self.cap + 1e-6
-            pairs = _pairs_within(x, reach)
-            near = _Near(reach, pairs, np.sqrt(np.sum((x[pairs[:, 0]] - x[pairs[:, 1]]) ** 2, axis=1)))
+            near = _Near(reach, *self._near(x, reach, None))
         p, grouped = self._move_together(x, p, near)
         held = nonfinite.copy()
         self._hold(x, p, held, pairs_clean=grouped is None, near=near)

@@ -14,6 +14,7 @@ import pytest
 import yaml
 from conftest import MISSIONS, ROOT
 
+from mbc_gcs.engine import NUMERICS
 from mbc_gcs.replay import load_log, log_metrics, rebroadcast, refly, scan_tlog, verify
 
 ITERATIONS = 40
@@ -95,8 +96,6 @@ def test_verify_passes_on_the_log_and_fails_on_one_altered_setpoint(flown: Path,
     assert "numerics" not in msg  # flown with this engine's numerics: the difference is the log's
     # a log from before the numerics were recorded (numerics 1): the failure says why it may differ
     start = next(i for i, r in enumerate(recs) if r.get("kind") == "start")
-    from mbc_gcs.engine import NUMERICS
-
     assert recs[start].pop("numerics") == NUMERICS
     (bad / "iterations.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
     ok, msg = verify(load_log(bad))
