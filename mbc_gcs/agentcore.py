@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from .broadcast import OVERRIDE_RELOCATION, OVERRIDE_SAFETY, REPORT_APPLIED, Broadcast, Override, Report
 from .engine import SignSource, StepResult, altitude_targets, build_safety, combine_step, lambda_weights, mbc_law, smooth_step
+from .limits import step_caps
 from .mission import Mission
 
 __all__ = ("AgentCore", "AgentStep", "StepVerifier", "ground_broadcast")
@@ -42,7 +43,7 @@ OVERRIDE_TOLERANCE_M = 1e-9
 """A final target this close to the agent's own computation is not overridden: the difference is
 round-off (the safety filter re-capping a step the altitude policy had capped already)."""
 CAP_SLACK = 0.2
-"""An agent takes a target up to (1 + this) x the step cap + :data:`CAP_SLACK_M` from its own
+"""An agent takes a target up to (1 + this) x each step cap + :data:`CAP_SLACK_M` from its own
 position: the ground station capped the step from its own measurement, a telemetry frame older."""
 CAP_SLACK_M = 0.5
 
@@ -94,8 +95,10 @@ class AgentCore:
         self.dom_lo = np.array(mission.domain.min, dtype=float)
         self.dom_hi = np.array(mission.domain.max, dtype=float)
         self._delta: FloatArray | None = None
-        # the safety filter's own-command rules, with the cap's slack
-        self.check = build_safety(mission, step_cap_m=mission.controller.step_cap_m * (1 + CAP_SLACK) + CAP_SLACK_M)
+        self.caps = step_caps(mission)
+        """The step caps (the mission's norm cap and speed limits), as the ground station's engine has them."""
+        # the safety filter's own-command rules, with the caps' slack
+        self.check = build_safety(mission, self.caps.scaled(1 + CAP_SLACK, CAP_SLACK_M))
 
     def state(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         """The smoothing state (previous step, smoothed goal; x y z, z 0 in the plane) a report carries."""
@@ -152,7 +155,7 @@ class AgentCore:
         if dead > 0 and float(np.sqrt(np.sum(v * v))) < dead:
             v = np.zeros_like(v)
         zt = altitude_targets(self.mission, [self.agent_id], x)
-        target = np.clip(x + combine_step(self.mission, x, v, zt), self.dom_lo, self.dom_hi)[0]
+        target = np.clip(x + combine_step(self.mission, x, v, zt, self.caps), self.dom_lo, self.dom_hi)[0]
         over = next((o for o in b.overrides if o.agent_id == self.agent_id), None)
         if over is not None:
             target = np.array(over.target_enu, dtype=float)

@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 from scipy.linalg import hadamard
 
 from .coverage import Box, CoverageGrid, PassResult
+from .limits import SpeedLimits, StepCaps, step_caps, with_speed_limits
 from .mission import Mission
 from .safety import SafetyFilter, SafetyReport
 
@@ -132,8 +133,9 @@ def build_grid(mission: Mission, cell_m: float | None = None) -> CoverageGrid:
     return CoverageGrid(dom.min[:n], dom.max[:n], cell, density_boxes=dens, holes=holes)
 
 
-def build_safety(mission: Mission, step_cap_m: float | None = None) -> SafetyFilter:
-    """The safety filter of a mission (geofence, obstacles, separation, step cap, AOI ceilings)."""
+def build_safety(mission: Mission, caps: StepCaps | None = None) -> SafetyFilter:
+    """The safety filter of a mission (geofence, obstacles, separation, step caps, AOI
+    ceilings); ``caps`` default to the mission's (:func:`~mbc_gcs.limits.step_caps`)."""
     fence = mission.geofence_box()
     s = mission.safety
     extra = []
@@ -151,7 +153,7 @@ def build_safety(mission: Mission, step_cap_m: float | None = None) -> SafetyFil
         [(np.array(o.min), np.array(o.max)) for o in mission.obstacles],
         s.obstacle_margin_m,
         s.min_separation_m,
-        step_cap_m if step_cap_m is not None else mission.controller.step_cap_m,
+        caps if caps is not None else step_caps(mission),
         extra_boxes=extra,
     )
 
@@ -317,7 +319,9 @@ class Engine:
         self.nc = 2 if self.planar else 3
         """Coordinates the coverage controller moves (x, y; or x, y, z)."""
         self.grid = grid if grid is not None else build_grid(mission)
-        self.safety = build_safety(mission)
+        self.caps = step_caps(mission)
+        """The step caps of one iteration (the norm cap and the vehicles' speed limits)."""
+        self.safety = build_safety(mission, self.caps)
         self.sign_source = SignSource(mission, self.variant, self.n, self.nc, self.seed)
         """The run's perturbation signs (a broadcast-mode agent holds the same one)."""
         self.k = self.sign_source.k
@@ -613,7 +617,7 @@ class Engine:
             return
         i = int(idx[move.agent])
         way = self.grid.route(xc[move.agent], move.target)
-        cap = self.mission.controller.step_cap_m
+        cap = min(self.caps.norm_m, self.caps.horizontal_m)
         length = 0.0 if way is None else float(np.sum(np.linalg.norm(np.diff(np.vstack([xc[move.agent][None, :], way]), axis=0), axis=1)))
         if way is None or left < settle + 2.0 * length / cap:
             # no way there, or the way and the settling would not fit in the iterations left
@@ -651,9 +655,17 @@ class Engine:
                 "lower controller.deadband_m or raise the gains (docs/algorithm.md, 'Per-variant defaults')"
             )
 
+    def use_limits(self, limits: SpeedLimits) -> None:
+        """Fly under these speed limits from now on (a flight's, read from its vehicles at
+        preflight): the mission's ``controller.speed_limits`` become them, and the step caps
+        and the safety filter follow."""
+        self.mission = with_speed_limits(self.mission, limits)
+        self.caps = step_caps(self.mission)
+        self.safety = build_safety(self.mission, self.caps)
+
     def _combine(self, xa: FloatArray, v: FloatArray, zt: FloatArray) -> FloatArray:
         """The 3D step from the coverage step and the altitude policy, under the step cap."""
-        return combine_step(self.mission, xa, v, zt)
+        return combine_step(self.mission, xa, v, zt, self.caps)
 
 
 def mbc_law(lam: FloatArray, sigma: FloatArray, delta: FloatArray, a: float, c: float) -> FloatArray:
@@ -695,30 +707,29 @@ def smooth_step(u: FloatArray, xc: FloatArray, velocity: FloatArray, goal: Float
     return smoothed, None
 
 
-def combine_step(mission: Mission, xa: FloatArray, v: FloatArray, zt: FloatArray) -> FloatArray:
+def combine_step(mission: Mission, xa: FloatArray, v: FloatArray, zt: FloatArray, caps: StepCaps | None = None) -> FloatArray:
     """The 3D steps (shape (N, 3)) from the coverage steps ``v`` and the altitude policy (the
-    regulator towards ``zt`` under policy target), under the step cap; per agent, from its own
-    position ``xa`` only."""
-    cap = mission.controller.step_cap_m
+    regulator towards ``zt`` under policy target), under the step caps (``caps``, default the
+    mission's :func:`~mbc_gcs.limits.step_caps`); per agent, from its own position ``xa`` only.
+
+    Policy free: the nearest step inside the caps. Policy target, priority shared: the nearest
+    step inside the caps to (v, regulator); priority first: the regulator clipped to the vertical
+    caps, and v in what is left of the norm cap and the horizontal one."""
+    caps = caps if caps is not None else step_caps(mission)
     out = np.zeros((len(xa), 3))
     if mission.altitude.policy != "target":
-        n = np.sqrt(np.sum(v * v, axis=1))
-        scale = np.where(n > cap, cap / np.maximum(n, 1e-12), 1.0)
-        out[:] = v * scale[:, None]
+        out[:, : v.shape[1]] = caps.project(v)
         return out
     dz = mission.altitude.gain * (zt - xa[:, 2])
     if mission.altitude.priority == "first":
-        uz = np.clip(dz, -cap, cap)
-        budget = np.sqrt(np.maximum(cap * cap - uz * uz, 0.0))
+        uz = caps.regulate(dz)
+        budget = caps.horizontal_budget(uz)
         n = np.sqrt(np.sum(v * v, axis=1))
         scale = np.where(n > budget, budget / np.maximum(n, 1e-12), 1.0)
         out[:, :2] = v * scale[:, None]
         out[:, 2] = uz
     else:
-        w = np.concatenate([v, dz[:, None]], axis=1)
-        n = np.sqrt(np.sum(w * w, axis=1))
-        scale = np.where(n > cap, cap / np.maximum(n, 1e-12), 1.0)
-        out[:] = w * scale[:, None]
+        out[:] = caps.project(np.concatenate([v, dz[:, None]], axis=1))
     return out
 
 

@@ -258,6 +258,17 @@ VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
 docs/algorithm.md, 'Per-variant defaults'). A field the file sets is used as set, for any variant."""
 
 
+class SpeedLimitsSpec(_Model):
+    """What the vehicles can fly [m/s]; an axis left out takes the autopilot's default (PX4 12 / 3 / 1.5,
+    ArduCopter 10 / 2.5 / 1.5). A flight lowers each axis to the lowest its vehicles report at preflight
+    (PX4 MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN; ArduCopter WP_SPD, WP_SPD_UP, WP_SPD_DN, or
+    WPNAV_SPEED, WPNAV_SPEED_UP, WPNAV_SPEED_DN before 4.7), never above the value given here."""
+
+    horizontal_m_s: Positive | None = Field(None, description="Horizontal speed limit [m/s].")
+    up_m_s: Positive | None = Field(None, description="Climb rate limit [m/s].")
+    down_m_s: Positive | None = Field(None, description="Descent rate limit [m/s].")
+
+
 class ControllerSpec(_Model):
     """The coverage controller. deadband_m, smoothing, anneal and gains.step_gain, c0 and A default
     per variant (VARIANT_DEFAULTS; docs/algorithm.md): a field the file sets is used as set."""
@@ -327,7 +338,11 @@ class ControllerSpec(_Model):
         description="target: average the goal each step implies (x + u / Lloyd gain), then step "
         "towards it; velocity: v = s v_prev + (1 - s) u (the thesis code).",
     )
-    step_cap_m: Positive = Field(5.0, description="Largest step per iteration [m].")
+    step_cap_m: Positive = Field(5.0, description="Largest step per iteration in any direction [m]; the speed "
+                                 "limits times the iteration period cap it per axis as well.")
+    speed_limits: SpeedLimitsSpec = Field(
+        default_factory=SpeedLimitsSpec,
+        description="The vehicles' speed limits per axis [m/s]: every step stays within what they fly in one iteration.")
     grid_m: Positive = Field(2.0, description="Cell size of the grid J is evaluated on [m].")
     anneal: AnnealSpec | None = Field(
         default_factory=AnnealSpec, description="Gain annealing when J stalls (null: off). Default per variant.")

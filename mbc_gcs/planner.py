@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from . import __version__
 from .console import fmt
 from .engine import Engine, altitude_targets, build_grid
+from .limits import caps_summary, step_caps
 from .metrics import (
     JOpt,
     converged_iteration,
@@ -69,13 +70,13 @@ class RunTrace:
 
 
 def _climb(mission: Mission, x: FloatArray) -> list[FloatArray]:
-    """The vertical climb to the target altitude at the step cap (dimension 2's take-off)."""
-    cap = mission.controller.step_cap_m
+    """The vertical climb to the target altitude under the step caps (dimension 2's take-off)."""
+    up, down = step_caps(mission).vertical_m
     out = []
     zt = altitude_targets(mission, [a.id for a in mission.agent_list()], x)
     while np.any(np.abs(zt - x[:, 2]) > 1e-9):
         x = x.copy()
-        x[:, 2] += np.clip(zt - x[:, 2], -cap, cap)
+        x[:, 2] += np.clip(zt - x[:, 2], -down, up)
         out.append(x)
     return out
 
@@ -287,6 +288,7 @@ def summary(result: PlanResult) -> dict[str, Any]:
         "tuning": tuning(m),
     }
     head.update(result.metrics)
+    head.update(caps_summary(m))
     head["warnings"] = list(result.run.warnings)
     head["relocation"] = m.relocation
     head["relocations"] = list(result.run.relocations)

@@ -22,6 +22,8 @@ import numpy as np
 
 from .console import fmt
 from .flight.options import GCS_SYSID
+from .limits import AXES, SpeedLimits, step_caps, with_speed_limits
+from .limits import speed_limits as _speed_limits
 from .link import MAVLINK_V2, frame_size
 from .mission import Mission, MissionError, load_mission
 from .protocol import mavlink
@@ -137,6 +139,16 @@ def _read_records(path: Path, log: FlightLog) -> None:
         log.records.append(rec)
 
 
+def _logged_limits(rec: Any) -> SpeedLimits | None:
+    """The speed limits of a start record, None unless three finite positive numbers."""
+    if not isinstance(rec, dict):
+        return None
+    vals = [rec.get(axis) for axis in AXES]
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0 for v in vals):
+        return None
+    return SpeedLimits(*(float(v) for v in vals))  # type: ignore[arg-type]
+
+
 def load_log(path: str | Path) -> FlightLog:
     """Read a log directory (whatever of it is there).
 
@@ -166,6 +178,13 @@ def load_log(path: str | Path) -> FlightLog:
         _read_records(p / "iterations.jsonl", log)
     else:
         log.problems.append("no iterations.jsonl")
+    if log.mission is not None and log.start is not None and "speed_limits" in log.start:
+        lim = _logged_limits(log.start["speed_limits"])
+        if lim is None:
+            log.problems.append("iterations.jsonl: the start record's speed_limits are not three positive numbers; "
+                                "the mission's are used")
+        else:  # the limits the flight read from its vehicles: the re-run steps by them too
+            log.mission = with_speed_limits(log.mission, lim)
     sfile = p / "summary.json"
     if sfile.exists():
         try:
@@ -512,7 +531,6 @@ def plan_vs_flight(log: FlightLog, metrics: dict[str, Any] | None) -> dict[str, 
     climbing = (cmd[:-1, :, 2] - meas[:-1, :, 2]) > 1.0
     rates = (dz / np.where(dt > 0, dt, np.nan))[climbing & (dt > 0)]
     rates = rates[np.isfinite(rates)]
-    c = mission.controller
     period = mission.timing.iteration_period_s
     trk = np.linalg.norm(meas[1:] - cmd[:-1], axis=2) if len(meas) > 1 else np.zeros((0, 1))
     out: dict[str, Any] = {
@@ -523,7 +541,7 @@ def plan_vs_flight(log: FlightLog, metrics: dict[str, Any] | None) -> dict[str, 
         "plan_j_ratio": plan.metrics["j_ratio"],
         "flight_j_ratio": metrics.get("j_ratio"),
         "start_height_m": {"plan": plan_z0, "flight": flight_z0},
-        "climb_rate_m_s": {"plan_max": c.step_cap_m / period,
+        "climb_rate_m_s": {"plan_max": step_caps(mission).vertical_m[0] / period,
                            "flight_median": float(np.median(rates)) if rates.size else None,
                            "flight_p95": float(np.percentile(rates, 95)) if rates.size else None},
         "tracking_m": {"mean": float(np.mean(trk)) if trk.size else None, "p95": float(np.percentile(trk, 95)) if trk.size else None},
@@ -546,8 +564,9 @@ def _explain(d: dict[str, Any], mission: Mission) -> list[str]:
     cr = d["climb_rate_m_s"]
     if cr["flight_median"] is not None:
         lines.append(f"climb rate: the vehicles climbed at {cr['flight_median']:.2f} m/s (median; p95 {cr['flight_p95']:.2f}) "
-                     f"while the plan climbs up to {cr['plan_max']:.2f} m/s (step_cap_m {mission.controller.step_cap_m:g} m "
-                     f"per {mission.timing.iteration_period_s:g} s iteration)"
+                     f"while the plan climbs up to {cr['plan_max']:.2f} m/s (step_cap_m {mission.controller.step_cap_m:g} m, "
+                     f"speed limit up {_speed_limits(mission)[0].up_m_s:g} m/s, {mission.timing.iteration_period_s:g} s "
+                     "iterations)"
                      + (": the climb is slower than the plan assumes" if cr["flight_p95"] < 0.9 * cr["plan_max"] else ""))
     tr = d["tracking_m"]
     if tr["mean"] is not None:
@@ -731,7 +750,7 @@ def refly(log: FlightLog, wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
     if not tl.exists():
         raise LogError(f"{log.path}: no flight.tlog to re-fly")
     scan = scan_tlog(tl, decode=frozenset({32, 84}))
-    sp: dict[int, list[tuple[float, tuple[float, float, float]]]] = {}
+    sp: dict[int, list[tuple[float, tuple[float, ...]]]] = {}
     pos: dict[int, list[tuple[float, float, tuple[float, ...]]]] = {}
     for t, msg in scan["messages"]:
         if msg.get_type() == "LOCAL_POSITION_NED" and msg.get_srcSystem() != gcs_sysid:
@@ -739,8 +758,9 @@ def refly(log: FlightLog, wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
     for t, msg in scan["messages"]:
         # set-points from any ground station in the log (ours: 255; MAVSDK's, through the relay: 245)
         if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and msg.get_srcSystem() not in pos:
-            if msg.type_mask & 0b111 == 0:  # a position target
-                sp.setdefault(int(msg.target_system), []).append((t, (msg.x, msg.y, msg.z)))
+            if msg.type_mask & 0b111 == 0:  # a position target, with its velocity feed-forward if any
+                ff = (msg.vx, msg.vy, msg.vz) if msg.type_mask & 0b111000 == 0 else (math.nan, math.nan, math.nan)
+                sp.setdefault(int(msg.target_system), []).append((t, (msg.x, msg.y, msg.z, *ff)))
     ids = sorted(v for v in sp if v in pos and len(pos[v]) > 10)
     if not ids:
         return {"vehicles": [], "problem": "no set-points with matching position telemetry in the tlog"}
@@ -768,6 +788,11 @@ def refly(log: FlightLog, wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
     state.on_ground[:] = False
     setp = Setpoints.hold(n)
     params = QuadParams(**(model or {}))
+    # the vehicles flew the speed limits the flight read from them (a model given flies its own)
+    speed_limits = None
+    if log.mission is not None and not any(k.startswith("max_speed_") for k in (model or {})):
+        lim = _speed_limits(log.mission)[0]
+        speed_limits = np.tile([lim.horizontal_m_s, lim.up_m_s, lim.down_m_s], (n, 1))
     motors = np.ones(n, dtype=bool)
     wind = np.array(wind_ned, dtype=float)
     dt = 1.0 / rate_hz
@@ -784,8 +809,9 @@ def refly(log: FlightLog, wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
                 j = max(0, int(np.searchsorted(rec_t[k], t)) - 1)
                 state.pos_ned[k] = rec_x[k][j][:3]
                 state.vel_ned[k] = rec_x[k][j][3:]
-            setp.pos_ned[k] = spx[k][idx[k]]
-        step(state, setp, params, dt, motors, wind)
+            setp.pos_ned[k] = spx[k][idx[k]][:3]
+            setp.vel_ned[k] = spx[k][idx[k]][3:]
+        step(state, setp, params, dt, motors, wind, speed_limits)
         out_t.append(t)
         out_x.append(state.pos_ned.copy())
         t += dt

@@ -24,11 +24,14 @@ Pure numpy/scipy; no I/O, no clock.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
+
+from .limits import StepCaps
 
 __all__ = ("SafetyFilter", "SafetyReport", "segment_box_hits", "swept_min_distance")
 
@@ -123,7 +126,8 @@ class SafetyFilter:
         obstacles: obstacle boxes as (lo, hi) pairs [m].
         obstacle_margin_m: clearance from obstacles [m].
         min_separation_m: minimum distance between agents [m].
-        step_cap_m: the longest step per call [m].
+        step_cap_m: the longest step per call [m], or the step caps per axis
+            (:class:`~mbc_gcs.limits.StepCaps`: also horizontally, up and down).
         extra_boxes: more no-go boxes (lo, hi) that are not obstacles, e.g. the airspace above an
             area of interest's altitude cap; no margin is added to them.
     """
@@ -136,7 +140,7 @@ class SafetyFilter:
         obstacles: list[tuple[FloatArray, FloatArray]],
         obstacle_margin_m: float,
         min_separation_m: float,
-        step_cap_m: float,
+        step_cap_m: float | StepCaps,
         extra_boxes: list[tuple[FloatArray, FloatArray]] = (),  # type: ignore[assignment]
     ) -> None:
         lo = np.asarray(fence_lo, dtype=float)
@@ -154,17 +158,20 @@ class SafetyFilter:
         ]
         """Boxes commanded segments never enter [m]."""
         self.d_s = float(min_separation_m)
-        self.cap = float(step_cap_m)
+        caps = step_cap_m if isinstance(step_cap_m, StepCaps) else StepCaps(float(step_cap_m), math.inf, math.inf, math.inf)
+        self.caps = caps
+        """The step caps (norm, horizontal, up, down) [m]."""
+        self.cap = float(caps.norm_m)
+        """The longest step in any direction [m] (the reach of the pair checks)."""
 
     # -- the pieces ------------------------------------------------------------------------
     def _cap(self, x: FloatArray, p: FloatArray) -> tuple[FloatArray, int]:
         d = p - x
-        n = np.sqrt(np.sum(d * d, axis=1))
-        over = n > self.cap
+        over = self.caps.outside(d, tol=0.0)
         if not np.any(over):
             return p, 0
         p = p.copy()
-        p[over] = x[over] + d[over] * (self.cap / n[over])[:, None]
+        p[over] = x[over] + self.caps.project(d[over])
         return p, int(np.count_nonzero(over))
 
     def _fence(self, p: FloatArray) -> tuple[FloatArray, int]:
@@ -357,8 +364,7 @@ class SafetyFilter:
     def solo_violations(self, x: FloatArray, p: FloatArray) -> NDArray[np.bool_]:
         """Agents whose own command breaks the step cap, the geofence or an obstacle, shape (N,)."""
         bad = np.zeros(len(x), dtype=bool)
-        step = np.sqrt(np.sum((p - x) ** 2, axis=1))
-        bad |= step > self.cap * (1 + 1e-9) + 1e-9
+        bad |= self.caps.outside(p - x, tol=1e-9 * (1.0 + self.cap))
         bad |= np.any((p < self.keep_lo - 1e-9) | (p > self.keep_hi + 1e-9), axis=1)
         for lo, hi in self.no_go:
             hit, _, _, inside = segment_box_hits(x, p, lo, hi)

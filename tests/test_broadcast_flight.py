@@ -214,6 +214,9 @@ async def test_a_broadcast_dry_run_through_a_lossy_radio_that_is_cut_for_5_s(tmp
     assert summary["downlink_bytes_per_iteration"] < 4 * 10 * 40  # central streams 4 x 10 set-points of 53 bytes
     # the cut: every agent held, then flew on
     events = summary["events"]
+    # counted from the first iteration (not from the wait for J_opt, which a loaded machine stretches)
+    start = next(json.loads(x) for x in (run / "iterations.jsonl").read_text().splitlines() if '"start"' in x)
+    assert next(e["t"] for e in events if e["event"] == "radio_cut_scheduled") >= start["t"]
     for kind in ("agent_holding", "agent_resumed"):
         assert {e["vehicle"] for e in events if e["event"] == kind} == {1, 2, 3, 4}, kind
     assert all(a["holds"] >= 1 for a in b["agents"])
@@ -233,6 +236,22 @@ async def test_a_broadcast_dry_run_through_a_lossy_radio_that_is_cut_for_5_s(tmp
     (run / "iterations.jsonl").write_text("\n".join(lines) + "\n")
     ok, msg = verify(load_log(run))
     assert not ok and "report" in msg and "recomputed" in msg, msg
+
+
+async def test_broadcast_mode_stops_before_take_off_when_the_vehicles_are_slower_than_the_mission(tmp_path: Path) -> None:
+    """The agents step by the mission's speed limits: vehicles that climb at 2 m/s (of the 3 the
+    mission assumes) stop the flight before any take-off, with the fix to make."""
+    from mbc_gcs.flight import FlightError, FlightOptions, fly
+
+    m = load_mission(_broadcast_mission(tmp_path, 10))
+    with pytest.raises(FlightError) as e:
+        await fly(m, FlightOptions(dry_run=True, speedup=10, logs=tmp_path / "logs", sim_params={"MPC_Z_VEL_MAX_UP": 2.0}))
+    text = " ".join(e.value.args[0])
+    assert "up_m_s 2 m/s" in text and "below the mission's 3" in text and "controller.speed_limits {up_m_s: 2}" in text
+    run = next((tmp_path / "logs").iterdir())
+    summary = json.loads((run / "summary.json").read_text())
+    assert not any(ev["event"] == "takeoff_failed" for ev in summary["events"]) and summary["iterations"] == 0
+    assert not any(ev["event"] in ("armed", "mbc_start") for ev in summary["events"])
 
 
 def test_broadcast_mode_refuses_what_it_cannot_fly(tmp_path: Path) -> None:

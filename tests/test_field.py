@@ -159,7 +159,9 @@ async def test_a_watcher_on_forward_sees_every_vehicle_and_its_land_takes_one_ou
 
 
 async def test_two_missions_in_a_row_on_the_same_px4_vehicles(tmp_path: Path) -> None:
-    raw = yaml.safe_load(low_mission(tmp_path, n=3, iterations=15).read_text())
+    # 30 iterations of 0.5 s: steps of at most 6 m horizontally, 1.5 m up (PX4's 12 and 3 m/s), so
+    # both flights settle and their J/J_opt can be compared
+    raw = yaml.safe_load(low_mission(tmp_path, n=3, iterations=30).read_text())
     raw["timing"] = {"iteration_period_s": 0.5, "setpoint_rate_hz": 10}  # the vehicles run 3x: 1.5 of their s
     starts = [(10, 2), (20, 2), (30, 2)]
     cfgs = []

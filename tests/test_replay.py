@@ -68,7 +68,9 @@ def test_the_report_writes_plots_and_a_summary_screen(flown: Path, tmp_path: Pat
     assert "plan vs flight" in proc.stdout and "start height" in proc.stdout and "climb rate" in proc.stdout
     pvf = json.loads((tmp_path / "rep" / "report.json").read_text())["plan_vs_flight"]
     assert pvf["start_height_m"]["flight"] > 2.0 and pvf["start_height_m"]["plan"] == 0.0  # after take-off vs the ground
-    assert 0.5 < pvf["climb_rate_m_s"]["flight_median"] < pvf["climb_rate_m_s"]["plan_max"] == 5.0
+    # the plan climbs at most at PX4's MPC_Z_VEL_MAX_UP (3 m/s), and the vehicles no faster
+    assert 0.5 < pvf["climb_rate_m_s"]["flight_median"] <= pvf["climb_rate_m_s"]["plan_max"] + 0.05
+    assert pvf["climb_rate_m_s"]["plan_max"] == 3.0
     # the tlog counts as a table: a row per system id, who it is
     assert "ground station" in proc.stdout and "vehicle 4" in proc.stdout and "{" not in proc.stdout
     rep = json.loads((tmp_path / "rep" / "report.json").read_text())
@@ -296,3 +298,23 @@ def test_refly_with_the_same_model_reproduces_the_trajectories(flown: Path, tmp_
     assert all(s["rms_m"] > 3 * v["rms_m"] + 1.0 for s, v in zip(slow["vehicles"], res["vehicles"]))
     proc = _cli("replay", str(flown), "--refly", "--model", "no_such=1")
     assert proc.returncode == 2 and "unknown model parameter" in proc.stderr
+
+
+@pytest.mark.parametrize("bad", [{"horizontal_m_s": 12.0, "up_m_s": float("nan"), "down_m_s": 1.5},
+                                 {"horizontal_m_s": 12.0, "up_m_s": -3.0, "down_m_s": 1.5},
+                                 {"horizontal_m_s": True, "up_m_s": 3.0, "down_m_s": 1.5},
+                                 {"up_m_s": 3.0}, "fast", [1, 2, 3]])
+def test_a_garbage_speed_limits_record_is_reported_and_the_mission_s_are_used(flown: Path, tmp_path: Path, bad: object) -> None:
+    from mbc_gcs.limits import speed_limits
+
+    good = load_log(flown)
+    assert good.start is not None and speed_limits(good.mission)[1]["up_m_s"] == "mission"  # the flight's, applied
+    dst = tmp_path / "log"
+    shutil.copytree(flown, dst)
+    lines = (dst / "iterations.jsonl").read_text().splitlines()
+    k = next(i for i, line in enumerate(lines) if json.loads(line).get("kind") == "start")
+    lines[k] = json.dumps({**json.loads(lines[k]), "speed_limits": bad})
+    (dst / "iterations.jsonl").write_text("\n".join(lines) + "\n")
+    log = load_log(dst)
+    assert any("speed_limits are not three positive numbers" in p for p in log.problems), log.problems
+    assert speed_limits(log.mission)[1]["up_m_s"] == "px4 default"  # the mission file's own, untouched

@@ -279,3 +279,39 @@ def test_ardupilot_46_is_arducopter_under_the_old_parameter_names() -> None:
     h.send("param_set", target_system=1, target_component=1, param_id=b"SYSID_MYGCS", param_value=200.0, param_type=9)
     h.run(6.5)
     assert h.ap.mode_name() == "RTL" and any("no GCS" in t for t in h.texts())
+
+
+def _climb_rate(h: Harness, up_m: float) -> float:
+    """Climb from a hover at 10 m towards 10 + up_m; the fastest climb rate seen [m/s]."""
+    best = 0.0
+    z0 = h.last("LOCAL_POSITION_NED").z
+    for _ in range(40):
+        h.run(0.25, setpoint=(0.0, 0.0, z0 - up_m))
+        best = max(best, -h.last("LOCAL_POSITION_NED").vz)
+    return best
+
+
+@pytest.mark.parametrize(("autopilot", "param", "value", "rate"), [
+    ("px4", "MPC_Z_VEL_MAX_UP", 1.2, 1.2),
+    ("ardupilot", "WP_SPD_UP", 1.2, 1.2),         # 4.7: m/s
+    ("ardupilot-4.6", "WPNAV_SPEED_UP", 120.0, 1.2),  # before 4.7: cm/s
+])
+def test_a_vehicle_climbs_at_the_rate_its_parameters_say(autopilot: str, param: str, value: float, rate: float) -> None:
+    h = Harness(autopilot, ekf_delay_s=1.0)
+    h.run(1.5)
+    if autopilot == "px4":
+        h.command(511, 32, 100_000)
+        h.command(400, 1)
+        h.command(22, 0, 0, 0, 0, 0, 0, 10)
+        h.run(8.0)
+        h.run(1.5, setpoint=(0.0, 0.0, -10.0))
+        h.command(176, 1, 6)  # OFFBOARD
+    else:
+        assert h.guided_takeoff(10) == (0, 0, 0)
+        h.command(511, 32, 100_000)
+        h.run(8.0)
+    default = _climb_rate(h, 30.0)
+    assert default == pytest.approx(3.0 if autopilot == "px4" else 2.5, abs=0.05)
+    r = h.send("param_set", target_system=1, target_component=1, param_id=param.encode(), param_value=value, param_type=9)
+    assert r and r[0].param_value == pytest.approx(value)
+    assert _climb_rate(h, 30.0) == pytest.approx(rate, abs=0.05)

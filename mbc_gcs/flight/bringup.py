@@ -1,7 +1,7 @@
 """Bring-up: the dry run's simulator, the preflight wait, and the take-off.
 
-- :func:`start_simulator`: a dry run's simulated fleet (:mod:`sim`) in this process, homes from
-  the mission; the mission clock then follows the simulator's.
+- :func:`start_simulator`: a dry run's simulated fleet (:mod:`sim`), homes from the mission, in a
+  process of its own (or in this one); the mission clock then follows the simulator's.
 - :class:`Preflight`: waits (wall time, ``preflight_timeout_s``) until every vehicle has a
   heartbeat, a GPS fix, an origin, a position, a battery and a place inside the geofence; asks for
   the telemetry streams and the estimator's origin meanwhile, says per vehicle what it waits for,
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import logging
 import time
 from typing import Any
 
@@ -21,9 +22,10 @@ import numpy as np
 
 from ..frames import enu_to_geodetic
 from ..ingest import Bindings
+from ..limits import AXES, fleet_limits, from_params, param_names, speed_limits
 from ..protocol import mavlink
 from ..vehicle import Clock, CommandError
-from .context import Fleet, FlightContext
+from .context import Fleet, FlightContext, FlightSpeed
 from .ingress import Links
 from .options import GCS_SYSID, GCS_SYSID_PARAMS, STREAMS_HZ, FlightError, FlightOptions
 
@@ -48,15 +50,22 @@ async def start_simulator(fleet: Fleet, clock: Clock, opts: FlightOptions) -> tu
                                           # through MAVSDK (its threads and the relay add gaps
                                           # of up to 136 ms, measured; 100 ms tripped it in CI)
                                           "COM_OF_LOSS_T": max(1.0, (0.25 if a.backend == "mavsdk" else 0.1)
-                                                               * clock.speedup)},
+                                                               * clock.speedup), **opts.sim_params},
                                   position_noise_m=opts.sim_noise_m))
     faults = dict(opts.sim_faults)
     if opts.sim_packet_loss:
         for i in range(len(cfgs)):
             faults[i] = dataclasses.replace(faults.get(i) or Faults(), packet_loss=opts.sim_packet_loss)
     wind = Wind(mean_ned=opts.sim_wind_ned, gust_m_s=opts.sim_gusts_m_s)
-    sim = FleetServer(FleetConfig(cfgs, wind=wind), layout="udp-server", speedup=clock.speedup,
-                      signing_key=opts.signing_key, faults=faults)
+    server: dict[str, Any] = {"layout": "udp-server", "speedup": clock.speedup, "signing_key": opts.signing_key, "faults": faults}
+    sim: Any
+    if opts.sim_process:
+        from sim.process import FleetProcess
+
+        level = logging.getLogger("sim").getEffectiveLevel()
+        sim = FleetProcess(FleetConfig(cfgs, wind=wind), log_level=level, **server)
+    else:
+        sim = FleetServer(FleetConfig(cfgs, wind=wind), **server)
     await sim.start()
     clock.follow(sim.clock)  # mission time = simulated time
     return sim, {a.id: f"udpout://127.0.0.1:{port}" for a, port in zip(fleet.agents, sim.ports)}
@@ -74,6 +83,7 @@ class Preflight:
         self.deadline: float | None = None
         """When the wait ends [monotonic s], while it runs."""
         self._warned_gcs: set[int] = set()
+        self._autopilot = {a.id: a.autopilot for a in self.fleet.agents}
 
     def waiting_for(self, aid: int) -> str | None:
         """What vehicle ``aid`` still lacks before it can fly (None: ready)."""
@@ -97,6 +107,42 @@ class Preflight:
         if p is None or not all(lo[k] <= p[k] <= fence.max[k] for k in range(3)):
             return f"a position inside the geofence (at {None if p is None else np.round(p, 1).tolist()})"
         return None
+
+    def _speed_read(self, aid: int) -> bool:
+        """Every speed limit of vehicle ``aid`` is in its parameters."""
+        v = self.fleet.cache.vehicles.get(aid)
+        return v is not None and len(from_params(self._autopilot[aid], v.params)[0]) == len(AXES)
+
+    def speed(self, ok: list[int]) -> FlightSpeed:
+        """The flight's speed limits: the mission's, lowered axis by axis to the lowest of the
+        vehicles in ``ok`` (said to the operator and logged as an event).
+
+        Raises:
+            FlightError: broadcast mode with a vehicle slower than the mission: the agents step
+                by the mission's limits, so the mission must give the lower ones.
+        """
+        read = [(aid, self._autopilot[aid], dict(self.fleet.cache.vehicles[aid].params)) for aid in ok
+                if aid in self.fleet.cache.vehicles]
+        lim, src, notes = fleet_limits(self.m, read)
+        mission_lim, mission_src = speed_limits(self.m)
+        for line in notes:
+            self.say(line)
+        mode = self.opts.mode or self.m.controller.mode
+        if mode == "broadcast" and lim != mission_lim:
+            lower = [f"{axis} {getattr(lim, axis):g} m/s ({src[axis]}), below the mission's {getattr(mission_lim, axis):g} "
+                     f"({mission_src[axis]})" for axis in AXES if getattr(lim, axis) < getattr(mission_lim, axis)]
+            fix = ", ".join(f"{axis}: {getattr(lim, axis):g}" for axis in AXES if getattr(lim, axis) < getattr(mission_lim, axis))
+            raise FlightError(["broadcast mode: the vehicles fly slower than the mission's speed limits, and every agent "
+                               "steps by the mission's: " + "; ".join(lower),
+                               f"set controller.speed_limits {{{fix}}} in the mission"])
+        caps = {axis: getattr(lim, axis) * self.m.timing.iteration_period_s for axis in AXES}
+        self.say(f"speed limits: horizontal {lim.horizontal_m_s:g} m/s ({src['horizontal_m_s']}), up {lim.up_m_s:g} m/s "
+                 f"({src['up_m_s']}), down {lim.down_m_s:g} m/s ({src['down_m_s']}): steps of at most "
+                 f"{self.m.controller.step_cap_m:g} m, {caps['horizontal_m_s']:g} m horizontally, {caps['up_m_s']:g} m up, "
+                 f"{caps['down_m_s']:g} m down per iteration")
+        extra = {"notes": "; ".join(notes)} if notes else {}
+        self.events("speed_limits", **lim.as_dict(), source=", ".join(f"{axis} {src[axis]}" for axis in AXES), **extra)
+        return FlightSpeed(lim, src, tuple(notes))
 
     async def run(self) -> list[int]:
         """Wait up to ``preflight_timeout_s`` (wall) for every vehicle to be ready: a line per
@@ -122,7 +168,8 @@ class Preflight:
                 v = fleet.cache.vehicles.get(aid)
                 if v is not None and v.heartbeat_t is not None and aid in fleet.vehicles:
                     # ask for the streams at once, then again every 2 s while something is missing
-                    missing = v.pos_ned is None or v.origin is None or v.landed_state is None or v.battery_pct is None
+                    missing = (v.pos_ned is None or v.origin is None or v.landed_state is None or v.battery_pct is None
+                               or not self._speed_read(aid))
                     if aid not in asked or (missing and now - asked[aid] > 2.0):
                         asked[aid] = now
                         await self._ask(aid, v, origin_asks)
@@ -167,6 +214,10 @@ class Preflight:
         """The streams, ArduPilot's ground-station id, and the estimator's origin."""
         veh = self.fleet.vehicles[aid]
         await veh.request_streams(STREAMS_HZ, wait=False)
+        # the speed limits: asked with the streams (a vehicle is rarely ready before they arrive;
+        # one whose parameters never come flies under the mission's limits, with a note)
+        if not self._speed_read(aid) and hasattr(veh, "request_params"):
+            veh.request_params(param_names(self._autopilot[aid]))
         if v.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA and hasattr(veh, "send"):  # whose GCS is it?
             for name in GCS_SYSID_PARAMS:
                 veh.send(("param_request_read", {"target_system": aid, "target_component": mavlink.MAV_COMP_ID_AUTOPILOT1,
@@ -246,7 +297,7 @@ async def take_off(ctx: FlightContext, ok: list[int]) -> list[int]:
         p = fleet.enu(aid)
         if p is None:
             return None
-        targets.ned[aid] = fleet.ned(aid, p)
+        targets.hold(aid, fleet.ned(aid, p))
         targets.streaming.add(aid)
         await clock.sleep(1.5)  # a second of stream before the switch (PX4 needs it)
         for attempt in range(5):

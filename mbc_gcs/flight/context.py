@@ -26,8 +26,10 @@ from typing import Any
 import numpy as np
 
 from ..frames import Geodetic, mission_to_vehicle_ned, vehicle_ned_to_mission
+from ..limits import SpeedLimits
 from ..link import Link
 from ..mission import AgentSpec, Mission
+from ..setpoints import Ramp
 from ..telemetry import TelemetryCache
 from ..vehicle import Clock
 from .options import GCS_SYSID, FlightOptions
@@ -105,10 +107,32 @@ class Fleet:
 
 @dataclass
 class Targets:
-    """What the set-point stream sends: a NED target per vehicle, to the vehicles in ``streaming``."""
+    """What the set-point stream sends, to the vehicles in ``streaming``: a NED target per
+    vehicle, or a ramp towards it (:class:`Ramp`: the MBC steps, so the vehicle flies each step
+    in its iteration instead of closing on it)."""
 
     ned: dict[int, tuple[float, float, float]] = field(default_factory=dict)
     streaming: set[int] = field(default_factory=set)
+    ramps: dict[int, Ramp] = field(default_factory=dict)
+
+    def hold(self, aid: int, ned: tuple[float, float, float]) -> None:
+        """Vehicle ``aid`` holds at ``ned`` (its ramp, if any, ends)."""
+        self.ramps.pop(aid, None)
+        self.ned[aid] = ned
+
+    def ramp(self, aid: int, start: tuple[float, float, float], end: tuple[float, float, float], t0: float,
+             period_s: float) -> None:
+        """Vehicle ``aid`` flies from ``start`` to ``end`` in ``period_s`` from ``t0``."""
+        self.ned[aid] = end
+        self.ramps[aid] = Ramp(start, end, t0, period_s)
+
+    def setpoint(self, aid: int, now: float) -> tuple[tuple[float, float, float], tuple[float, float, float] | None] | None:
+        """What to send vehicle ``aid`` at ``now``: a position and a feed-forward (or None)."""
+        r = self.ramps.get(aid)
+        if r is not None:
+            return r.at(now)
+        t = self.ned.get(aid)
+        return None if t is None else (t, None)
 
     def stop(self, aid: int) -> None:
         self.streaming.discard(aid)
@@ -146,3 +170,15 @@ class FlightContext:
     outcome: Outcome
     say: Callable[[str], None]
     """Lines for the operator (links, what each vehicle waits for)."""
+    speed: FlightSpeed | None = None
+    """The speed limits the flight steps by (set at the end of the preflight)."""
+
+
+@dataclass(frozen=True)
+class FlightSpeed:
+    """A flight's speed limits (the mission's, lowered to its vehicles'), where each axis came
+    from, and a note per vehicle whose parameters could not all be read."""
+
+    limits: SpeedLimits
+    source: dict[str, str]
+    notes: tuple[str, ...] = ()

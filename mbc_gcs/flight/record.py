@@ -16,12 +16,13 @@ import numpy as np
 
 from ..console import fmt
 from ..engine import Engine
+from ..limits import caps_summary
 from ..metrics import j_opt
 from ..mission import Mission
 from ..planner import final_j, history_metrics, tuning
 from ..tlog import TlogWriter
 from .context import Events, Fleet, Outcome
-from .options import REJECTED_TLOG_MAX_BYTES
+from .options import REJECTED_TLOG_MAX_BYTES, TLOG_MAX_DELAY_S
 
 __all__ = ("FlightRecorder", "summary", "summary_lines")
 
@@ -33,7 +34,7 @@ class FlightRecorder:
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
         self.dir = logs / f"{stamp}-{mission.display_name}"
         self.dir.mkdir(parents=True, exist_ok=True)
-        self.tlog = TlogWriter(self.dir / "flight.tlog")
+        self.tlog = TlogWriter(self.dir / "flight.tlog", max_delay_s=TLOG_MAX_DELAY_S)
         self.jsonl = open(self.dir / "iterations.jsonl", "a", buffering=1)
         self._rejected: TlogWriter | None = None
 
@@ -69,7 +70,8 @@ class FlightRecorder:
 def summary(mission: Mission, res: dict[str, Any] | None, *, dry_run: bool, fleet: Fleet, events: Events,
             outcome: Outcome, final_states: dict[str, str], stalled: bool, rejected: dict[str, Any],
             mission_s: float, sim_lost_s: float | None, done: bool, wall_s: float,
-            agents: list[dict[str, Any]] | None = None, radio: dict[str, Any] | None = None) -> dict[str, Any]:
+            agents: list[dict[str, Any]] | None = None, radio: dict[str, Any] | None = None,
+            speed_source: dict[str, str] | None = None) -> dict[str, Any]:
     """summary.json: the metrics from telemetry (when the MBC loop ran), how it ended, what was
     rejected on the links, and the radio traffic (broadcast mode: the broadcasts and reports;
     ``agents`` and ``radio``: a broadcast-mode dry run's agents and shared channel)."""
@@ -88,6 +90,7 @@ def summary(mission: Mission, res: dict[str, Any] | None, *, dry_run: bool, flee
         out["seed"] = engine.seed
         out.update(history_metrics(mission, hist, list(res["j"]) + [jf + j_alt], jo))
         out["lloyd_converged_iteration_5pct"] = None
+        out.update(caps_summary(engine.mission, speed_source))
     out.update({
         "wall_s": wall_s, "per_iteration_ms": None, "mission_s": round(mission_s, 3),
         # dry runs: simulated seconds the clock stood still because the machine fell behind

@@ -47,7 +47,9 @@ PARAMS: dict[str, float] = {
     "FS_GCS_TIMEOUT": 5.0,
     "DISARM_DELAY": 10.0,
     "RTL_ALT": 1500.0,  # cm
-    "WPNAV_SPEED": 1000.0,  # cm/s
+    "WP_SPD": 10.0,  # m/s (4.6: WPNAV_SPEED 1000 cm/s)
+    "WP_SPD_UP": 2.5,
+    "WP_SPD_DN": 1.5,
     "LAND_SPEED": 50.0,  # cm/s
     "FENCE_ENABLE": 1.0,
     "FENCE_RADIUS": 2000.0,
@@ -116,6 +118,8 @@ class ArduPilot(Autopilot):
     def fence_enabled(self) -> bool:
         return self.params.get("FENCE_ENABLE", 1.0) != 0
 
+    speed_params = (("WP_SPD", 1.0), ("WP_SPD_UP", 1.0), ("WP_SPD_DN", 1.0))
+
     def fence_limits(self) -> tuple[float, float]:
         return self.params["FENCE_RADIUS"], self.params["FENCE_ALT_MAX"]
 
@@ -180,15 +184,19 @@ class ArduPilot(Autopilot):
         return [self._gps_origin(now)]
 
 
-_RENAMED_IN_4_7 = {"MAV_SYSID": "SYSID_THISMAV", "MAV_GCS_SYSID": "SYSID_MYGCS"}
+_RENAMED_IN_4_7 = {"MAV_SYSID": "SYSID_THISMAV", "MAV_GCS_SYSID": "SYSID_MYGCS",
+                   "WP_SPD": "WPNAV_SPEED", "WP_SPD_UP": "WPNAV_SPEED_UP", "WP_SPD_DN": "WPNAV_SPEED_DN"}
 """ArduPilot 4.7's parameter names -> the names of 4.6 and older."""
+_CM_BEFORE_4_7 = ("WP_SPD", "WP_SPD_UP", "WP_SPD_DN")
+"""Parameters in m/s in 4.7 and in cm/s under their older names."""
 
 
 @register("ardupilot-4.6")
 class ArduPilot46(ArduPilot):
     """An ArduCopter 4.6 (or older): the same rules under the parameter names before 4.7."""
 
-    default_params = {_RENAMED_IN_4_7.get(k, k): v for k, v in PARAMS.items()}
+    default_params = {_RENAMED_IN_4_7.get(k, k): v * (100.0 if k in _CM_BEFORE_4_7 else 1.0) for k, v in PARAMS.items()}
+    speed_params = (("WPNAV_SPEED", 0.01), ("WPNAV_SPEED_UP", 0.01), ("WPNAV_SPEED_DN", 0.01))
     sysid_param = "SYSID_THISMAV"
     gcs_sysid_param = "SYSID_MYGCS"
     flight_sw_version = (4 << 24) | (6 << 16) | 0

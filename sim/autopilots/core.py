@@ -177,6 +177,8 @@ class Autopilot:
         self.params: dict[str, float] = dict(self.default_params)
         self.params[self.sysid_param] = float(cfg.sysid)
         self.params.update(cfg.params)
+        self.params_version = 0
+        """Counts PARAM_SETs taken (the fleet re-reads the speed limits when it changes)."""
         self.ekf_ready_at = now + (cfg.ekf_delay_s if cfg.ekf_delay_s is not None else self.default_ekf_delay_s)
         self._now = now
         self.armed = False
@@ -230,6 +232,21 @@ class Autopilot:
     def takeoff(self, p: list[float], now: float) -> int:
         """MAV_CMD_NAV_TAKEOFF with params ``p``: the personality's rules, then :meth:`_start_takeoff`."""
         raise NotImplementedError
+
+    speed_params: ClassVar[tuple[tuple[str, float], ...]] = ()
+    """The parameters that limit the horizontal speed, the climb and the descent rate, each with
+    its factor to m/s."""
+
+    def speed_limits(self) -> tuple[float, float, float] | None:
+        """(horizontal, climb, descent) [m/s] from the parameters; None when one is missing or
+        not positive (the airframe's own limits apply)."""
+        out = []
+        for name, factor in self.speed_params:
+            v = self.params.get(name)
+            if v is None or not v * factor > 0 or not _finite(v):
+                return None
+            out.append(v * factor)
+        return (out[0], out[1], out[2]) if len(out) == 3 else None
 
     def fence_limits(self) -> tuple[float, float]:
         """(radius from home, ceiling) [m]; 0 means no limit."""
@@ -692,6 +709,7 @@ class Autopilot:
         if name not in self.params or not _finite(msg.param_value):
             return []
         self.params[name] = float(msg.param_value)
+        self.params_version += 1
         return [self._param_value(name)]
 
     def _param_value(self, name: str) -> MessageSpec:

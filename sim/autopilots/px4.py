@@ -132,6 +132,8 @@ class PX4(Autopilot):
     def decode_custom_mode(self, custom_mode: int) -> Mode:
         return ((custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF)
 
+    speed_params = (("MPC_XY_VEL_MAX", 1.0), ("MPC_Z_VEL_MAX_UP", 1.0), ("MPC_Z_VEL_MAX_DN", 1.0))
+
     def fence_limits(self) -> tuple[float, float]:
         return self.params["GF_MAX_HOR_DIST"], self.params["GF_MAX_VER_DIST"]
 
