@@ -41,6 +41,7 @@ from .ingest import CHECKS, Bindings, PositionGate
 from .link import Link, LinkError, MavCodec, create_link, frame_header
 from .mission import Mission
 from .protocol import mavlink
+from .setpoints import Ramp
 from .states import CONTROL_MODES
 from .telemetry import TelemetryCache, VehicleTelemetry
 from .vehicle import Clock, MavlinkVehicle
@@ -85,8 +86,13 @@ class Agent:
     """
 
     def __init__(self, mission: Mission, agent_id: int, autopilot_url: str, radio_url: str, clock: Clock | None = None,
-                 signing_key: bytes | None = None, say: Callable[[str], Any] | None = None, seed: int | None = None) -> None:
+                 signing_key: bytes | None = None, say: Callable[[str], Any] | None = None, seed: int | None = None,
+                 feedforward: bool = True) -> None:
         self.core = AgentCore(mission, agent_id, seed)
+        self.feedforward = feedforward
+        """Stream each step as a ramp with a velocity feed-forward, as the ground station does."""
+        self.ramp: Ramp | None = None
+        """The step being flown [m, mission ENU], while there is one."""
         self.m = mission
         self.id = agent_id
         self.clock = clock or Clock(1.0)
@@ -226,9 +232,14 @@ class Agent:
                 self.say(f"no ground-station heartbeat for {GCS_LOST_S:g} s: set-points stop, the autopilot's failsafe decides")
             if self.target_enu is not None and self.vehicle is not None and v is not None and v.origin is not None \
                     and alive and self.controlling():
-                n = mission_to_vehicle_ned(self.origin, v.origin, self.target_enu)
+                where, ff = self.target_enu, None
+                if self.ramp is not None:  # the step as a ramp, with its velocity as feed-forward
+                    at, ff_enu = self.ramp.at(now)
+                    where = np.array(at)
+                    ff = None if ff_enu is None else (ff_enu[1], ff_enu[0], -ff_enu[2])  # ENU -> NED
+                n = mission_to_vehicle_ned(self.origin, v.origin, where)
                 with contextlib.suppress(LinkError, OSError, ValueError):
-                    self.vehicle.send_position_ned(float(n[0]), float(n[1]), float(n[2]))
+                    self.vehicle.send_position_ned(float(n[0]), float(n[1]), float(n[2]), velocity_ned=ff)
                     self.counts["setpoints"] += 1
 
     async def _heartbeat(self) -> None:
@@ -258,6 +269,7 @@ class Agent:
         self.holding = True
         self.counts["holds"] += 1
         p = self.position_enu()
+        self.ramp = None
         if p is not None:
             self.target_enu = p
         self.say(why)
@@ -332,6 +344,8 @@ class Agent:
         if s.refused:
             self.counts["refused_targets"] += 1
         self.target_enu = s.target
+        moving = self.feedforward and s.active and not s.refused
+        self.ramp = Ramp(_t3(p), _t3(s.target), self.clock.now(), self.period_s) if moving else None
         status = REPORT_APPLIED if s.active else REPORT_HOLDING
         self.counts["applied" if s.active else "inactive"] += 1
         self._send_report(Report(b.iteration, self.id, status, _t3(p), _t3(s.target), _t3(s.step), velocity, goal))

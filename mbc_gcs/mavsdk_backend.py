@@ -21,6 +21,7 @@ import asyncio
 import contextlib
 import logging
 import math
+from collections.abc import Iterable
 from typing import Any
 
 from sim.udp import UdpSocket
@@ -35,6 +36,9 @@ from .vehicle import Clock, CommandError
 __all__ = ("MavsdkHub", "MavsdkVehicle", "Relay")
 
 log = logging.getLogger("mbc_gcs").getChild("mavsdk")
+
+PARAM_TIMEOUT_S = 5.0
+"""How long one parameter read through MAVSDK may take [s]."""
 
 _MODES = {"READY": "READY", "TAKEOFF": "TAKEOFF", "HOLD": "HOLD", "MISSION": "MISSION", "RETURN_TO_LAUNCH": "RTL",
           "LAND": "LAND", "OFFBOARD": "OFFBOARD", "FOLLOW_ME": "FOLLOW_ME", "MANUAL": "MANUAL", "ALTCTL": "ALTCTL",
@@ -199,9 +203,10 @@ class MavsdkVehicle:
         self.offboard: Any = None
         self.telemetry: Any = None
         self._tasks: list[asyncio.Task[None]] = []
-        self._latest: tuple[float, float, float] | None = None
+        self._latest: tuple[float, ...] | None = None
         self._sending: asyncio.Task[None] | None = None
         self._yaw_deg: float | None = None
+        self._params_task: asyncio.Task[None] | None = None
         self.ready = asyncio.Event()
         self._tasks.append(asyncio.create_task(self._connect(), name=f"mavsdk-{sysid}"))
 
@@ -305,6 +310,30 @@ class MavsdkVehicle:
                 await self.clock.sleep(0.5)
         raise CommandError(f"vehicle {self.sysid}: {what} failed: {getattr(last, 'result', last)}")
 
+    def request_params(self, names: Iterable[str]) -> None:
+        """Read the parameters not read yet into the telemetry's ``params`` (MAVSDK's param
+        plugin, in a task of this vehicle; a parameter it cannot read is left out)."""
+        want = [n for n in names if n not in self.tel.params]
+        if self.system is None or not want or (self._params_task is not None and not self._params_task.done()):
+            return
+        self._params_task = asyncio.create_task(self._read_params(want), name=f"mavsdk-{self.sysid}-params")
+        self._tasks.append(self._params_task)
+
+    async def _read_params(self, names: list[str]) -> None:
+        from mavsdk.asyncio.plugins.param import ParamAsync
+
+        param = ParamAsync(self.system)
+
+        async def one(name: str) -> None:
+            try:
+                value = await asyncio.wait_for(param.get_param_float(name), PARAM_TIMEOUT_S)
+            except Exception:  # noqa: BLE001 (MAVSDK's ParamError, a timeout: not read)
+                return
+            if isinstance(value, (int, float)) and math.isfinite(value):
+                self.tel.params[name] = float(value)
+
+        await asyncio.gather(*(one(name) for name in names))
+
     async def request_streams(self, rates_hz: dict[int, float], wait: bool = True) -> None:
         """SET_MESSAGE_INTERVAL for each message id, sent through the relay (MAVSDK has no
         general rate call; PX4 streams several messages at 50 Hz by default)."""
@@ -352,19 +381,21 @@ class MavsdkVehicle:
     async def rtl(self) -> None:
         await self._call("return to launch", self.action.return_to_launch)
 
-    def send_position_ned(self, north_m: float, east_m: float, down_m: float) -> None:
-        """The latest position set-point; handed to MAVSDK's Offboard plugin (which also
-        re-sends it by itself). Non-finite values are refused."""
-        if not all(math.isfinite(v) for v in (north_m, east_m, down_m)):
+    def send_position_ned(self, north_m: float, east_m: float, down_m: float,
+                          velocity_ned: tuple[float, float, float] | None = None) -> None:
+        """The latest position set-point, with a velocity feed-forward [m/s] if given; handed to
+        MAVSDK's Offboard plugin (which also re-sends it by itself). Non-finite values are refused."""
+        vel = velocity_ned if velocity_ned is not None else (0.0, 0.0, 0.0)
+        if not all(math.isfinite(v) for v in (north_m, east_m, down_m, *vel)):
             raise ValueError("non-finite position set-point")
         if self.offboard is None:
             return
-        self._latest = (north_m, east_m, down_m)
+        self._latest = (north_m, east_m, down_m, *vel) if velocity_ned is not None else (north_m, east_m, down_m)
         if self._sending is None or self._sending.done():
             self._sending = asyncio.create_task(self._send_latest())
 
     async def _send_latest(self) -> None:
-        from mavsdk.asyncio.plugins.offboard import PositionNedYaw
+        from mavsdk.asyncio.plugins.offboard import PositionNedYaw, VelocityNedYaw
         from mavsdk.exceptions import MavsdkError
 
         sent = None
@@ -377,7 +408,11 @@ class MavsdkVehicle:
                     self._on_attitude(e, self.clock.now())
                     self._yaw_deg = float(e.yaw_deg)
             with contextlib.suppress(MavsdkError):
-                await self.offboard.set_position_ned(PositionNedYaw(sent[0], sent[1], sent[2], self._yaw_deg))
+                pos = PositionNedYaw(sent[0], sent[1], sent[2], self._yaw_deg)
+                if len(sent) == 6:
+                    await self.offboard.set_position_velocity_ned(pos, VelocityNedYaw(sent[3], sent[4], sent[5], self._yaw_deg))
+                else:
+                    await self.offboard.set_position_ned(pos)
 
     async def close(self) -> None:
         tasks = self._tasks + ([self._sending] if self._sending else [])

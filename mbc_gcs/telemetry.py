@@ -206,8 +206,11 @@ def _gps(v: VehicleTelemetry, m: Any, now: float) -> None:
 
 
 def _home(v: VehicleTelemetry, m: Any, now: float) -> None:
-    v.home = Geodetic(m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
-    v.home_ned = (float(m.x), float(m.y), float(m.z))
+    home = Geodetic(m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
+    home_ned = (float(m.x), float(m.y), float(m.z))
+    if home == v.home and home_ned == v.home_ned:
+        return  # the same home again (it repeats at 1 Hz): nothing to derive again
+    v.home, v.home_ned = home, home_ned
     if v.origin_source != "gps_global_origin":
         _set_origin(v, origin_from_home(v.home, np.array(v.home_ned)), "home_position", now)
 

@@ -14,7 +14,7 @@ import asyncio
 import logging
 import math
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -206,6 +206,14 @@ class MavlinkVehicle:
                                     "confirmation": 0, "param1": float(message_id), "param2": 0.0, "param3": 0.0,
                                     "param4": 0.0, "param5": 0.0, "param6": 0.0, "param7": 0.0}))
 
+    def request_params(self, names: Iterable[str]) -> None:
+        """PARAM_REQUEST_READ for each parameter not read yet, without waiting (the values show
+        up in the telemetry's ``params``)."""
+        for name in names:
+            if name not in self.tel.params:
+                self.send(("param_request_read", {"target_system": self.sysid, "target_component": AUTOPILOT,
+                                                  "param_id": name.encode(), "param_index": -1}))
+
     # -- dialects ----------------------------------------------------------------------------
     @property
     def is_px4(self) -> bool:
@@ -266,6 +274,8 @@ class MavlinkVehicle:
         else:
             await self.command(_m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt_m)
 
-    def send_position_ned(self, north_m: float, east_m: float, down_m: float) -> None:
-        """One position set-point in the vehicle's local NED frame (refuses non-finite values)."""
-        self.send(position_target_local_ned(self.sysid, north_m, east_m, down_m))
+    def send_position_ned(self, north_m: float, east_m: float, down_m: float,
+                          velocity_ned: tuple[float, float, float] | None = None) -> None:
+        """One position set-point in the vehicle's local NED frame, with a velocity feed-forward
+        [m/s] if given (refuses non-finite values)."""
+        self.send(position_target_local_ned(self.sysid, north_m, east_m, down_m, velocity_ned=velocity_ned))

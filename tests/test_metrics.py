@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -82,3 +85,40 @@ def test_j_opt_keeps_enough_restarts_for_a_large_team(tmp_path, monkeypatch) -> 
         # cells' own second moment (cell^2 / 6)
         assert jo.value >= hex_bound - 2.0**2 / 6, (n, jo.value, hex_bound)
         assert jo.value < 1.08 * hex_bound, (n, jo.value, hex_bound)  # and the restarts got near it
+
+
+def _children_running(module: str) -> list[int]:
+    """Pids of this process's children whose command line names ``module``."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            cmd = (stat.parent / "cmdline").read_bytes()
+        except (OSError, IndexError, ValueError):
+            continue
+        if ppid == os.getpid() and module.encode() in cmd:
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+async def test_j_opt_beside_a_flight_matches_and_a_cancelled_one_leaves_no_worker(tmp_path, monkeypatch) -> None:
+    """J_opt from the worker process equals the in-process value; cancelled mid-run (a flight
+    stopped during bring-up) the worker is killed and reaped before the cancellation goes on,
+    and nothing is left for the garbage collector to warn about (warnings are errors here)."""
+    import asyncio
+    import gc
+
+    from mbc_gcs.flight.loop import j_opt_beside
+
+    monkeypatch.setenv("MBC_GCS_CACHE", str(tmp_path))
+    grid = CoverageGrid([0, 0], [100, 100], 4.0)
+    assert await j_opt_beside(grid, 4) == pytest.approx(j_opt(grid, 4).value, rel=1e-12)
+    for _ in range(3):
+        task = asyncio.create_task(j_opt_beside(CoverageGrid([0, 0], [300, 300], 2.0), 50))
+        await asyncio.sleep(0.05)  # the worker is still importing numpy
+        assert _children_running("mbc_gcs.flight.jopt_worker")
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert not _children_running("mbc_gcs.flight.jopt_worker")
+    gc.collect()

@@ -57,3 +57,35 @@ def test_global_setpoint_relative_altitude_for_ardupilot() -> None:
         h.run(0.1, rate_hz=10)
     p = h.last("LOCAL_POSITION_NED")
     assert (p.x, p.y, p.z) == pytest.approx((10, 5, -8), abs=0.3)
+
+
+def test_a_position_with_a_velocity_feed_forward() -> None:
+    from mbc_gcs.setpoints import POSITION_VELOCITY, position_target_local_ned
+
+    name, f = position_target_local_ned(3, 1.0, 2.0, -10.0, velocity_ned=(0.5, -1.0, -3.0))
+    assert name == "set_position_target_local_ned" and f["type_mask"] == int(POSITION_VELOCITY) == 0x0DC0
+    assert (f["x"], f["y"], f["z"], f["vx"], f["vy"], f["vz"]) == (1.0, 2.0, -10.0, 0.5, -1.0, -3.0)
+    for bad in [(math.nan, 0.0, 0.0), (0.0, math.inf, 0.0), (0.0, 0.0, 60.0)]:
+        with pytest.raises(ValueError):
+            position_target_local_ned(3, 1.0, 2.0, -10.0, velocity_ned=bad)
+    with pytest.raises(ValueError, match="no yaw"):
+        position_target_local_ned(3, 1.0, 2.0, -10.0, 90.0, velocity_ned=(0.0, 0.0, 0.0))
+
+
+def test_a_ramp_flies_the_step_in_its_iteration_and_slows_before_the_target() -> None:
+    from mbc_gcs.flight.context import Targets
+    from mbc_gcs.setpoints import FEEDFORWARD_TAPER, Ramp
+
+    r = Ramp((0.0, 0.0, -10.0), (4.0, 0.0, -13.0), t0=100.0, period_s=1.0)
+    pos, ff = r.at(100.0)
+    assert pos == (0.0, 0.0, -10.0) and ff == (4.0, 0.0, -3.0)
+    pos, ff = r.at(100.5)
+    assert pos == pytest.approx((2.0, 0.0, -11.5)) and ff == pytest.approx((4.0, 0.0, -3.0))
+    pos, ff = r.at(100.0 + 1.0 - FEEDFORWARD_TAPER / 2)  # halfway down the taper: half the horizontal feed-forward
+    assert ff == pytest.approx((2.0, 0.0, -3.0))
+    assert r.at(101.0) == ((4.0, 0.0, -13.0), None) and r.at(99.0)[0] == (0.0, 0.0, -10.0)
+    t = Targets()
+    t.ramp(1, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), 0.0, 1.0)
+    assert t.setpoint(1, 0.5) == ((0.5, 0.0, 0.0), (1.0, 0.0, 0.0))
+    t.hold(1, (2.0, 2.0, 2.0))  # a hold ends the ramp
+    assert t.setpoint(1, 0.5) == ((2.0, 2.0, 2.0), None) and t.setpoint(2, 0.5) is None

@@ -39,7 +39,7 @@ async def end_flight(ctx: FlightContext, supervisor: Supervisor, reason: str, ac
         supervisor.machines[aid].request(action)
         p = fleet.enu(aid)
         if aid in targets.streaming and p is not None:
-            targets.ned[aid] = fleet.ned(aid, p)  # brake: hold where it is until the command is taken
+            targets.hold(aid, fleet.ned(aid, p))  # brake: hold where it is until the command is taken
 
     async def one(aid: int) -> None:
         veh = fleet.vehicles[aid]

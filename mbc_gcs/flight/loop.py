@@ -16,6 +16,7 @@ import asyncio
 import contextlib
 import math
 import pickle
+import subprocess
 import sys
 from collections import Counter
 from typing import Any
@@ -24,6 +25,7 @@ import numpy as np
 from scipy.spatial.distance import pdist
 
 from ..engine import NUMERICS, Engine
+from ..limits import speed_limits
 from ..metrics import j_opt
 from ..states import LagDetector
 from .broadcasting import GroundBroadcast
@@ -45,20 +47,23 @@ async def j_opt_beside(grid: Any, n: int) -> float:
     seen, 49 s of waiting for 5 s of work on wall-gap.yaml, the vehicles hovering meanwhile. A
     plain subprocess, not multiprocessing: nothing of the caller's main module is imported again.
     Falls back to a thread where no process can be started or it fails; a cancelled flight kills
-    it."""
+    it and reaps it before the cancellation goes on.
+
+    The pipes are served by a worker thread (blocked in ``communicate``, off the interpreter
+    lock), not by asyncio's subprocess transport: that one closes only after a chain of loop
+    callbacks, and a loop that ends between them leaves it unclosed (seen: a ResourceWarning
+    for a killed worker in a later test)."""
     try:
         data = pickle.dumps((grid, n))
-        proc = await asyncio.create_subprocess_exec(sys.executable, "-m", "mbc_gcs.flight.jopt_worker",
-                                                    stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
-                                                    stderr=asyncio.subprocess.PIPE)
+        proc = subprocess.Popen([sys.executable, "-m", "mbc_gcs.flight.jopt_worker"], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
     except (OSError, pickle.PicklingError):
         return (await asyncio.to_thread(j_opt, grid, n)).value
     try:
-        out, _ = await proc.communicate(data)
+        out, _ = await asyncio.to_thread(proc.communicate, data)
     except BaseException:
-        with contextlib.suppress(ProcessLookupError):
-            proc.kill()
-        await proc.wait()
+        proc.kill()  # a no-op on a worker that has already exited
+        proc.wait()  # milliseconds after a SIGKILL; the thread then sees end of file and returns
         raise
     try:
         value = float(out.decode().strip()) if proc.returncode == 0 else math.nan
@@ -69,17 +74,30 @@ async def j_opt_beside(grid: Any, n: int) -> float:
     return value
 
 
+MAX_EXTRAPOLATION_S = 0.25
+"""Each iteration steps from where the vehicles are now: their last positions moved on at their
+last velocities for the telemetry's age, up to this long [s] (at 3 m/s a telemetry frame 0.1 s
+old is 0.3 m behind: a step from there would give away that much of every climb). The velocity
+is first bounded by the flight's speed limits, so a vehicle that reports a wild one moves its
+estimate by no more than it could fly in that time."""
+
+
 class MbcLoop:
     """The controller. Keeps its history so a cancelled loop still has a record."""
 
     def __init__(self, ctx: FlightContext, flog: FlightRecorder, supervisor: Supervisor, links: Any = None) -> None:
         self.m, self.opts, self.fleet, self.clock, self.events = ctx.mission, ctx.opts, ctx.fleet, ctx.clock, ctx.events
         self.targets, self.outcome, self.say = ctx.targets, ctx.outcome, ctx.say
+        self.ctx = ctx
+        self.limits = speed_limits(ctx.mission)[0]
+        """The speed limits the steps keep to (the mission's; the flight's once it runs)."""
         self.flog = flog
         self.supervisor = supervisor
         fleet = ctx.fleet
         self.total = ctx.opts.iterations or ctx.mission.controller.iterations
         self.iteration = 0
+        self.started = asyncio.Event()
+        """Set when the first iteration starts (the engine and J_opt ready, the start record written)."""
         self.j_now: float | None = None
         self.j_opt_n: float | None = None
         self.min_sep_m: float | None = None
@@ -95,6 +113,21 @@ class MbcLoop:
         self.downlink: list[Counter[str]] = []
         """Bytes the ground station sent per iteration (from one iteration's start to the next's), by message."""
         self._tx_last: Counter[str] | None = None
+
+    def _here(self, aid: int, now: float) -> np.ndarray | None:
+        """Where vehicle ``aid`` is at ``now`` [m, mission ENU]: its last position moved on at its
+        last velocity for the telemetry's age (at most :data:`MAX_EXTRAPOLATION_S`)."""
+        p = self.fleet.enu(aid)
+        v = self.fleet.cache.vehicles.get(aid)
+        if p is None or v is None or v.vel_ned is None or v.pos_t is None or not all(math.isfinite(c) for c in v.vel_ned):
+            return p
+        age = min(max(now - v.pos_t, 0.0), MAX_EXTRAPOLATION_S)
+        lim = self.limits
+        vn, ve, vd = v.vel_ned
+        h = math.hypot(vn, ve)
+        k = min(1.0, lim.horizontal_m_s / h) if h > 0 else 1.0
+        vu = min(max(-vd, -lim.down_m_s), lim.up_m_s)
+        return p + age * np.array([ve * k, vn * k, vu])
 
     def _count_downlink(self) -> None:
         if self.links is None:
@@ -126,7 +159,12 @@ class MbcLoop:
         return engine, jo
 
     async def _compute(self, n: int) -> tuple[Engine, float]:
-        engine = await asyncio.to_thread(lambda: Engine(self.m, iterations=self.total))
+        def build() -> Engine:
+            engine = Engine(self.m, iterations=self.total)
+            engine.grid.warm()
+            return engine
+
+        engine = await asyncio.to_thread(build)
         return engine, await j_opt_beside(engine.grid, n)
 
     async def run(self, flying: list[int]) -> dict[str, Any]:
@@ -134,6 +172,10 @@ class MbcLoop:
         fleet, ids = self.fleet, self.fleet.ids
         fleet.active[:] = [aid in flying for aid in ids]
         engine, self.j_opt_n = await self.prepare(int(fleet.active.sum()))
+        speed = self.ctx.speed
+        if speed is not None:
+            engine.use_limits(speed.limits)
+            self.limits = speed.limits
         self.engine = engine
         iters = self.total
         period = self.m.timing.iteration_period_s
@@ -143,7 +185,9 @@ class MbcLoop:
         self.outcome.phase = "mbc"
         self.flog.record({"kind": "start", "t": round(self.clock.now(), 3), "seed": engine.seed, "ids": ids,
                           "active": flying, "speedup": self.clock.speedup, "dry_run": self.opts.dry_run,
-                          "iterations": iters, "period_s": period, "mode": self.mode, "numerics": NUMERICS})
+                          "iterations": iters, "period_s": period, "mode": self.mode, "numerics": NUMERICS,
+                          "speed_limits": self.limits.as_dict()})
+        self.started.set()
         if self.bcast is not None:
             self.bcast.start(engine.seed)
         try:
@@ -168,10 +212,11 @@ class MbcLoop:
                 break
             active = fleet.active
             pos = last.copy()
+            now = t_read = self.clock.now()
             for k, aid in enumerate(ids):
                 if active[k] and aid in fleet.lost:
                     active[k] = False
-                p = fleet.enu(aid)
+                p = self._here(aid, now) if self.opts.feedforward else fleet.enu(aid)
                 if p is not None:
                     pos[k] = p
             last = pos
@@ -183,10 +228,29 @@ class MbcLoop:
                 break
             fleet.last_active = active.copy()
             relocating = set(engine.transit)
-            r = engine.step(pos, active)
+            # Real vehicles: beside the event loop, so the set-point stream and the telemetry go on
+            # while it computes (a vehicle that leaves the set meanwhile is not given its target;
+            # the log keeps the set the engine saw, which replay --verify re-runs). A dry run: on
+            # the loop, whose clock the simulator follows (a long step holds the simulated
+            # vehicles too); in a thread the busy loop delayed the result by 0.25 s of mission time
+            # on average at 50x (1.4 s at worst) against 0.09 s, and the vehicles tracked half as well.
+            stepped = active.copy()
+            if self.opts.dry_run:
+                r = engine.step(pos, stepped)
+            else:
+                r = await asyncio.to_thread(engine.step, pos, stepped)
+            now = self.clock.now()
             for k, aid in enumerate(ids):
-                if active[k]:
-                    self.targets.ned[aid] = fleet.ned(aid, r.targets[k])  # streamed until its agent takes over
+                if stepped[k] and active[k]:
+                    # streamed until its agent takes over: a ramp from where it is to the target in
+                    # one iteration, so it flies the step at the step's speed (or the target alone)
+                    end = fleet.ned(aid, r.targets[k])
+                    if self.opts.feedforward:
+                        # from where it was when read, at that time: the ramp ends a period later
+                        # whatever the step took to compute
+                        self.targets.ramp(aid, fleet.ned(aid, pos[k]), end, t_read, period)
+                    else:
+                        self.targets.hold(aid, end)
                     self.commanded[aid] = r.targets[k]
             if self.bcast is not None:
                 self.bcast.send(r, relocating)
@@ -197,29 +261,38 @@ class MbcLoop:
                 elif e.startswith("relocation"):
                     self.events("relocation", iteration=it, text=e)
                     self.say(f"iteration {it}: {e}")
-            started, caught = self.lag.update(pos, r.targets, active)
+            started, caught = self.lag.update(pos, r.targets, stepped)
             for k in started:
                 self.events("lagging", vehicle=ids[k], error_m=round(float(self.lag.error_m[k]), 2), iteration=it)
             for k in caught:
                 self.events("caught_up", vehicle=ids[k], iteration=it)
             self.history.append(pos)
             self.js.append(r.j_total)
-            if active.sum() >= 2:
-                self.min_sep_m = float(pdist(pos[active]).min())
+            if stepped.sum() >= 2:
+                self.min_sep_m = float(pdist(pos[stepped]).min())
             self.iteration, self.j_now = it + 1, r.j_total
             # full precision (JSON floats round-trip exactly): replay --verify re-runs the engine on these
             self.flog.record({"iteration": it, "t": round(self.clock.now(), 3), "measured_enu": pos.tolist(),
                               "commanded_enu": r.targets.tolist(), "j": r.j, "j_alt": r.j_alt, "sigma": r.sigma.tolist(),
-                              "a": r.a, "c": r.c, "active": [ids[k] for k in np.flatnonzero(active)], "events": r.events})
+                              "a": r.a, "c": r.c, "active": [ids[k] for k in np.flatnonzero(stepped)], "events": r.events})
             if self.opts.progress:
                 ratio = r.j_total / self.j_opt_n if self.j_opt_n else None
-                ret = self.opts.progress(it + 1, iters, {"j": r.j_total, "j_ratio": ratio, "active": int(active.sum())})
+                ret = self.opts.progress(it + 1, iters, {"j": r.j_total, "j_ratio": ratio, "active": int(stepped.sum())})
                 if asyncio.iscoroutine(ret) or isinstance(ret, asyncio.Future):
                     await ret
             t_next += period
-            with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(self.outcome.stop.wait(), max(0.0, t_next - self.clock.now()) / self.clock.speedup)
+            await self._until(t_next)
         self._count_downlink()
+
+    async def _until(self, t: float) -> None:
+        """Wait until the flight's clock reads ``t`` (or a stop). A dry run's clock stands still
+        while its simulator is behind, so one wall-time wait can end early: waited again until
+        the vehicles have had the iteration's time (before, iterations came early in their time
+        under load, several at one recorded time)."""
+        stop = self.outcome.stop
+        while not stop.is_set() and (left := t - self.clock.now()) > 0:
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(stop.wait(), max(left / self.clock.speedup, 0.001))
 
     def _nobody_left(self, flying: list[int], it: int) -> None:
         """The MBC set is empty: an operator stop when every flown vehicle was taken from outside."""

@@ -44,7 +44,10 @@ async def setpoints(fleet: Fleet, targets: Targets, watchdog: Watchdog, clock: C
                 for link in {id(lk): lk for lk in fleet.link_of.values()}.values():
                     batch.enter_context(link.batch())
                 for aid in list(targets.streaming):
-                    t = targets.ned.get(aid)
-                    if t is not None and aid not in fleet.lost:
+                    sp = targets.setpoint(aid, now)
+                    if sp is not None and aid not in fleet.lost:
                         with contextlib.suppress(LinkError, OSError, ValueError):
-                            fleet.vehicles[aid].send_position_ned(*t)
+                            if sp[1] is None:
+                                fleet.vehicles[aid].send_position_ned(*sp[0])
+                            else:
+                                fleet.vehicles[aid].send_position_ned(*sp[0], velocity_ned=sp[1])
