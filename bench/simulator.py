@@ -1,14 +1,17 @@
 """Benchmark: how much faster than real time the simulator runs 100 vehicles on one core.
 
-Each vehicle is armed and flying (take-off, then hold): 250 Hz physics (vectorised over the fleet), 50 Hz control, its telemetry encoded
-and sent over real UDP on 127.0.0.1 to a ground-station socket (drained by a thread). Two
-telemetry sets: (a) "position": LOCAL_POSITION_NED at 50 Hz plus HEARTBEAT and SYS_STATUS at 1 Hz
-each; (b) "px4": PX4 SITL's rates (LOCAL_POSITION_NED, GLOBAL_POSITION_INT, ATTITUDE,
+Each vehicle is armed and flying (take-off, then hold): 250 Hz physics (compiled, a control
+tick's five steps in one call), 50 Hz control, its telemetry encoded and sent over real UDP on
+127.0.0.1 to a ground-station socket (drained by another process). Three telemetry sets: (a)
+"position": LOCAL_POSITION_NED at 50 Hz plus HEARTBEAT and SYS_STATUS at 1 Hz each; (b)
+"flight": what a flight asks every vehicle for (mbc_gcs.flight.options.STREAMS_HZ:
+LOCAL_POSITION_NED 20 Hz, GLOBAL_POSITION_INT and ATTITUDE 5 Hz, the slow ones) and the 1 Hz
+HEARTBEAT; (c) "px4": PX4 SITL's rates (LOCAL_POSITION_NED, GLOBAL_POSITION_INT, ATTITUDE,
 POSITION_TARGET_LOCAL_NED at 50 Hz, and the slow ones). The clock is run far ahead so the loop
 never sleeps; the factor is simulated seconds per wall second. The ground-station socket lives in
 another process, so the simulator has its core to itself.
 
-    python bench/simulator.py [--vehicles 100] [--seconds 10]
+    python bench/simulator.py [--vehicles 100] [--seconds 10] [--telemetry position,flight,px4]
 
 Writes bench/results/sim.json.
 """
@@ -58,6 +61,10 @@ async def run(n: int, seconds: float, telemetry: str) -> dict:
     for ap in srv.fleet.autopilots:
         if telemetry == "position":
             ap.intervals = {0: 1.0, 1: 1.0, 32: 1 / 50}
+        elif telemetry == "flight":
+            from mbc_gcs.flight.options import STREAMS_HZ
+
+            ap.intervals = {0: 1.0, **{mid: 1.0 / hz for mid, hz in STREAMS_HZ.items()}}
         # flying, not parked: armed and taken off (to MIS_TAKEOFF_ALT), then holding
         ap._now = 0.0
         assert ap._arm_disarm([1.0] + [0.0] * 6, 0.0) == 0
@@ -97,9 +104,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--vehicles", type=int, default=100)
     ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--telemetry", default="position,flight,px4", help="which telemetry sets (comma-separated)")
     args = ap.parse_args()
     rows = []
-    for telemetry in ("position", "px4"):
+    for telemetry in args.telemetry.split(","):
         r = asyncio.run(run(args.vehicles, args.seconds, telemetry))
         print(r, flush=True)
         rows.append(r)

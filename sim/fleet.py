@@ -16,7 +16,7 @@ import numpy as np
 
 from .autopilots import Autopilot, VehicleConfig, create
 from .codec import MessageSpec, mavlink
-from .quad import FleetState, QuadParams, Setpoints, Wind, perfect_step, step
+from .quad import FleetState, QuadParams, Setpoints, Stepper, Wind, perfect_step, warm_up
 
 __all__ = ("Fleet", "FleetConfig", "enu_home")
 
@@ -78,6 +78,12 @@ class Fleet:
         self._steps_per_tick = PHYSICS_HZ // CONTROL_HZ
         self._next_tick = now
         self.rng = np.random.default_rng(cfg.seed)
+        self._limits_version = -1
+        self.speed_limits: np.ndarray | None = None
+        """Each vehicle's horizontal, climb and descent limits [m/s] from its parameters, shape
+        (N, 3) (a vehicle without them: the airframe's), or None when none has any."""
+        if not cfg.perfect:
+            warm_up()
 
     def __len__(self) -> int:
         return len(self.autopilots)
@@ -99,16 +105,31 @@ class Fleet:
                     append((i, spec))
                 for spec in ap.telemetry(tick, skip_local_position=i in bulk):
                     append((i, spec))
-            for _ in range(self._steps_per_tick):
-                if self.cfg.perfect:
+            self._read_speed_limits()
+            if self.cfg.perfect:
+                for _ in range(self._steps_per_tick):
                     perfect_step(self.state, self.sp, self.motors)
-                else:
-                    wind = self.cfg.wind.velocity(self.rng, dt)
-                    step(self.state, self.sp, self.cfg.quad, dt, self.motors, wind)
+            else:  # the tick's physics steps at once, under its set-points (the wind drawn step by step)
+                winds = self.cfg.wind.velocities(self.rng, dt, self._steps_per_tick)
+                Stepper(self.sp, self.cfg.quad, dt, self.motors, self.speed_limits).run(self.state, winds)
             self.state.snapshot = None
             self.t = tick + self._steps_per_tick * dt
             self._next_tick = tick + self._steps_per_tick * dt
         return out
+
+    def _read_speed_limits(self) -> None:
+        """Each vehicle flies the speed limits its parameters say (re-read after a PARAM_SET)."""
+        version = sum(ap.params_version for ap in self.autopilots)
+        if version == self._limits_version:
+            return
+        self._limits_version = version
+        q = self.cfg.quad
+        own = [ap.speed_limits() for ap in self.autopilots]
+        if all(lim is None for lim in own):
+            self.speed_limits = None
+            return
+        base = (q.max_speed_xy_m_s, q.max_speed_up_m_s, q.max_speed_down_m_s)
+        self.speed_limits = np.array([lim if lim is not None else base for lim in own], dtype=float)
 
     def _bulk_local_position(self, tick: float, out: list[tuple[int, MessageSpec]]) -> set[int]:
         """LOCAL_POSITION_NED for every vehicle that streams it at the control rate, packed from

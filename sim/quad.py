@@ -1,6 +1,10 @@
 """Quadrotor translational dynamics with a cascaded position -> velocity -> acceleration controller.
 
-Pure numpy, vectorised over a fleet: no I/O, no clock. Frames: local NED (x north, y east,
+Pure: no I/O, no clock. The physics steps of a control tick run as one compiled function
+(numba; :class:`Stepper`), a loop over the vehicles, which do not interact (about 1 us per
+vehicle-step against 100 us per fleet-step vectorised in numpy at 9 vehicles, where numpy's
+per-call overhead is all the cost); the same numbers to the bit as the vectorised formulation
+it replaced, and as the function run uncompiled (tested). Frames: local NED (x north, y east,
 z down) metres from each vehicle's home, as PX4 and ArduPilot report LOCAL_POSITION_NED. The
 attitude is reduced to what translation needs: the tilt that produces the horizontal
 acceleration, with a first-order lag, and the yaw.
@@ -19,11 +23,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ("GRAVITY", "FleetState", "QuadParams", "Setpoints", "Wind", "perfect_step", "step")
+__all__ = ("GRAVITY", "FleetState", "QuadParams", "Setpoints", "Stepper", "Wind", "perfect_step", "step")
 
 GRAVITY = 9.80665
 """Standard gravity [m/s^2]."""
@@ -56,8 +61,16 @@ class QuadParams:
     """Time constant of the attitude (tilt) response [s]."""
     max_yaw_rate_deg_s: float = 60.0
     """Yaw rate limit [deg/s]."""
-    drag_per_s: float = 0.05
-    """Linear drag coefficient [1/s] (air-relative speed to deceleration)."""
+    vel_i_xy: float = 0.4
+    """Horizontal velocity integral gain [1/s^2] (MPC_XY_VEL_I_ACC): what holds the vehicle's
+    track against a steady wind, which its controller does not know."""
+    vel_i_z: float = 2.0
+    """Vertical velocity integral gain [1/s^2] (MPC_Z_VEL_I_ACC)."""
+    vel_i_max_m_s2: float = 4.0
+    """The integral's largest acceleration [m/s^2] (anti-windup)."""
+    drag_per_s: float = 0.2
+    """Linear drag coefficient [1/s] (air-relative speed to deceleration; rotor drag of a
+    2 kg quadrotor: 10 m/s of wind is 2 m/s^2, a tilt of about 12 degrees to hold against)."""
     land_speed_m_s: float = 0.7
     """Descent speed when landing [m/s] (MPC_LAND_SPEED)."""
     hover_power_w: float = 180.0
@@ -85,6 +98,24 @@ class Wind:
             a = math.exp(-dt / self.gust_tau_s)
             self.state = a * self.state + math.sqrt(1 - a * a) * self.gust_m_s * rng.standard_normal(3)
         return np.asarray(self.mean_ned, dtype=float) + self.state
+
+    def velocities(self, rng: np.random.Generator, dt: float, count: int) -> FloatArray:
+        """:meth:`velocity` ``count`` times, shape (count, 3): the same numbers from the same
+        draws (one call to the generator for them all)."""
+        out = np.empty((count, 3))
+        mean = np.asarray(self.mean_ned, dtype=float)
+        if self.gust_m_s > 0:
+            a = math.exp(-dt / self.gust_tau_s)
+            b = math.sqrt(1 - a * a) * self.gust_m_s
+            draws = rng.standard_normal((count, 3))
+            g = self.state
+            for j in range(count):
+                g = a * g + b * draws[j]
+                out[j] = mean + g
+            self.state = g
+        else:
+            out[:] = mean + self.state
+        return out
 
 
 @dataclass
@@ -122,6 +153,8 @@ class FleetState:
     """Resting on the ground, shape (N,)."""
     energy_used_wh: FloatArray
     """Battery energy used [Wh], shape (N,)."""
+    vel_int: FloatArray | None = None
+    """The velocity controller's integral of the velocity error [m], shape (N, 3) (None: zero)."""
     snapshot: tuple[list[list[float]], list[list[float]]] | None = None
     """Positions and velocities as Python lists, taken by the fleet once per control tick for the
     telemetry (None: read the arrays)."""
@@ -140,17 +173,6 @@ class FleetState:
         return np.arctan2(right, GRAVITY), -np.arctan2(fwd, GRAVITY)
 
 
-def _limit_xy(v: FloatArray, limit: float) -> FloatArray:
-    """Scale the horizontal part of each row down to at most ``limit`` (in place)."""
-    n2 = v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1]
-    over = n2 > limit * limit
-    if over.any():
-        scale = limit / np.sqrt(n2[over])
-        v[over, 0] *= scale
-        v[over, 1] *= scale
-    return v
-
-
 def step(
     state: FleetState,
     sp: Setpoints,
@@ -158,6 +180,7 @@ def step(
     dt: float,
     motors_on: BoolArray,
     wind_ned: FloatArray | None = None,
+    speed_limits: FloatArray | None = None,
 ) -> FleetState:
     """Advance every vehicle by ``dt`` seconds (in place; returns ``state``).
 
@@ -168,73 +191,201 @@ def step(
         dt: time step [s] (the simulator uses 1/250 s).
         motors_on: armed and spinning, shape (N,); off, a vehicle in the air falls.
         wind_ned: wind velocity [m/s, NED], shape (3,).
+        speed_limits: each vehicle's own horizontal, climb and descent limits [m/s], shape
+            (N, 3) (its autopilot's parameters); default ``params``'s for all.
     """
-    p, v = state.pos_ned, state.vel_ned
     wind = np.zeros(3) if wind_ned is None else wind_ned
-    # position -> velocity set-point
-    has_pos = ~np.isnan(sp.pos_ned[:, 0])
-    has_vel = ~np.isnan(sp.vel_ned[:, 0])
-    all_pos, any_vel = bool(has_pos.all()), bool(has_vel.any())
-    if all_pos and not any_vel:  # the common case: position set-points only
-        v_sp = sp.pos_ned - p
-        v_sp *= params.pos_p
-    else:
-        target = np.where(has_pos[:, None], sp.pos_ned, p)
-        ff = np.where(has_vel[:, None], sp.vel_ned, 0.0)
-        v_sp = params.pos_p * (target - p)
-        v_sp = np.where((has_vel & ~has_pos)[:, None], ff, v_sp + np.where(has_pos[:, None], ff, 0.0))
-    if sp.descend.any():
-        v_sp[sp.descend, 2] = params.land_speed_m_s
-    v_sp = _limit_xy(v_sp, params.max_speed_xy_m_s)
-    np.clip(v_sp[:, 2], -params.max_speed_up_m_s, params.max_speed_down_m_s, out=v_sp[:, 2])
-    # velocity -> acceleration set-point (tilt and magnitude limits)
-    drag = v - wind
-    drag *= params.drag_per_s
-    a_sp = v_sp - v
-    a_sp *= params.vel_p
-    a_sp += drag
-    a_xy_max = min(params.max_acc_xy_m_s2, GRAVITY * math.tan(math.radians(params.max_tilt_deg)))
-    a_sp = _limit_xy(a_sp, a_xy_max)
-    np.clip(a_sp[:, 2], -params.max_acc_z_m_s2, params.max_acc_z_m_s2, out=a_sp[:, 2])
-    # attitude lag
-    k = min(1.0, dt / params.attitude_tau_s) if params.attitude_tau_s > 0 else 1.0
-    acc_cmd = a_sp - state.acc_ned
-    acc_cmd *= k
-    acc_cmd += state.acc_ned
-    acc = acc_cmd - drag
-    # motors off: free fall (or rest)
-    off = ~motors_on
-    if off.any():
-        acc_cmd[off] = 0.0
-        acc[off] = np.array([0.0, 0.0, GRAVITY]) - drag[off]
-    # yaw
-    has_yaw = ~np.isnan(sp.yaw_rad)
-    err = (np.where(has_yaw, sp.yaw_rad, state.yaw_rad) - state.yaw_rad + math.pi) % (2 * math.pi) - math.pi
-    lim = math.radians(params.max_yaw_rate_deg_s)
-    yaw_rate = np.where(motors_on & ~state.on_ground, np.clip(2.0 * err, -lim, lim), 0.0)
-    # integrate; the controller never lets the speed exceed its limits
-    v_new = v + acc * dt
-    if np.any(motors_on):
-        v_on = _limit_xy(v_new[motors_on].copy(), params.max_speed_xy_m_s)
-        v_on[:, 2] = np.clip(v_on[:, 2], -params.max_speed_up_m_s, max(params.max_speed_down_m_s, params.land_speed_m_s))
-        v_new[motors_on] = v_on
-    p_new = p + v_new * dt
-    # ground contact: the ground holds a vehicle at z = 0 unless it climbs away
-    ground = (p_new[:, 2] >= 0.0) & (v_new[:, 2] >= 0.0)
-    if np.any(ground):
-        p_new[ground, 2] = 0.0
-        v_new[ground] = 0.0
-        acc_cmd[ground] = 0.0
-        was = ground & state.on_ground
-        p_new[was, :2] = p[was, :2]
-    power = np.where(motors_on, params.hover_power_w * (1.0 + 0.05 * np.sum(acc_cmd * acc_cmd, axis=1)), 0.0)
-    state.pos_ned = p_new
-    state.vel_ned = v_new
-    state.acc_ned = acc_cmd
-    state.yaw_rad = (state.yaw_rad + yaw_rate * dt + math.pi) % (2 * math.pi) - math.pi
-    state.on_ground = ground
-    state.energy_used_wh = state.energy_used_wh + power * dt / 3600.0
-    return state
+    return Stepper(sp, params, dt, motors_on, speed_limits).advance(state, wind)
+
+
+def _jit(fn: Any) -> Any:
+    """Compile ``fn`` with numba (cached on disk) when numba is there; else run it as Python
+    (the same numbers, about a thousand times slower)."""
+    try:
+        from numba import njit
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return fn
+    return njit(cache=True, nogil=True)(fn)
+
+
+@_jit
+def _physics(pos: FloatArray, vel: FloatArray, acc: FloatArray, yaw: FloatArray, on_ground: BoolArray,  # noqa: PLR0912, PLR0915
+             energy: FloatArray, vel_int: FloatArray, sp_pos: FloatArray, has_pos: BoolArray, ff: FloatArray,
+             has_vel: BoolArray, any_vel: bool, descend: BoolArray, yaw_sp: FloatArray, has_yaw: BoolArray,
+             motors: BoolArray, lim: FloatArray, on_lim: FloatArray, winds: FloatArray, par: FloatArray,
+             integrate: bool, dt: float) -> None:
+    """Every physics step of a control tick for every vehicle, in place: the arithmetic of the
+    cascaded controller and the airframe (see :class:`Stepper`), one vehicle at a time (the
+    vehicles do not interact), in the order a vectorised step does it, so the numbers are the
+    same to the bit.
+
+    ``lim`` and ``on_lim``: per vehicle the horizontal limit, the lower and the upper vertical
+    velocity bound of the set-point and of the flown velocity; ``winds``: the wind at each
+    step, shape (steps, 3); ``par``: pos_p, vel_p, a_xy_max, max_acc_z, k, land_speed, drag,
+    vel_i_xy, vel_i_z, the integral's xy and z bounds, yaw_lim, hover_power.
+    """
+    pos_p, vel_p, a_xy_max, acc_z_max, k, land_speed, drag_k = par[0], par[1], par[2], par[3], par[4], par[5], par[6]
+    gi_xy, gi_z, vi_xy_max, vi_z_max, yaw_lim, hover_w = par[7], par[8], par[9], par[10], par[11], par[12]
+    two_pi = 2 * math.pi
+    for i in range(pos.shape[0]):
+        px, py, pz = pos[i, 0], pos[i, 1], pos[i, 2]
+        vx, vy, vz = vel[i, 0], vel[i, 1], vel[i, 2]
+        ax, ay, az = acc[i, 0], acc[i, 1], acc[i, 2]
+        ix, iy, iz = vel_int[i, 0], vel_int[i, 1], vel_int[i, 2]
+        h, grounded, e_used, on = yaw[i], on_ground[i], energy[i], motors[i]
+        for s in range(winds.shape[0]):
+            # position -> velocity set-point
+            if has_pos[i]:
+                sx, sy, sz = (sp_pos[i, 0] - px) * pos_p, (sp_pos[i, 1] - py) * pos_p, (sp_pos[i, 2] - pz) * pos_p
+            else:
+                sx, sy, sz = (px - px) * pos_p, (py - py) * pos_p, (pz - pz) * pos_p
+            if any_vel:
+                if has_pos[i] and has_vel[i]:
+                    sx, sy, sz = sx + ff[i, 0], sy + ff[i, 1], sz + ff[i, 2]
+                else:
+                    sx, sy, sz = sx + 0.0, sy + 0.0, sz + 0.0
+                if has_vel[i] and not has_pos[i]:
+                    sx, sy, sz = ff[i, 0], ff[i, 1], ff[i, 2]
+            if descend[i]:
+                sz = land_speed
+            n2 = sx * sx + sy * sy
+            if n2 > lim[i, 0] * lim[i, 0]:
+                scale = lim[i, 0] / math.sqrt(n2)
+                sx *= scale
+                sy *= scale
+            if sz < lim[i, 1]:
+                sz = lim[i, 1]
+            if sz > lim[i, 2]:
+                sz = lim[i, 2]
+            # velocity -> acceleration set-point: a PI loop on the velocity error
+            ex, ey, ez = sx - vx, sy - vy, sz - vz
+            bx, by, bz = ex * vel_p, ey * vel_p, ez * vel_p
+            if integrate:
+                tx, ty, tz = ix * gi_xy + bx, iy * gi_xy + by, iz * gi_z + bz
+                free_xy = 1.0 if math.hypot(tx, ty) < a_xy_max else 0.0
+                free_z = 1.0 if abs(tz) < acc_z_max else 0.0
+                ix, iy, iz = ix + ex * dt * free_xy, iy + ey * dt * free_xy, iz + ez * dt * free_z
+                if not on or grounded:
+                    ix, iy, iz = 0.0, 0.0, 0.0
+                ix = min(max(ix, -vi_xy_max), vi_xy_max)
+                iy = min(max(iy, -vi_xy_max), vi_xy_max)
+                iz = min(max(iz, -vi_z_max), vi_z_max)
+                bx, by, bz = bx + ix * gi_xy, by + iy * gi_xy, bz + iz * gi_z
+            wx, wy, wz = winds[s, 0], winds[s, 1], winds[s, 2]
+            dx, dy, dz = (vx - wx) * drag_k, (vy - wy) * drag_k, (vz - wz) * drag_k
+            n2 = bx * bx + by * by
+            if n2 > a_xy_max * a_xy_max:
+                scale = a_xy_max / math.sqrt(n2)
+                bx *= scale
+                by *= scale
+            bz = min(max(bz, -acc_z_max), acc_z_max)
+            # attitude lag
+            cx, cy, cz = (bx - ax) * k + ax, (by - ay) * k + ay, (bz - az) * k + az
+            fx, fy, fz = cx - dx, cy - dy, cz - dz
+            if not on:  # motors off: free fall (or rest)
+                cx, cy, cz = 0.0, 0.0, 0.0
+                fx, fy, fz = 0.0 - dx, 0.0 - dy, GRAVITY - dz
+            # yaw
+            ye = ((((yaw_sp[i] if has_yaw[i] else h) - h) + math.pi) % two_pi - math.pi) * 2.0
+            ye = min(max(ye, -yaw_lim), yaw_lim)
+            yaw_rate = ye if on and not grounded else 0.0
+            # integrate; the controller never lets the speed exceed its limits
+            nx, ny, nz = fx * dt + vx, fy * dt + vy, fz * dt + vz
+            if on:
+                n2 = nx * nx + ny * ny
+                if n2 > on_lim[i, 0] * on_lim[i, 0]:
+                    scale = on_lim[i, 0] / math.sqrt(n2)
+                    nx *= scale
+                    ny *= scale
+                nz = min(max(nz, on_lim[i, 1]), on_lim[i, 2])
+            qx, qy, qz = nx * dt + px, ny * dt + py, nz * dt + pz
+            # ground contact: the ground holds a vehicle at z = 0 unless it climbs away
+            ground = qz >= 0.0 and nz >= 0.0
+            if ground:
+                qz = 0.0
+                nx, ny, nz = 0.0, 0.0, 0.0
+                cx, cy, cz = 0.0, 0.0, 0.0
+                if grounded:
+                    qx, qy = px, py
+            power = ((cx * cx + cy * cy) + cz * cz) * 0.05 + 1.0
+            power *= hover_w if on else 0.0
+            e_used = e_used + power * dt / 3600.0
+            h = ((yaw_rate * dt + h) + math.pi) % two_pi - math.pi
+            px, py, pz, vx, vy, vz, ax, ay, az = qx, qy, qz, nx, ny, nz, cx, cy, cz
+            grounded = ground
+        pos[i, 0], pos[i, 1], pos[i, 2] = px, py, pz
+        vel[i, 0], vel[i, 1], vel[i, 2] = vx, vy, vz
+        acc[i, 0], acc[i, 1], acc[i, 2] = ax, ay, az
+        vel_int[i, 0], vel_int[i, 1], vel_int[i, 2] = ix, iy, iz
+        yaw[i], on_ground[i], energy[i] = h, grounded, e_used
+
+
+def warm_up() -> None:
+    """Compile the physics kernel now, with the argument types a fleet's steps give it (seconds
+    on a fresh numba cache): a simulator that compiled it at its first tick would stop for those
+    seconds with its clock running."""
+    state = FleetState.on_the_ground(1)
+    Stepper(Setpoints.hold(1), QuadParams(), 1.0 / 250, np.zeros(1, dtype=bool)).run(state, np.zeros((1, 3)))
+
+
+class Stepper:
+    """:func:`step` for a run of physics steps under the same set-points, motors and limits
+    (a control tick's): what those give every step is worked out once (here), the steps run
+    compiled (:func:`_physics`)."""
+
+    def __init__(self, sp: Setpoints, params: QuadParams, dt: float, motors_on: BoolArray,
+                 speed_limits: FloatArray | None = None) -> None:
+        self.params, self.dt = params, dt
+        n = len(motors_on)
+        self.motors = np.ascontiguousarray(motors_on, dtype=np.bool_)
+        self.sp_pos = np.ascontiguousarray(sp.pos_ned, dtype=float)
+        self.has_pos = ~np.isnan(self.sp_pos[:, 0])
+        self.ff = np.ascontiguousarray(sp.vel_ned, dtype=float)
+        self.has_vel = ~np.isnan(self.ff[:, 0])
+        self.any_vel = bool(self.has_vel.any())
+        self.descend = np.ascontiguousarray(sp.descend, dtype=np.bool_)
+        self.yaw_sp = np.ascontiguousarray(sp.yaw_rad, dtype=float)
+        self.has_yaw = ~np.isnan(self.yaw_sp)
+        if speed_limits is None:
+            own = np.tile([params.max_speed_xy_m_s, params.max_speed_up_m_s, params.max_speed_down_m_s], (n, 1))
+        else:
+            own = np.asarray(speed_limits, dtype=float).reshape(n, 3)
+        self.lim = np.column_stack([own[:, 0], -own[:, 1], own[:, 2]])
+        self.on_lim = np.column_stack([own[:, 0], -own[:, 1], np.maximum(own[:, 2], params.land_speed_m_s)])
+        a_xy_max = min(params.max_acc_xy_m_s2, GRAVITY * math.tan(math.radians(params.max_tilt_deg)))
+        self.integrate = params.vel_i_xy > 0 or params.vel_i_z > 0
+        vi_max = params.vel_i_max_m_s2 / np.maximum(np.array([params.vel_i_xy, params.vel_i_z]), 1e-9)
+        k = min(1.0, dt / params.attitude_tau_s) if params.attitude_tau_s > 0 else 1.0
+        self.par = np.array([params.pos_p, params.vel_p, a_xy_max, params.max_acc_z_m_s2, k, params.land_speed_m_s,
+                             params.drag_per_s, params.vel_i_xy, params.vel_i_z, vi_max[0], vi_max[1],
+                             math.radians(params.max_yaw_rate_deg_s), params.hover_power_w])
+
+    def advance(self, state: FleetState, wind: FloatArray) -> FleetState:
+        """One physics step of ``dt`` in wind ``wind`` [m/s, NED] (in place; returns ``state``)."""
+        return self.run(state, np.asarray(wind, dtype=float).reshape(1, 3))
+
+    def run(self, state: FleetState, winds: FloatArray) -> FleetState:
+        """One physics step per row of ``winds`` (the wind at each [m/s, NED], shape (steps, 3);
+        in place; returns ``state``)."""
+        for name in ("pos_ned", "vel_ned", "acc_ned", "yaw_rad", "energy_used_wh"):
+            arr = getattr(state, name)
+            if not (isinstance(arr, np.ndarray) and arr.dtype == np.float64 and arr.flags.c_contiguous and arr.flags.writeable):
+                setattr(state, name, np.array(arr, dtype=float))
+        if not (state.on_ground.dtype == np.bool_ and state.on_ground.flags.c_contiguous and state.on_ground.flags.writeable):
+            state.on_ground = np.array(state.on_ground, dtype=np.bool_)
+        if not self.integrate:
+            vel_int = np.zeros_like(state.vel_ned)  # read as zero, never kept
+        else:
+            if state.vel_int is None:
+                state.vel_int = np.zeros_like(state.vel_ned)
+            elif not (state.vel_int.dtype == np.float64 and state.vel_int.flags.c_contiguous and state.vel_int.flags.writeable):
+                state.vel_int = np.array(state.vel_int, dtype=float)
+            vel_int = state.vel_int
+        _physics(state.pos_ned, state.vel_ned, state.acc_ned, state.yaw_rad, state.on_ground, state.energy_used_wh,
+                 vel_int, self.sp_pos, self.has_pos, self.ff, self.has_vel, self.any_vel, self.descend, self.yaw_sp,
+                 self.has_yaw, self.motors, self.lim, self.on_lim, np.ascontiguousarray(winds, dtype=float), self.par,
+                 self.integrate, self.dt)
+        return state
 
 
 def perfect_step(state: FleetState, sp: Setpoints, motors_on: BoolArray) -> FleetState:
