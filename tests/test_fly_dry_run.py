@@ -169,6 +169,8 @@ async def test_mavsdk_backend_dry_run_full_mission(tmp_path: Path) -> None:
     assert summary["iterations"] == 200 and summary["lost"] == [] and summary["failsafe"] == []
     # the dashboard's rows name the backend
     assert seen and {r["backend"] for r in seen[-1]["vehicles"]} == {"mavsdk"}
+    # the speed limits were read through MAVSDK's param plugin
+    assert all(src.startswith("vehicle ") for src in summary["speed_limits"]["source"].values()), summary["speed_limits"]
     # the relay kept the tlog complete: MAVSDK's set-points and the vehicles' telemetry are in it
     mlog = mavutil.mavlink_connection(str(run / "flight.tlog"))
     kinds: set[tuple[int, str]] = set()
