@@ -119,6 +119,8 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument("--speedup", type=float, default=25.0, help="dry run: simulation speed-up (default 25)")
     fly.add_argument("--iterations", type=int, help="override the mission's iteration count")
     fly.add_argument("--min-agents", type=int, help="proceed with at least this many healthy vehicles")
+    fly.add_argument("--no-feedforward", action="store_true",
+                     help="stream each step's target alone, not a ramp to it with a velocity feed-forward")
     fly.add_argument("--logs", default="logs", metavar="DIR", help="where the run's log folder goes (default logs/)")
     fly.add_argument("--no-tui", action="store_true", help="plain log lines instead of the live dashboard (the default on a terminal; "
                      "plain lines whenever stdout is not a terminal)")
@@ -144,6 +146,11 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument("--sim-wind", type=float, nargs=3, metavar=("N", "E", "D"), help="dry run: mean wind [m/s, NED]")
     fly.add_argument("--sim-gusts", type=float, default=0.0, metavar="M_S", help="dry run: gust standard deviation [m/s]")
     fly.add_argument("--sim-noise", type=float, default=0.0, metavar="M", help="dry run: position noise standard deviation [m]")
+    fly.add_argument("--sim-param", action="append", default=[], metavar="NAME=VALUE",
+                     help="dry run: a parameter every simulated autopilot starts with, e.g. MPC_Z_VEL_MAX_UP=2 (repeatable)")
+    fly.add_argument("--sim-in-process", action="store_true",
+                     help="dry run: run the simulated vehicles in this process's event loop instead of a process of their "
+                          "own (one core for both: slower with many vehicles)")
     fly.add_argument("--web", nargs="?", const="", metavar="[HOST:]PORT",
                      help="serve a live browser view of the flight (default 127.0.0.1:8765; port 0: any free port); "
                           "another address than the loopback needs the token of the printed URL")
@@ -164,6 +171,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="the radio link to the ground station: serial:///dev/ttyUSB0:57600, udpout://HOST:PORT")
     ag.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (the ground station's)")
     ag.add_argument("--seed", type=int, help="the run's seed (default: the mission's controller.seed)")
+    ag.add_argument("--no-feedforward", action="store_true",
+                    help="stream each step's target alone, not a ramp to it with a velocity feed-forward")
 
     la = sub.add_parser("land-all", help="land every vehicle of a mission now (from another terminal)",
                         description="Connect to every agent of the mission and command a landing in place.")
@@ -370,9 +379,20 @@ def describe_mission(m: Any) -> str:
         _count(len(alt.id_caps), "altitude cap by id", "altitude caps by id"),
         f"{fence} (margin {m.safety.geofence_margin_m:g} m)",
         f"step cap {c.step_cap_m:g} m",
+        _speeds(m),
         f"separation {m.safety.min_separation_m:g} m",
     ]
     return ", ".join(parts)
+
+
+def _speeds(m: Any) -> str:
+    """The speed limits a mission steps by, as validate says them."""
+    from .limits import speed_limits
+
+    lim, src = speed_limits(m)
+    where = sorted(set(src.values()))
+    return (f"speed limits {lim.horizontal_m_s:g} / {lim.up_m_s:g} / {lim.down_m_s:g} m/s horizontal / up / down "
+            f"({', '.join(where)})")
 
 
 def cmd_schema(args: argparse.Namespace) -> int:
@@ -428,7 +448,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         eta = state["eta_s"]
         text = (f"{state['done']}/{state['total']} done, {state['running']} running, {state['failed']} failed"
                 + (f", ETA {_duration(eta)}" if eta is not None and state["done"] < state["total"] else "")
-                + f" ({state['workers']} workers)")
+                + f" ({_count(state['workers'], 'worker')})")
         if bar is not None:
             bar.update(task, completed=state["done"], total=state["total"], info=text)
         elif state["done"] in (0, state["total"]) or time.monotonic() - last[0] >= 10.0:
@@ -436,9 +456,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             print(f"sweep: {text}", file=sys.stderr, flush=True)
 
     only = {r.key for r in chosen} if args.only else None
+    local = _count(args.workers or os.cpu_count() or 1, "worker")
     print(f"sweep {study.spec.name}: {len(chosen)} runs of {study.spec.runs}" + (f" (of {len(study.runs)}, --only)" if args.only else "")
-          + f" -> {out}"
-          + (f" on {args.scheduler}" if args.scheduler else f" on a local Dask cluster ({args.workers or os.cpu_count()} workers)"),
+          + f" -> {out}" + (f" on {args.scheduler}" if args.scheduler else f" on a local Dask cluster ({local})"),
           file=sys.stderr, flush=True)
     try:
         if live:
@@ -460,7 +480,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return EXIT_INTERRUPTED
     print(f"{rep.ran} runs ran ({rep.skipped} already done), {rep.failed} failed, in {_duration(rep.wall_s)} on "
-          f"{rep.workers} workers ({rep.scheduler})", file=sys.stderr)
+          f"{_count(rep.workers, 'worker')} ({rep.scheduler})", file=sys.stderr)
     for row in rep.rows:
         if row.get("status") != "ok":
             print(f"failed: run {row.get('run')}: {row.get('error')}", file=sys.stderr)
@@ -528,9 +548,21 @@ def cmd_fly(args: argparse.Namespace) -> int:
     elif args.web_control:
         bad.append("--web-control puts a button on the browser view: give --web too")
     wind = tuple(args.sim_wind) if args.sim_wind else (0.0, 0.0, 0.0)
-    sim_given = args.sim_packet_loss or args.sim_gusts or args.sim_noise or args.sim_wind
+    sim_given = (args.sim_packet_loss or args.sim_gusts or args.sim_noise or args.sim_wind or args.sim_param
+                 or args.sim_in_process)
     if sim_given and not args.dry_run:
-        bad.append("--sim-packet-loss, --sim-wind, --sim-gusts and --sim-noise shape the simulated vehicles of a dry run (--dry-run)")
+        bad.append("--sim-packet-loss, --sim-wind, --sim-gusts, --sim-noise, --sim-param and --sim-in-process shape the "
+                   "simulated vehicles of a dry run (--dry-run)")
+    sim_params: dict[str, float] = {}
+    for item in args.sim_param:
+        name, _, value = item.partition("=")
+        try:
+            v = float(value)
+            if not (name.strip() and len(name.strip()) <= 16 and math.isfinite(v)):
+                raise ValueError
+            sim_params[name.strip()] = v
+        except ValueError:
+            bad.append(f"--sim-param {item!r}: NAME=VALUE, a parameter name of up to 16 characters and a finite number")
     if not 0.0 <= args.sim_packet_loss <= 0.9:
         bad.append("--sim-packet-loss: a share from 0 to 0.9")
     if not all(math.isfinite(v) for v in wind) or not (math.isfinite(args.sim_gusts) and args.sim_gusts >= 0) \
@@ -565,12 +597,14 @@ def cmd_fly(args: argparse.Namespace) -> int:
             print(line, file=sys.stderr, flush=True)
 
     opts = FlightOptions(dry_run=args.dry_run, speedup=args.speedup, logs=Path(args.logs), min_agents=args.min_agents,
-                         iterations=args.iterations, signing_key=key, progress=None if tui else progress,
+                         iterations=args.iterations, feedforward=not args.no_feedforward, signing_key=key,
+                         progress=None if tui else progress,
                          stop_action=args.on_stop, preflight_timeout_s=args.preflight_timeout, say=say,
                          forward=list(args.forward), forward_readonly=args.forward_readonly,
                          monitor=dash.update if dash is not None else None, mode=args.mode,
                          broadcast_loss=args.broadcast_loss, broadcast_cut=cut, web=web, web_control=args.web_control,
-                         sim_packet_loss=args.sim_packet_loss, sim_wind_ned=wind, sim_gusts_m_s=args.sim_gusts, sim_noise_m=args.sim_noise)
+                         sim_packet_loss=args.sim_packet_loss, sim_wind_ned=wind, sim_gusts_m_s=args.sim_gusts, sim_noise_m=args.sim_noise,
+                         sim_params=sim_params, sim_process=not args.sim_in_process)
     try:
         if dash is not None:
             with dash:
@@ -612,7 +646,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
         for url in (args.autopilot, args.radio):
             parse_url(url)
         agent = Agent(mission, args.id, args.autopilot, args.radio, signing_key=key, seed=args.seed,
-                      say=lambda line: print(line, file=sys.stderr, flush=True))
+                      say=lambda line: print(line, file=sys.stderr, flush=True), feedforward=not args.no_feedforward)
     except (ValueError, LinkError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE

@@ -32,6 +32,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from .clock import ClockBoard, SharedSimClock, SimClock
 from .codec import Codec, MessageSpec, mavlink
 from .fleet import Fleet, FleetConfig
 from .udp import UdpSocket
@@ -42,41 +43,6 @@ log = logging.getLogger("sim")
 
 _MTU = 1400
 """Largest UDP payload the simulator sends [bytes]."""
-
-
-class SimClock:
-    """Simulation time = speed-up x wall time since start [s], less the time lost.
-
-    The clock may not run more than a little ahead of the physics: the server keeps ``bound``
-    just past the fleet's state, and a reading beyond it is cut back to it, the excess lost for
-    good. So when the machine cannot keep up (a blocked or busy event loop, slow physics, other
-    programs on the cores) the simulation slows down instead of jumping ahead, and messages are
-    late by wall milliseconds, not by whole simulated seconds. Readings never go back. Whoever
-    shares this clock (a dry-run ground station) reads :meth:`now` too.
-    """
-
-    def __init__(self, speedup: float = 1.0) -> None:
-        if not speedup > 0:
-            raise ValueError("speed-up must be positive")
-        self.speedup = speedup
-        self.t0 = time.monotonic()
-        """Monotonic wall time at simulated time 0 (moves forward when time is lost)."""
-        self.bound = math.inf
-        """Simulated time the clock stops at until the physics catches up (the server sets it)."""
-        self.lost_s = 0.0
-        """Simulated seconds lost so far."""
-
-    def now(self) -> float:
-        t = (time.monotonic() - self.t0) * self.speedup
-        if t > self.bound:
-            self.t0 += (t - self.bound) / self.speedup
-            self.lost_s += t - self.bound
-            return self.bound
-        return t
-
-    def wall(self, sim_seconds: float) -> float:
-        """Wall seconds for a span of simulation time."""
-        return sim_seconds / self.speedup
 
 
 @dataclass
@@ -201,6 +167,9 @@ class FleetServer:
             answers whoever talks to it there, as PX4 SITL's GCS link (18570 + i -> 14550); so
             QGroundControl or ``mbc-gcs land-all`` work beside a flying ground station. The px4
             layout has it by default (14550); None: none.
+        clock_board: publish the clock there, for a ground station in another process that
+            follows it; the clock then also stands still ``follower_lag_s`` [simulated s] past
+            that follower's last pulse (:mod:`sim.clock`).
     """
 
     def __init__(
@@ -216,12 +185,16 @@ class FleetServer:
         max_lag_s: float = 0.1,
         endpoints: list[list[EndpointSpec]] | None = None,
         gcs_port: int | None | str = "default",
+        clock_board: ClockBoard | None = None,
+        follower_lag_s: float = 0.2,
     ) -> None:
         if layout not in ("px4", "ardupilot", "udp-server", "endpoints"):
             raise ValueError(f"unknown layout {layout!r}")
         self.cfg = cfg
         self.layout = layout
         self.clock = SimClock(speedup)
+        self.clock_board = clock_board
+        self.follower_lag_s = follower_lag_s
         self.max_lag_s = max_lag_s
         self.fleet = Fleet(cfg, now=0.0)
         self.host = host
@@ -289,7 +262,9 @@ class FleetServer:
             await self.stop()
             raise
         self.ports = [eps[0].port or 0 for eps in self._by_vehicle]
-        self.clock = SimClock(self.clock.speedup)
+        speedup = self.clock.speedup
+        self.clock = (SimClock(speedup) if self.clock_board is None
+                      else SharedSimClock(speedup, self.clock_board, self.follower_lag_s))
         self.clock.bound = self.fleet.t + self.max_lag_s
         self._task = asyncio.create_task(self._run(), name="sim-fleet")
 
@@ -481,7 +456,8 @@ class FleetServer:
         while True:
             now = self.clock.now()
             if now < next_sim:
-                await asyncio.sleep(self.clock.wall(next_sim - now))
+                # held by a follower that has not caught up: wait for it without spinning
+                await asyncio.sleep(max(self.clock.wall(next_sim - now), 0.0005 if self.clock.held() else 0.0))
                 continue
             self._apply_faults(now)
             batch: dict[int, list[bytes]] = {}

@@ -99,8 +99,13 @@ async def test_heartbeat_and_setpoints_go_out_only_while_the_controller_beats(tm
 async def test_a_vehicle_that_follows_late_is_reported_lagging(tmp_path: Path) -> None:
     m = load_mission(_mission(tmp_path, 60))
     # 0.4 wall s each way at 25x: its set-points arrive 10 mission s late, its telemetry too (at
-    # 0.2 s a loaded machine, whose iterations then take longer than 40 ms, once saw too little lag)
-    opts = FlightOptions(dry_run=True, speedup=25, logs=tmp_path / "logs", sim_faults={2: Faults(latency_s=0.4)})
+    # 0.2 s a loaded machine, whose iterations then take longer than 40 ms, once saw too little lag).
+    # Its take-off command then reaches it 20 mission s after it armed: past PX4's default
+    # COM_DISARM_PRFLT (10 s) it has disarmed again, so the vehicles allow 60 s, as an operator
+    # of so slow a link would set them (with the simulator in its own process at a full 25x,
+    # 10 s made the take-off fail in 2 of 3 runs)
+    opts = FlightOptions(dry_run=True, speedup=25, logs=tmp_path / "logs", sim_faults={2: Faults(latency_s=0.4)},
+                         sim_params={"COM_DISARM_PRFLT": 60.0})
     summary, _ = await fly(m, opts)
     assert summary["lagging"] == [3]
     assert summary["landed_all"] and summary["lost"] == []
@@ -164,8 +169,9 @@ async def test_with_signing_on_unsigned_commands_injected_mid_flight_are_ignored
                     injected["frames"] += 1
 
     m = load_mission(_mission(tmp_path, 40))
+    # the simulator in this process: the test reads its vehicles' signing counters
     summary, run = await fly(m, FlightOptions(dry_run=True, speedup=25, logs=tmp_path / "logs", signing_key=key,
-                                              progress=attack))
+                                              progress=attack, sim_process=False))
     (srv,) = servers
     assert injected["frames"] == 3 * 4 * 3 * 4
     after = [c.rejected + c.mav.signing.unsigned_count for c in srv.codecs]

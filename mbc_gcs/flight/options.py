@@ -24,11 +24,17 @@ STREAMS_HZ = {
     _m.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 20.0, _m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0, _m.MAVLINK_MSG_ID_ATTITUDE: 5.0,
     _m.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 1.0, _m.MAVLINK_MSG_ID_HOME_POSITION: 1.0,
     _m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0, _m.MAVLINK_MSG_ID_SYS_STATUS: 1.0, _m.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 1.0,
+    _m.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
 }
 """The telemetry a flight asks each vehicle for [Hz by message id]: LOCAL_POSITION_NED 20,
 GLOBAL_POSITION_INT 5, ATTITUDE 5, POSITION_TARGET_LOCAL_NED 1, HOME_POSITION 1,
-EXTENDED_SYS_STATE 2, SYS_STATUS 1, GPS_GLOBAL_ORIGIN 1 (PX4 sends several of these at 50 Hz
-by default; a fleet does not need it)."""
+EXTENDED_SYS_STATE 2, SYS_STATUS 1, GPS_GLOBAL_ORIGIN 1, GPS_RAW_INT 1 (PX4 sends several of
+these at 50 Hz by default, GPS_RAW_INT at 5 Hz; a fleet does not need it: the fix is checked
+before take-off, the position comes from LOCAL_POSITION_NED)."""
+
+TLOG_MAX_DELAY_S = 0.1
+"""flight.tlog is flushed this long [wall s] after the first packet not yet flushed, at the
+latest (a SIGKILL loses at most that much of it; a flush per packet cost a system call each)."""
 
 REJECTED_TLOG_MAX_BYTES = 50_000_000
 """rejected.tlog (what came in and was dropped) stops growing here: a flood cannot fill the disk."""
@@ -56,6 +62,11 @@ class FlightOptions:
     """Fly with at least this many healthy vehicles (default: all)."""
     iterations: int | None = None
     """Override the mission's iteration count."""
+    feedforward: bool = True
+    """Stream each MBC step as a ramp from the vehicle's position to its target over the
+    iteration, with the ramp's velocity as a feed-forward (the vehicle flies the step in its
+    iteration); False: the target alone (the vehicle closes on it, about 63 % of a step per
+    iteration with a position gain of 1/s)."""
     signing_key: bytes | None = None
     takeoff_alt_m: float = 5.0
     """First climb (dimension 3; dimension 2 climbs to the target altitude)."""
@@ -73,6 +84,12 @@ class FlightOptions:
     """Dry runs: the gusts' standard deviation [m/s]."""
     sim_noise_m: float = 0.0
     """Dry runs: the position noise's standard deviation [m]."""
+    sim_params: dict[str, float] = field(default_factory=dict)
+    """Dry runs: parameters every simulated autopilot starts with (``MPC_Z_VEL_MAX_UP``: 2.0)."""
+    sim_process: bool = True
+    """Dry runs: the simulated fleet in a process of its own (its own core; the mission clock
+    shared, held back whenever this side falls behind); False: in the ground station's event
+    loop, as before (one core)."""
     stop_action: str | None = None
     """On Ctrl-C / SIGTERM / a stalled controller: land, rtl or hold (default: the mission's
     ``stop_action``)."""

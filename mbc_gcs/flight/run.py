@@ -30,7 +30,7 @@ from .context import Events, Fleet, FlightContext, Outcome, Targets
 from .end import end_flight
 from .ingress import Links
 from .loop import MbcLoop
-from .options import MAVSDK_MAX_SPEEDUP, FlightError, FlightOptions
+from .options import MAVSDK_MAX_SPEEDUP, TLOG_MAX_DELAY_S, FlightError, FlightOptions
 from .record import FlightRecorder, summary
 from .streams import heartbeat, setpoints
 from .supervisor import Supervisor
@@ -77,7 +77,14 @@ class Flight:
         """The set-point stream task's coroutine."""
         return setpoints(self.fleet, self.targets, self.supervisor.watchdog, self.clock, self.m.timing.setpoint_rate_hz)
 
+    async def _flush_tlog(self) -> None:
+        """flight.tlog's flushes when there is no traffic to trigger them (see TLOG_MAX_DELAY_S)."""
+        while True:
+            await asyncio.sleep(TLOG_MAX_DELAY_S / 2)
+            self.flog.tlog.flush()
+
     def start_tasks(self) -> None:
+        self._tasks.append(asyncio.create_task(self._flush_tlog(), name="tlog-flush"))
         self._tasks.append(asyncio.create_task(self.heartbeat(), name="gcs-heartbeat"))
         self._tasks.append(asyncio.create_task(self.setpoints(), name="setpoint-stream"))
         self._tasks.append(asyncio.create_task(
@@ -153,7 +160,8 @@ class Flight:
                        stalled=self.supervisor.stalled.is_set(), rejected=self.links.rejected_summary(),
                        mission_s=self.clock.now(), sim_lost_s=self.sim.clock.lost_s if self.sim is not None else None,
                        done=done, wall_s=wall_s, agents=[a.stats() for a in self.agents],
-                       radio=None if self.radio is None else dataclasses.asdict(self.radio.stats))
+                       radio=None if self.radio is None else dataclasses.asdict(self.radio.stats),
+                       speed_source=None if self.ctx.speed is None else self.ctx.speed.source)
         if self.web is not None:
             out["web"] = self.web.stats()
         return out
@@ -181,7 +189,10 @@ class Flight:
 async def _bring_up(f: Flight) -> list[int]:
     """Links, tasks, preflight: the vehicles ready to take off."""
     if f.opts.dry_run:
-        f.sim, urls = await start_simulator(f.fleet, f.clock, f.opts)
+        try:
+            f.sim, urls = await start_simulator(f.fleet, f.clock, f.opts)
+        except OSError as e:  # no process, no port, no shared clock: said, not a traceback
+            raise FlightError([f"dry run: the simulated vehicles could not start: {e}"]) from None
         if f.loop.mode == "broadcast":
             urls = await _start_agents(f, urls)
     else:
@@ -197,7 +208,10 @@ async def _bring_up(f: Flight) -> list[int]:
     f.loop.start_preparing()  # beside the bring-up
     f.start_tasks()
     f.outcome.phase = "preflight"
-    return await f.preflight.run()
+    ok = await f.preflight.run()
+    if f.loop.mode == "broadcast":  # the agents step by the mission's limits: checked before take-off
+        f.ctx.speed = f.preflight.speed(ok)
+    return ok
 
 
 async def _start_agents(f: Flight, sim_urls: dict[int, str]) -> dict[int, str]:
@@ -212,7 +226,7 @@ async def _start_agents(f: Flight, sim_urls: dict[int, str]) -> dict[int, str]:
     f.radio.open()
     for aid, url in sim_urls.items():
         agent = Agent(f.m, aid, url, f"udpout://127.0.0.1:{f.radio.air_port}", clock=f.clock,
-                      signing_key=f.opts.signing_key, say=f.say)
+                      signing_key=f.opts.signing_key, say=f.say, feedforward=f.opts.feedforward)
         await agent.start()
         f.agents.append(agent)
     loss = f" (each vehicle loses {f.opts.broadcast_loss:.0%} of the downlink)" if f.opts.broadcast_loss else ""
@@ -223,10 +237,17 @@ async def _start_agents(f: Flight, sim_urls: dict[int, str]) -> dict[int, str]:
 async def _fly_mbc(f: Flight, flying: list[int]) -> dict[str, Any] | None:
     """The MBC loop, raced against the watchdog: a stalled controller is cancelled, its record kept."""
     f.events("mbc_start", vehicles=flying)
+    cut: asyncio.Task[None] | None = None
     if f.radio is not None and f.opts.broadcast_cut is not None:
         at, dur = f.opts.broadcast_cut
-        f.radio.cut(f.clock.now() + at, dur)
-        f.events("radio_cut_scheduled", start_s=at, duration_s=dur)
+        radio = f.radio
+
+        async def schedule_cut() -> None:  # counted from the first iteration, not from the wait for J_opt
+            await f.loop.started.wait()
+            radio.cut(f.clock.now() + at, dur)
+            f.events("radio_cut_scheduled", start_s=at, duration_s=dur)
+
+        cut = asyncio.create_task(schedule_cut(), name="radio-cut")
     loop_task = asyncio.create_task(f.loop.run(flying), name="mbc-controller")
     stall = asyncio.create_task(f.supervisor.stalled.wait(), name="watchdog")
     res: dict[str, Any] | None = None
@@ -241,6 +262,8 @@ async def _fly_mbc(f: Flight, flying: list[int]) -> dict[str, Any] | None:
             res = f.loop.result()
     finally:
         stall.cancel()
+        if cut is not None:
+            cut.cancel()
         if not loop_task.done():
             loop_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -299,6 +322,9 @@ async def fly(mission: Mission, opts: FlightOptions) -> tuple[dict[str, Any], Pa
             outcome.phase = "takeoff"
             took_off = True
             flying = await take_off(f.ctx, ok)
+            # the speed limits of the vehicles that fly, read meanwhile (the take-off gave the
+            # slow parameter reads, MAVSDK's, time)
+            f.ctx.speed = f.preflight.speed(flying)
         except FlightError as e:
             failure = e
         if failure is None:
