@@ -14,7 +14,8 @@ owner in every configuration, so its contribution follows in closed form from pe
 only the cells near a Voronoi boundary are recomputed per configuration. The result equals the
 brute-force evaluation up to floating-point rounding (tested), at a fraction of the cost.
 
-Pure numpy, no I/O. Positions are in metres in the mission's ENU frame (x east, y north, z up),
+Pure numpy (the sweep over agents of a full pass compiled with numba), no I/O. Positions are in
+metres in the mission's ENU frame (x east, y north, z up),
 shape (N, n) with n the grid's dimension (2: the ground plane, 3: the volume).
 """
 
@@ -106,6 +107,65 @@ def _axis_overlap(edges: FloatArray, lo: float, hi: float) -> FloatArray:
     return frac
 
 
+def _compiled(fn: Any) -> Any:
+    """``fn`` compiled by numba (cached on disk), or as it is where numba is missing."""
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return fn
+    return numba.njit(cache=True, nogil=True)(fn)
+
+
+@_compiled
+def _sweep(f0: Any, f1: Any, f2: Any, weights: Any, wpoints: Any, wq2: Any) -> Any:  # pragma: no cover - compiled
+    """The full pass's sweep over agents for every cell: nearest agent, the squared distances to
+    the nearest and second nearest (float32, as the vectorised sweep computed them: the per-axis
+    squared distances ``f0``, ``f1``, ``f2`` (shape (N, n_d), float32; ``f2`` of width 1 and
+    zeros on a plane) summed in float32), the gap between them, and the owners' mass, weighted
+    moment and weighted |q|^2 summed cell by cell in cell order (np.bincount's order). One
+    loop over the cells instead of N passes over the grid; the same numbers to the bit."""
+    nagents, n0, n1, n2 = f0.shape[0], f0.shape[1], f1.shape[1], f2.shape[1]
+    dims = wpoints.shape[1]
+    m = n0 * n1 * n2
+    owner = np.empty(m, dtype=np.intp)
+    best_out = np.empty(m, dtype=np.float32)
+    gap = np.empty(m)
+    mass = np.zeros(nagents)
+    moment = np.zeros((nagents, dims))
+    q2sum = np.zeros(nagents)
+    inf32 = np.float32(np.inf)
+    k = 0
+    for a in range(n0):
+        for b in range(n1):
+            for c in range(n2):
+                if dims == 2:
+                    best = f0[0, a] + f1[0, b]
+                else:
+                    best = (f0[0, a] + f1[0, b]) + f2[0, c]
+                second = inf32
+                own = 0
+                for i in range(1, nagents):
+                    if dims == 2:
+                        d2 = f0[i, a] + f1[i, b]
+                    else:
+                        d2 = (f0[i, a] + f1[i, b]) + f2[i, c]
+                    hi = best if best > d2 else d2
+                    if hi < second:
+                        second = hi
+                    if d2 < best:
+                        own = i
+                        best = d2
+                owner[k] = own
+                best_out[k] = best
+                gap[k] = np.sqrt(np.float64(second)) - np.sqrt(np.float64(best)) if nagents > 1 else np.inf
+                mass[own] += weights[k]
+                for d in range(dims):
+                    moment[own, d] += wpoints[k, d]
+                q2sum[own] += wq2[k]
+                k += 1
+    return owner, best_out, gap, mass, moment, q2sum
+
+
 class CoverageGrid:
     """A tensor grid over a box with a density, and the J evaluations on it.
 
@@ -180,6 +240,14 @@ class CoverageGrid:
             out = np.multiply.outer(out, f)
         return np.asarray(out)
 
+    def warm(self) -> None:
+        """Compile the full pass's kernel now (a few seconds on a fresh numba cache, a tenth of
+        a second to load it from the cache), with the argument types a real pass gives it, so
+        the first pass of a flight does not stop the event loop it runs beside: a stall of
+        more than COM_OF_LOSS_T (1 s on PX4) trips every vehicle's offboard-loss failsafe."""
+        x = np.stack([self.lo, self.hi])
+        self.full_pass(x)
+
     # -- full passes -------------------------------------------------------------------------
     def _sq_dist_fields(self, x: FloatArray) -> list[FloatArray]:
         """Per-axis squared distances: list over axes of shape (N, n_d)."""
@@ -187,16 +255,6 @@ class CoverageGrid:
             ((self.axes[d][None, :] - x[:, d : d + 1]) ** 2).astype(np.float32)
             for d in range(self.n)
         ]
-
-    def _d2_agent(self, fields: list[FloatArray], i: int) -> NDArray[np.floating[Any]]:
-        if self.n == 2:
-            out = fields[0][i][:, None] + fields[1][i][None, :]
-        else:
-            out = (fields[0][i][:, None] + fields[1][i][None, :])[:, :, None] + fields[2][i][
-                None, None, :
-            ]
-        flat: NDArray[np.floating[Any]] = out.ravel()
-        return flat
 
     def full_pass(self, x: FloatArray) -> PassResult:
         """Nearest and second-nearest agent of every cell, J, masses and centroids at ``x``.
@@ -209,27 +267,12 @@ class CoverageGrid:
         if nagents > TREE_ABOVE:
             return self._tree_pass(x)
         fields = self._sq_dist_fields(x)
-        # float32 for the sweep over agents (memory bound); only the owner and the gap come out
-        # of it. Cells near a boundary, where float32 rounding could matter, are unsafe in
-        # chain_values and recomputed in float64; the squared distances are recomputed in float64.
-        best32 = self._d2_agent(fields, 0)
-        owner32 = np.zeros(best32.shape, dtype=np.int32)
-        second32 = np.full(best32.shape, np.inf, dtype=np.float32)
-        tmp = np.empty_like(best32)
-        for i in range(1, nagents):
-            d2 = self._d2_agent(fields, i)
-            closer = d2 < best32
-            np.maximum(best32, d2, out=tmp)
-            np.minimum(second32, tmp, out=second32)
-            owner32 += closer * (np.int32(i) - owner32)
-            np.minimum(best32, d2, out=best32)
-        owner = owner32.astype(np.intp)
-        if nagents > 1:
-            gap = np.sqrt(second32.astype(np.float64))
-            gap -= np.sqrt(best32.astype(np.float64))
-        else:
-            gap = np.full(best32.shape, np.inf)
-        return self._finish_pass(x, owner, best32, gap)
+        # float32 for the sweep over agents; only the owner and the gap come out of it. Cells
+        # near a boundary, where float32 rounding could matter, are unsafe in chain_values and
+        # recomputed in float64; the squared distances are recomputed in float64.
+        f2 = fields[2] if self.n == 3 else np.zeros((nagents, 1), dtype=np.float32)
+        owner, best32, gap, mass, moment, q2sum = _sweep(fields[0], fields[1], f2, self.weights, self._wpoints, self._wq2)
+        return self._finish_pass(x, owner, best32, gap, sums=(mass, moment, q2sum))
 
     def _tree_pass(self, x: FloatArray) -> PassResult:
         """The full pass for many agents: a k-d tree gives the two nearest agents of each cell."""
@@ -243,17 +286,24 @@ class CoverageGrid:
         return res
 
     def _finish_pass(
-        self, x: FloatArray, owner: NDArray[np.intp], best32: NDArray[np.floating[Any]], gap: FloatArray, tree: Any = None
+        self, x: FloatArray, owner: NDArray[np.intp], best32: NDArray[np.floating[Any]], gap: FloatArray, tree: Any = None,
+        sums: tuple[FloatArray, FloatArray, FloatArray] | None = None,
     ) -> PassResult:
+        """The pass's masses, moments, centroids and J from its owners (``sums``: the owners'
+        mass, weighted moment and weighted |q|^2, if the sweep summed them already)."""
         nagents = x.shape[0]
         w = self.weights
-        mass: FloatArray = np.bincount(owner, weights=w, minlength=nagents).astype(np.float64, copy=False)
-        moment = np.empty((nagents, self.n))
-        for d in range(self.n):
-            moment[:, d] = np.bincount(owner, weights=self._wpoints[:, d], minlength=nagents)
+        if sums is not None:
+            mass, moment, q2sum = sums
+        else:
+            mass = np.bincount(owner, weights=w, minlength=nagents).astype(np.float64, copy=False)
+            moment = np.empty((nagents, self.n))
+            for d in range(self.n):
+                moment[:, d] = np.bincount(owner, weights=self._wpoints[:, d], minlength=nagents)
+            q2sum = np.bincount(owner, weights=self._wq2, minlength=nagents).astype(np.float64, copy=False)
         # sum w |q - x_i|^2 = sum w |q|^2 - 2 x_i . sum w q + m_i |x_i|^2, in float64
         spread = (
-            np.bincount(owner, weights=self._wq2, minlength=nagents)
+            q2sum
             - 2.0 * np.sum(x * moment, axis=1)
             + mass * np.sum(x * x, axis=1)
         )

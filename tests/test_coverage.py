@@ -103,3 +103,37 @@ def test_density_box_and_hole_masses() -> None:
 def test_empty_density_is_an_error() -> None:
     with pytest.raises(ValueError, match="no mass"):
         CoverageGrid([0, 0], [10, 10], 1.0, holes=[Box((0, 0), (10, 10))])
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_the_compiled_sweep_is_the_python_sweep_and_the_brute_force_owner(n: int) -> None:
+    """The full pass's sweep over agents runs compiled (numba): interpreted it gives the same
+    owners, distances and sums to the bit (ties included), and every owner is a nearest agent."""
+    import mbc_gcs.coverage as cov
+
+    compiled = cov._sweep
+    python = getattr(compiled, "py_func", None)
+    if python is None:
+        pytest.skip("numba is not installed: the sweep runs as Python")
+    rng = np.random.default_rng(n)
+    grid = CoverageGrid([0, 0], [60, 40], 2.0) if n == 2 else CoverageGrid([0, 0, 0], [30, 20, 16], 2.0)
+    for agents in (1, 2, 7, 30):
+        x = rng.uniform(-5, 65, (agents, n))
+        if agents > 2:
+            x[2] = x[1]  # two agents at one place: the first keeps the cells
+        runs = []
+        for fn in (compiled, python):
+            cov._sweep = fn
+            try:
+                runs.append(grid.full_pass(x))
+            finally:
+                cov._sweep = compiled
+        a, b = runs
+        for name in ("owner", "best_d2", "gap_d", "mass", "moment", "spread", "centroid"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), (agents, name)
+        assert a.j == b.j
+        d2 = ((grid.points[:, None, :] - x[None, :, :]) ** 2).sum(axis=2)
+        nearest = d2.min(axis=1)
+        assert np.allclose(d2[np.arange(len(d2)), a.owner], nearest, rtol=1e-5, atol=1e-4)
+        if agents > 2:
+            assert not np.any(a.owner == 2)
