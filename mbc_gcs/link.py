@@ -98,14 +98,38 @@ class MavCodec:
         return frame
 
     def parse(self, data: bytes) -> list[tuple[Any, bytes]]:
-        """Decode bytes into (message, raw frame) pairs; garbage and bad frames are counted."""
+        """Decode bytes into (message, raw frame) pairs; garbage and bad frames are counted.
+
+        Bytes that are whole MAVLink 2 frames end to end, with nothing pending (a UDP datagram,
+        the usual case: PX4 and the simulator pack several frames into one) go frame by frame to
+        pymavlink's ``decode``: the same checks (CRC, signature) and the same messages as its
+        parser, without its byte-by-byte framing (a quarter of the parsing time); anything else
+        (garbage, a cut frame, MAVLink 1, a stream's partial frame) through ``parse_buffer``."""
         out: list[tuple[Any, bytes]] = []
-        try:
-            msgs = self._mav.parse_buffer(data) or ()
-        except Exception:  # noqa: BLE001 - pymavlink raises on some malformed input
-            self.bad_packets += 1
-            return out
-        for m in msgs:
+        mav = self._mav
+        frames = _whole_v2_frames(data) if len(mav.buf) == mav.buf_index else None
+        if frames is not None:
+            msgs: list[Any] = []
+            kept: list[bytes] = []
+            for frame in frames:
+                if frame[2] & ~mavlink.MAVLINK_IFLAG_SIGNED:  # unknown incompat flags: pymavlink's parser refuses them
+                    self.bad_packets += 1
+                    continue
+                try:
+                    msgs.append(mav.decode(bytearray(frame)))
+                except Exception:  # noqa: BLE001 - MAVError (bad CRC or signature) or a malformed payload
+                    self.bad_packets += 1
+                    continue
+                kept.append(frame)
+            raws: list[bytes] | None = kept
+        else:
+            raws = None
+            try:
+                msgs = mav.parse_buffer(data) or []
+            except Exception:  # noqa: BLE001 - pymavlink raises on some malformed input
+                self.bad_packets += 1
+                return out
+        for k, m in enumerate(msgs):
             kind = m.get_type()
             if kind == "BAD_DATA":
                 self.bad_packets += 1
@@ -116,7 +140,7 @@ class MavCodec:
                 # checked; it is never a message to us
                 self.unknown_ids[m.get_msgId()] = self.unknown_ids.get(m.get_msgId(), 0) + 1
                 continue
-            out.append((m, bytes(m.get_msgbuf())))
+            out.append((m, raws[k] if raws is not None else bytes(m.get_msgbuf())))
         return out
 
     def reset(self) -> None:
@@ -246,6 +270,20 @@ def frame_header(frame: bytes) -> tuple[int, int, int | None]:
     if at is None:
         return src, mid, None
     return src, mid, frame[start + at] if at < frame[1] else 0
+
+
+def _whole_v2_frames(data: bytes) -> list[bytes] | None:
+    """``data`` cut into MAVLink 2 frames by their headers when it is nothing but whole ones end
+    to end (None otherwise: garbage, a cut frame, MAVLink 1, nothing)."""
+    out = []
+    i, n = 0, len(data)
+    while i < n:
+        size = frame_size(data, i) if data[i] == MAVLINK_V2 else 0
+        if not size or i + size > n:
+            return None
+        out.append(bytes(data[i : i + size]))
+        i += size
+    return out or None
 
 
 def split_frames(data: bytes) -> list[bytes]:

@@ -262,3 +262,93 @@ async def test_a_batch_packs_frames_for_one_peer_into_few_datagrams() -> None:
     finally:
         await link.close()
         peer.close()
+
+
+@pytest.mark.parametrize("key", [None, bytes(range(32))])
+def test_datagrams_of_whole_frames_decode_as_the_byte_by_byte_parser_does(key: bytes | None, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The direct decode of a datagram of whole frames gives what pymavlink's framing gives: the
+    same messages, raw frames and counts, for good, corrupt, signed, forged, unknown, cut and
+    concatenated input, and datagrams of several such frames."""
+    import random
+    import time
+
+    from pymavlink.dialects.v20 import common as mavlink
+
+    import mbc_gcs.link as link
+
+    def sender(signing: bytes | None, sysid: int = 3) -> Any:
+        mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        if signing is not None:
+            mav.signing.secret_key = signing
+            mav.signing.sign_outgoing = True
+            mav.signing.timestamp = int((time.time() - 1420070400) * 1e5)  # MAVLink's signing epoch, now
+        return mav
+
+    good, other = sender(key), sender(None if key else bytes(32), sysid=4)
+    frames = [
+        bytes(good.heartbeat_encode(2, 12, 157, 0, 4).pack(good)),
+        bytes(good.local_position_ned_encode(1234, 1.5, -2.0, -30.0, 0.1, 0.0, 0.3).pack(good)),
+        bytes(good.command_ack_encode(400, 0).pack(good)),  # trailing zeros cut off the payload
+        bytes(other.local_position_ned_encode(1, 2.0, 3.0, 4.0, 0, 0, 0).pack(other)),  # the other signing state
+    ]
+    v1 = mavlink.MAVLink(None, srcSystem=5, srcComponent=1)
+    v1.WIRE_PROTOCOL_VERSION = "1.0"
+    rng = random.Random(7)
+    cases = list(frames)
+    for f in frames:
+        bad = bytearray(f)
+        bad[-3] ^= 0x40  # the CRC (or, signed, the signature) no longer matches
+        cases += [bytes(bad), f[:-1], f + f, b"\x00\x01" + f]
+        unknown = bytearray(f)
+        unknown[7] = 0x7F  # an id the dialect does not define
+        cases.append(bytes(unknown))
+    pool = cases[:]
+    cases += [b"".join(rng.choice(pool) for _ in range(rng.randint(2, 6))) for _ in range(300)]  # datagrams of several
+    cases += [bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 40))) for _ in range(200)]
+    cases += [b"\xfd" + bytes(rng.getrandbits(8) for _ in range(rng.randint(10, 60))) for _ in range(200)]
+
+    def run() -> list[Any]:
+        codec = MavCodec(signing_key=key)
+        out = []
+        for data in cases:
+            codec.reset()
+            got = codec.parse(data)
+            out.append(([(m.to_dict(), m.get_srcSystem(), m.get_seq(), raw) for m, raw in got], codec.bad_packets, dict(codec.unknown_ids)))
+        return out
+
+    fast = run()
+    monkeypatch.setattr(link, "_whole_v2_frames", lambda data: None)  # never whole frames: always the framing
+    assert run() == fast
+    assert sum(bool(msgs) for msgs, _, _ in fast) >= 3  # good frames did come through (signed: each once, replays refused)
+    assert fast[-1][1] > 100  # and bad ones were counted
+
+
+def test_a_tlog_with_a_max_delay_flushes_once_the_oldest_packet_is_that_old(tmp_path: Path) -> None:
+    import time
+
+    path = tmp_path / "f.tlog"
+    w = TlogWriter(path, max_delay_s=0.2)
+    try:
+        w.write(b"\xfd" + bytes(20), outgoing=False)
+        w.write(b"\xfd" + bytes(20), outgoing=True)
+        w.flush()
+        assert path.stat().st_size == 0  # not due yet: still in the buffer
+        time.sleep(0.25)
+        w.write(b"\xfd" + bytes(20), outgoing=False)  # the first is 0.25 s old: this write flushes all three
+        assert path.stat().st_size == 3 * 29
+        w.write(b"\xfd" + bytes(20), outgoing=False)
+        assert path.stat().st_size == 3 * 29
+        time.sleep(0.25)
+        w.flush()  # what the flight's flusher calls when no traffic comes
+        assert path.stat().st_size == 4 * 29
+        w.write(b"\xfd" + bytes(20), outgoing=False)
+        w.flush(force=True)
+        assert path.stat().st_size == 5 * 29
+    finally:
+        w.close()
+    plain = TlogWriter(tmp_path / "g.tlog")  # without: every record flushed at once
+    try:
+        plain.write(b"\xfd" + bytes(20), outgoing=False)
+        assert (tmp_path / "g.tlog").stat().st_size == 29
+    finally:
+        plain.close()
