@@ -227,6 +227,7 @@ def flown(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return run
 
 
+@pytest.mark.xdist_group("flown")  # one recorded flight (a module fixture) for all three
 def test_the_timeline_holds_every_iteration_and_the_state_changes(flown: Path) -> None:
     from mbc_gcs.replay import load_log
 
@@ -323,6 +324,37 @@ def test_the_live_page_follows_a_dry_run_and_its_land_all_stops_it(page: Any, tm
         proc.stop()
 
 
+@pytest.mark.xdist_group("flown")  # one recorded flight (a module fixture) for all three
+def test_a_log_with_several_iterations_at_one_time_replays_from_its_first(page: Any, flown: Path, tmp_path: Path) -> None:
+    """Under load a flight once recorded three iterations at one clock reading: the replay still
+    opens on iteration 1 and plays every iteration, in order."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(flown, run)
+    lines = (run / "iterations.jsonl").read_text().splitlines()
+    recs = [json.loads(line) for line in lines]
+    first = next(k for k, r in enumerate(recs) if r.get("kind", "iteration") == "iteration")
+    for r in recs[first + 1:first + 3]:
+        r["t"] = recs[first]["t"]
+    (run / "iterations.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    proc = LineProc([sys.executable, "-m", "mbc_gcs", "replay", str(run), "--web", "127.0.0.1:0"])
+    try:
+        url = proc.wait_for(r"web view: (http://\S+)").group(1)
+        page.goto(url)
+        page.wait_for_function("window.mbcState && window.mbcState.kind === 'replay'", timeout=30_000)
+        assert page.evaluate("window.mbcState.iteration") == 1
+        def seek(k: int) -> int:
+            page.eval_on_selector("#slider", f"el => {{ el.value = '{k}'; el.dispatchEvent(new Event('input')); }}")
+            page.wait_for_timeout(400)  # a redraw
+            return int(page.evaluate("window.mbcState.iteration"))
+
+        assert (seek(1000), seek(0), seek(500) > 3) == (25, 1, True)
+    finally:
+        proc.stop()
+
+
+@pytest.mark.xdist_group("flown")  # one recorded flight (a module fixture) for all three
 def test_the_replay_page_plays_a_log_and_the_slider_moves_the_scene(page: Any, flown: Path) -> None:
     proc = LineProc([sys.executable, "-m", "mbc_gcs", "replay", str(flown), "--web", "127.0.0.1:0"])
     try:

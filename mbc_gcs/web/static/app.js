@@ -296,17 +296,21 @@
   function replay(tl) {
     const F = tl.frames, ids = tl.ids;
     if (!F.length) { $("phase").textContent = "this log has no iteration"; return; }
-    const t0 = F[0].t, t1 = tl.final && tl.final.t > F[F.length - 1].t ? tl.final.t : F[F.length - 1].t;
+    // each frame's time, strictly increasing (a log may hold several iterations at one time)
+    const T = [];
+    F.forEach((f, k) => T.push(k ? Math.max(f.t, T[k - 1] + 1e-3) : f.t));
+    const t0 = T[0], t1 = tl.final && tl.final.t > T[T.length - 1] ? tl.final.t : T[T.length - 1];
     const player = $("player"), slider = $("slider"), button = $("play"), speed = $("speed");
     player.hidden = false;
     let t = t0, playing = false, wall = 0;
-    const frameAt = (tt) => { let lo = 0, hi = F.length - 1; while (lo < hi) { const mid = (lo + hi + 1) >> 1; if (F[mid].t <= tt) lo = mid; else hi = mid - 1; } return lo; };
+    const frameAt = (tt) => { let lo = 0, hi = F.length - 1; while (lo < hi) { const mid = (lo + hi + 1) >> 1; if (T[mid] <= tt) lo = mid; else hi = mid - 1; } return lo; };
     const stateAt = (id, tt) => { let st = "unknown"; for (const [ts, s] of (tl.states[String(id)] || [])) { if (ts <= tt) st = s; else break; } return st; };
     const lerp = (p, q, a) => [p[0] + a * (q[0] - p[0]), p[1] + a * (q[1] - p[1]), p[2] + a * (q[2] - p[2])];
     const dist = (p, q) => Math.hypot(p[0] - q[0], p[1] - q[1], p[2] - q[2]);
     function at(tt) {
       const k = frameAt(tt), f = F[k], nxt = k + 1 < F.length ? F[k + 1] : tl.final;
-      const a = nxt && nxt.t > f.t ? Math.min(1, Math.max(0, (tt - f.t) / (nxt.t - f.t))) : 0;
+      const ft = T[k], nt = k + 1 < F.length ? T[k + 1] : (tl.final ? tl.final.t : ft);
+      const a = nxt && nt > ft ? Math.min(1, Math.max(0, (tt - ft) / (nt - ft))) : 0;
       const prev = k > 0 ? F[k - 1] : null;
       const vehicles = ids.map((id, n) => {
         const pos = nxt ? lerp(f.measured_enu[n], nxt.measured_enu[n], a) : f.measured_enu[n];
