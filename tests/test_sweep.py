@@ -263,13 +263,21 @@ def test_an_external_cluster_gives_the_same_table_and_a_killed_worker_loses_no_r
                 if jl.is_file() else []
 
         end = time.monotonic() + 120
-        # kill once both workers have finished a run (on a busy machine one of them may take the
-        # first few alone) and at least two rows are in
-        while time.monotonic() < end and not (len(finished_by()) >= 2 and len(set(finished_by())) == 2):
+        # kill once both workers have finished a run and at least two rows are in; on a busy
+        # machine one of them may take the first several alone (seen: ten, while the other was
+        # still starting), so after six rows the one that ran them is killed
+        while time.monotonic() < end:
+            by = finished_by()
+            if (len(by) >= 2 and len(set(by)) == 2) or len(by) >= 6:
+                break
             time.sleep(0.05)
+        victim = workers[0]
+        if len(set(by)) == 1:
+            pid = int(by[0].rsplit(":", 1)[1])  # the worker column is host:pid; each LineProc is its own process group
+            victim = next((w for w in workers if os.getpgid(pid) == w.p.pid), workers[0])
         done_at_kill = jl.read_text().count("\n")
-        os.killpg(workers[0].p.pid, signal.SIGKILL)  # mid-study: its running task goes to the other worker
-        workers[0].p.wait(10)
+        os.killpg(victim.p.pid, signal.SIGKILL)  # mid-study: its running task goes to the other worker
+        victim.p.wait(10)
         assert sweep.p.wait(300) == 0, "".join(sweep.lines[-20:])
     finally:
         sweep.stop()
@@ -327,7 +335,8 @@ def test_fly_refuses_bad_simulator_conditions(args: list[str], message: str, cap
     assert message in capsys.readouterr().err
 
 
-async def test_the_simulator_conditions_reach_the_simulated_vehicles() -> None:
+@pytest.mark.parametrize("own_process", [True, False])
+async def test_the_simulator_conditions_reach_the_simulated_vehicles(own_process: bool) -> None:
     from mbc_gcs.flight import FlightOptions
     from mbc_gcs.flight.bringup import start_simulator
     from mbc_gcs.flight.context import Fleet
@@ -335,11 +344,13 @@ async def test_the_simulator_conditions_reach_the_simulated_vehicles() -> None:
     from mbc_gcs.vehicle import Clock
 
     fleet = Fleet(load_mission(MISSIONS / "4agents.yaml"))
-    opts = FlightOptions(dry_run=True, sim_packet_loss=0.2, sim_wind_ned=(3.0, -1.0, 0.0), sim_gusts_m_s=1.5, sim_noise_m=0.3)
+    opts = FlightOptions(dry_run=True, sim_packet_loss=0.2, sim_wind_ned=(3.0, -1.0, 0.0), sim_gusts_m_s=1.5, sim_noise_m=0.3,
+                         sim_process=own_process)
     sim, urls = await start_simulator(fleet, Clock(25.0), opts)
     try:
         assert len(urls) == 4
-        assert sorted(sim.faults) == [0, 1, 2, 3] and all(f.packet_loss == 0.2 for f in sim.faults.values())
+        faults = sim.server["faults"] if own_process else sim.faults  # what the simulator process was handed
+        assert sorted(faults) == [0, 1, 2, 3] and all(f.packet_loss == 0.2 for f in faults.values())
         assert sim.cfg.wind.mean_ned == (3.0, -1.0, 0.0) and sim.cfg.wind.gust_m_s == 1.5
         assert all(v.position_noise_m == 0.3 for v in sim.cfg.vehicles)
     finally:
