@@ -87,3 +87,16 @@ def deadlines(arrivals: list[Any], window: tuple[float, float], period_s: float)
             "setpoints_per_vehicle_s": round(float(np.mean(counts)) / wall, 2),
             "gap_p50_ms": round(float(np.percentile(gaps, 50)) * 1e3, 2), "gap_p99_ms": round(float(np.percentile(gaps, 99)) * 1e3, 2),
             "gap_max_ms": round(float(np.max(gaps)) * 1e3, 2), "gaps": gaps}
+
+
+def tracking_errors(run: Path) -> Any:
+    """How far each vehicle was from its target one iteration after it was sent [m]: every
+    agent at every pair of consecutive iterations of a flight log (iterations.jsonl) with the
+    same vehicles in them, as one array (empty when there are none)."""
+    import numpy as np
+
+    recs = [json.loads(x) for x in (run / "iterations.jsonl").read_text().splitlines()]
+    its = [r for r in recs if r.get("kind", "iteration") == "iteration"]
+    err = [np.linalg.norm(np.array(b["measured_enu"]) - np.array(a["commanded_enu"]), axis=1)
+           for a, b in zip(its[:-1], its[1:]) if len(a["commanded_enu"]) == len(b["measured_enu"])]
+    return np.concatenate(err) if err else np.zeros(0)

@@ -40,6 +40,22 @@ def ok(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [r for r in rows if r.get("status") == "ok"]
 
 
+def complete_seeds(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The large study is run a slice at a time (--only). Per team size: every seed where each
+    controller and dimension has the same seeds, else seed 0 alone (which every controller has),
+    so that a table never puts one seed beside several."""
+    out = []
+    for n in sorted({r["agents.count"] for r in rows}):
+        mine = [r for r in rows if r["agents.count"] == n]
+        seeds: dict[tuple[Any, Any], set[int]] = {}
+        for r in mine:
+            seeds.setdefault((r["controller.variant"], r["controller.dimension"]), set()).add(r["controller.seed"])
+        cells = {(v, d) for v in VARIANTS for d in (2, 3)}
+        same = set(seeds) == cells and len({frozenset(s) for s in seeds.values()}) == 1
+        out += mine if same else [r for r in mine if r.get("controller.seed") == 0]
+    return out
+
+
 def med(vals: list[Any]) -> float | None:
     v = [float(x) for x in vals if isinstance(x, int | float) and not isinstance(x, bool)]
     return statistics.median(v) if v else None
@@ -262,9 +278,7 @@ def main() -> int:
     out: dict[str, Any] = {}
     FIG.mkdir(parents=True, exist_ok=True)
     small = ok(load_rows(base / "scaling")) if (base / "scaling").exists() else []
-    # the large study is run a slice at a time (--only): the tables report seed 0, which every
-    # controller has, so that a cell never mixes one seed with several
-    large = [r for r in ok(load_rows(base / "scaling-large")) if r.get("controller.seed") == 0] if (base / "scaling-large").exists() else []
+    large = complete_seeds(ok(load_rows(base / "scaling-large"))) if (base / "scaling-large").exists() else []
     both = small + large
     if both:
         scaling_tables(both, out)

@@ -9,12 +9,16 @@ revision and then for this checkout,
 - ``engine``: the controller loop of a plan (engine step + safety filter, perfect tracking) on
   the thesis setup (9 agents, 3D, 500 iterations; best of 5) and on 1,024 agents (the
   bench/compute.py scaling case, 500 iterations), with J at the end,
+- ``wind``: the 9-agent dry run in calm air, in 5 m/s of wind with 2 m/s gusts and in 10 m/s
+  with 3 m/s gusts (``--sim-wind``, ``--sim-gusts``): how far the vehicles are from each target
+  one iteration later (mean, p95), J/J_opt and convergence,
 
 each from its own tree (a git worktree of the base revision, imported through PYTHONPATH), so
 both arms see the same machine load. The spread over the repetitions is what a difference has
 to beat.
 
-    python bench/sidebyside.py --base fdb01c1 [--reps 3] [--only simulator,streaming,dry-run,engine] [--name NAME]
+    python bench/sidebyside.py --base fdb01c1 [--reps 3] [--only simulator,streaming,dry-run,engine,wind] [--name NAME]
+        [--dry-speedup 25,50]
 
 Writes bench/results/sidebyside.json (or NAME.json).
 """
@@ -33,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import write  # noqa: E402
+from _common import tracking_errors, write  # noqa: E402
 
 HERE = Path(__file__).resolve().parent.parent
 
@@ -57,6 +61,31 @@ def simulator(tree: Path) -> dict[str, float]:
     return {f"sim_{r['telemetry']}_x_real_time": float(r["factor"]) for r in rows}
 
 
+WINDS = ((0.0, 0.0), (5.0, 2.0), (10.0, 3.0))
+"""(mean wind from the west [m/s], gust standard deviation [m/s]) of the wind benchmark."""
+
+
+def wind(tree: Path, logs: Path) -> dict[str, Any]:
+    """The 9-agent dry run in each of :data:`WINDS`: how far the vehicles were from their targets
+    one iteration after each (mean, p95), J/J_opt and convergence."""
+    import numpy as np
+
+    out: dict[str, Any] = {}
+    for speed, gusts in WINDS:
+        d = logs / f"wind{speed:g}"
+        _run(tree, ["-m", "mbc_gcs", "fly", "--dry-run", "missions/9agents.yaml", "--no-tui", "--logs", str(d),
+                    "--sim-wind", "0", f"{speed:g}", "0", "--sim-gusts", f"{gusts:g}"])
+        run = sorted(d.glob("*"))[-1]
+        summary = json.loads((run / "summary.json").read_text())
+        e = tracking_errors(run)
+        key = f"wind{speed:g}"
+        out[f"{key}_tracking_mean_m"] = round(float(e.mean()), 3)
+        out[f"{key}_tracking_p95_m"] = round(float(np.percentile(e, 95)), 3)
+        out[f"{key}_j_ratio"] = summary["j_ratio"]
+        out[f"{key}_converged_5pct"] = summary["converged_iteration_5pct"]
+    return out
+
+
 def streaming(tree: Path, name: str) -> dict[str, float]:
     out = _run(tree, ["bench/streaming.py", "--backends", "mbc", "--name", name])
     row = ast.literal_eval(next(line for line in out.splitlines() if line.startswith("mbc:")).split(":", 1)[1].strip())
@@ -64,12 +93,20 @@ def streaming(tree: Path, name: str) -> dict[str, float]:
             "stream_deadlines_met_pct": row["deadlines_met_pct"], "stream_rss_per_vehicle_kb": row["rss_per_vehicle_kb"]}
 
 
-def dry_run(tree: Path, logs: Path) -> dict[str, Any]:
-    _run(tree, ["-m", "mbc_gcs", "fly", "--dry-run", "missions/9agents.yaml", "--no-tui", "--logs", str(logs)])
-    summary = json.loads(next(logs.glob("*/summary.json")).read_text())
-    return {"dry_wall_s": summary["wall_s"], "dry_j_ratio": summary["j_ratio"],
-            "dry_converged_5pct": summary["converged_iteration_5pct"], "dry_path_ratio": summary["path_ratio"],
-            "dry_sim_lost_s": summary["sim_lost_s"], "dry_landed_all": summary["landed_all"]}
+def dry_run(tree: Path, logs: Path, speedups: list[float]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for s in speedups:
+        d = logs / f"x{s:g}"
+        _run(tree, ["-m", "mbc_gcs", "fly", "--dry-run", "missions/9agents.yaml", "--no-tui", "--logs", str(d), "--speedup", str(s)])
+        run = next(d.glob("*/summary.json")).parent
+        summary = json.loads((run / "summary.json").read_text())
+        tail = "" if s == 25 else f"_x{s:g}"  # the default speedup keeps the names of earlier results
+        err = tracking_errors(run)
+        out.update({f"dry_wall_s{tail}": summary["wall_s"], f"dry_j_ratio{tail}": summary["j_ratio"],
+                    f"dry_converged_5pct{tail}": summary["converged_iteration_5pct"], f"dry_path_ratio{tail}": summary["path_ratio"],
+                    f"dry_sim_lost_s{tail}": summary["sim_lost_s"], f"dry_landed_all{tail}": summary["landed_all"],
+                    f"dry_tracking_mean_m{tail}": round(float(err.mean()), 4) if err.size else None})
+    return out
 
 
 ENGINE = """
@@ -100,9 +137,10 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--only", default="simulator,streaming,dry-run", help="which benchmarks (comma-separated)")
     ap.add_argument("--name", default="sidebyside", help="results file name (bench/results/NAME.json)")
+    ap.add_argument("--dry-speedup", default="25", help="the dry run's speedups (comma-separated; default 25, the CLI's)")
     args = ap.parse_args()
     only = set(args.only.split(","))
-    known = {"simulator", "streaming", "dry-run", "engine"}
+    known = {"simulator", "streaming", "dry-run", "engine", "wind"}
     if not only <= known:
         ap.error(f"--only: unknown benchmark(s) {sorted(only - known)}")
     base_rev = subprocess.run(["git", "rev-parse", "--short", args.base], cwd=HERE, capture_output=True, text=True,
@@ -120,9 +158,11 @@ def main() -> None:
                     if "streaming" in only:
                         row.update(streaming(tree, str(Path(tmp) / f"streaming-{arm}-{k}")))
                     if "dry-run" in only:
-                        row.update(dry_run(tree, Path(tmp) / f"logs-{arm}-{k}"))
+                        row.update(dry_run(tree, Path(tmp) / f"logs-{arm}-{k}", [float(v) for v in args.dry_speedup.split(",")]))
                     if "engine" in only:
                         row.update(engine(tree))
+                    if "wind" in only:
+                        row.update(wind(tree, Path(tmp) / f"wind-{arm}-{k}"))
                     arms[arm].append(row)
                     print(f"{arm} #{k + 1}: {row}", flush=True)
         finally:
