@@ -121,10 +121,22 @@ def test_a_dry_run_flies_the_relocation_logs_it_and_replay_re_runs_it(tmp_path) 
     assert summ["relocations"] and "relocation: agent" in proc.stdout + proc.stderr
     started = next(e for e in moves if " to (" in e["text"])
     first = summ["relocations"][0]  # the records a plan's summary.json has
-    assert first["iteration"] == started["iteration"] and first["from"][0] < 47.0 < 53.0 < first["to"][0]
+    assert first["iteration"] == started["iteration"]
     recs = [json.loads(line) for line in (run / "iterations.jsonl").read_text().splitlines()]
     rec = next(r for r in recs if r.get("iteration") == started["iteration"])
     assert started["text"] in rec["events"]  # in the iteration's record too
+    # The move starts where the agent was measured and ends where it was sent. Which agent moves,
+    # and where, depends on the flown trajectory: mostly one from the starts' side through the gap
+    # (the plan's move), but a run whose agents found the gap by themselves moved one within the
+    # starts' side (seen once in about a dozen runs), which is as legal.
+    ids = next(r for r in recs if r.get("kind") == "start")["ids"]  # measured_enu's order
+    k = ids.index(first["id"])
+    assert first["from"] == pytest.approx(rec["measured_enu"][k][:2], abs=1e-6)
+    assert not (47.0 < first["to"][0] < 53.0 and not 17.0 < first["to"][1] < 23.0)  # not in the wall
+    done = next(e for e in moves if f"agent {first['id']} arrived" in e["text"])
+    there = next(r for r in recs if r.get("iteration") == done["iteration"])
+    arrived_at = there["measured_enu"][k][:2]
+    assert float(np.hypot(*(np.array(arrived_at) - first["to"]))) <= 2.0 + 1e-6  # the grid's cell: the engine's arrival
     verify = subprocess.run([sys.executable, "-m", "mbc_gcs", "replay", "--verify", "--no-plots", str(run)],
                             capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert verify.returncode == 0 and "identical" in verify.stdout, verify.stdout + verify.stderr
