@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import gc
 import logging
 import math
 import random
@@ -242,6 +243,8 @@ class FleetServer:
                 ep.vehicles.append(i)
                 self._by_vehicle[i].append(ep)
         self._task: asyncio.Task[None] | None = None
+        self._frozen = False
+        """gc.freeze() is in effect for this server (from start to stop)."""
         self._rng = random.Random(cfg.seed)
         self.sent = [0] * n
         self.received = [0] * n
@@ -266,6 +269,11 @@ class FleetServer:
         self.clock = (SimClock(speedup) if self.clock_board is None
                       else SharedSimClock(speedup, self.clock_board, self.follower_lag_s))
         self.clock.bound = self.fleet.t + self.max_lag_s
+        # what the simulator holds now (its modules, the fleet, the codecs) out of the garbage
+        # collector's way while it runs: a full collection over it stops the event loop for tens
+        # of milliseconds (at 25x, a second of simulated time); stop() gives it back
+        gc.freeze()
+        self._frozen = True
         self._task = asyncio.create_task(self._run(), name="sim-fleet")
 
     async def _open(self, ep: _Endpoint) -> None:
@@ -300,6 +308,9 @@ class FleetServer:
                 pass
             self._task = None
         self.clock.bound = math.inf
+        if self._frozen:
+            self._frozen = False
+            gc.unfreeze()
         for ep in self._eps:
             if ep.udp is not None:
                 ep.udp.close()

@@ -8,6 +8,13 @@ datagrams, so one flooded socket cannot starve the loop), and sends without buff
 drop, and a datagram the kernel cannot take now is dropped and counted, never queued behind
 newer ones.
 
+All the sockets of one event loop share a reading budget per pass of the loop
+(:data:`READ_BUDGET_S`): once their reading (and the handling of what they read) has taken that
+long in this pass, the rest waits for the next one. epoll reports them again at once (level-triggered), so
+nothing is lost or reordered, and the timers due in this pass (a set-point stream's tick) run
+after at most the budget's worth of reading instead of after every socket's batch: at 250
+vehicles one pass could hold 250 x 16 datagrams, about 0.15 s, and the stream missed its ticks.
+
 Used by the simulator's vehicles and by the ground station's UDP links (the ground station
 imports it from here: it is transport, not simulation).
 """
@@ -17,14 +24,45 @@ from __future__ import annotations
 import asyncio
 import errno
 import logging
+import math
 import socket
+import time
+import weakref
 from collections.abc import Callable
 
-__all__ = ("UdpSocket",)
+__all__ = ("READ_BUDGET_S", "UdpSocket")
 
 log = logging.getLogger(__name__)
 
 OnDatagram = Callable[[bytes, "tuple[str, int]"], None]
+
+READ_BUDGET_S = 0.005
+"""The longest the UDP sockets of one event loop read (and handle what they read) in one pass
+of the loop [wall s]; the rest waits for the next pass."""
+
+
+class _PassBudget:
+    """The reading time left in this pass of one event loop."""
+
+    __slots__ = ("armed", "left_s")
+
+    def __init__(self) -> None:
+        self.left_s = READ_BUDGET_S
+        self.armed = False
+
+    def spend(self, loop: asyncio.AbstractEventLoop) -> None:
+        """The first read of a pass: the budget is back at the start of the next one (a callback
+        scheduled now runs first in the next pass, before its I/O callbacks)."""
+        if not self.armed:
+            self.armed = True
+            loop.call_soon(self._reset)
+
+    def _reset(self) -> None:
+        self.armed = False
+        self.left_s = READ_BUDGET_S
+
+
+_budgets: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, _PassBudget] = weakref.WeakKeyDictionary()
 
 
 class UdpSocket:
@@ -42,6 +80,7 @@ class UdpSocket:
         self.rcvbuf = rcvbuf
         self.sock: socket.socket | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._budget: _PassBudget | None = None
         self.dropped = 0
         """Datagrams not sent because the kernel could not take them at once."""
 
@@ -65,6 +104,10 @@ class UdpSocket:
             raise
         self.sock = sock
         self._loop = asyncio.get_running_loop()
+        budget = _budgets.get(self._loop)
+        if budget is None:
+            budget = _budgets[self._loop] = _PassBudget()
+        self._budget = budget
         self._loop.add_reader(sock.fileno(), self._readable)
         return int(sock.getsockname()[1])
 
@@ -73,6 +116,21 @@ class UdpSocket:
         return None if self.sock is None else int(self.sock.getsockname()[1])
 
     def _readable(self) -> None:
+        budget, loop = self._budget, self._loop
+        if budget is None or loop is None:
+            return
+        if budget.left_s <= 0.0:  # this pass has read enough: the next one reads on
+            return
+        budget.spend(loop)
+        t0 = time.perf_counter()
+        try:
+            self._read(t0 + budget.left_s)
+        finally:
+            budget.left_s -= time.perf_counter() - t0
+
+    def _read(self, stop_at: float = math.inf) -> None:
+        """Read up to ``batch`` datagrams, until none waits or the clock (perf_counter) passes
+        ``stop_at``."""
         sock = self.sock
         for _ in range(self.batch):
             if sock is None or sock is not self.sock:  # closed by a handler
@@ -85,6 +143,8 @@ class UdpSocket:
                 log.debug("udp %s: %s", self.port, e)
                 continue
             self.on_datagram(data, addr)
+            if time.perf_counter() >= stop_at:
+                return
 
     def sendto(self, data: bytes, addr: tuple[str, int]) -> None:
         """Send one datagram; dropped (and counted) when the kernel cannot take it now.

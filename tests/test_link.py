@@ -264,6 +264,48 @@ async def test_a_batch_packs_frames_for_one_peer_into_few_datagrams() -> None:
         peer.close()
 
 
+async def test_one_pass_of_the_event_loop_reads_for_at_most_the_budget_and_loses_nothing() -> None:
+    """Four sockets with 16 datagrams each waiting, 2 ms of handling per datagram: a timer due
+    now runs after a few datagrams (the pass's reading budget, 5 ms), not after all 64 (about
+    0.13 s: a set-point tick kept waiting behind a burst of telemetry); every datagram is read
+    later, in order."""
+    import socket
+    import time
+
+    from sim.udp import READ_BUDGET_S, UdpSocket
+
+    handled: list[tuple[int, bytes]] = []
+
+    def slow(k: int) -> Any:
+        def on(data: bytes, addr: Any) -> None:
+            time.sleep(0.002)
+            handled.append((k, data))
+        return on
+
+    socks = [UdpSocket(slow(k), batch=16) for k in range(4)]
+    ports = [s.open("127.0.0.1", 0) for s in socks]
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for port in ports:
+            for j in range(16):
+                tx.sendto(bytes([j]), ("127.0.0.1", port))
+        time.sleep(0.05)  # all in the kernel's buffers before the loop looks
+        loop = asyncio.get_running_loop()
+        before_timer: list[int] = []
+        loop.call_later(0.0, lambda: before_timer.append(len(handled)))
+        end = time.monotonic() + 10.0
+        while len(handled) < 64 and time.monotonic() < end:
+            await asyncio.sleep(0.01)
+        assert before_timer and before_timer[0] <= READ_BUDGET_S / 0.002 + 2, before_timer
+        assert len(handled) == 64
+        for k in range(4):
+            assert [d for kk, d in handled if kk == k] == [bytes([j]) for j in range(16)]
+    finally:
+        tx.close()
+        for s in socks:
+            s.close()
+
+
 @pytest.mark.parametrize("key", [None, bytes(range(32))])
 def test_datagrams_of_whole_frames_decode_as_the_byte_by_byte_parser_does(key: bytes | None, monkeypatch: pytest.MonkeyPatch) -> None:
     """The direct decode of a datagram of whole frames gives what pymavlink's framing gives: the

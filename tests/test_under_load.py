@@ -139,3 +139,34 @@ async def test_an_iteration_waits_for_the_clock_not_for_the_wall() -> None:
     t = time.monotonic()
     await MbcLoop._until(fake, 1e9)  # type: ignore[arg-type]
     assert time.monotonic() - t < 0.1
+
+
+async def test_what_the_stream_and_the_simulator_hold_at_their_start_is_out_of_the_collectors_way(tmp_path: Path) -> None:
+    """A full garbage collection over the process's objects took 23-68 ms at 250 vehicles, in the
+    event loop: a set-point deadline missed by every vehicle. While the set-point stream runs
+    (and while a simulator runs) what they started with is frozen (gc.freeze); their end gives it
+    back to the collector, so nothing stays frozen after a flight."""
+    import asyncio
+    import gc
+
+    from mbc_gcs.flight import Flight
+    from sim.server import FleetServer
+
+    srv = FleetServer(FleetConfig([VehicleConfig(sysid=1, autopilot="px4", ekf_delay_s=0.0)]), layout="udp-server")
+    await srv.start()
+    try:
+        assert gc.get_freeze_count() > 0
+    finally:
+        await srv.stop()
+    assert gc.get_freeze_count() == 0
+    m = load_mission(ROOT / "missions" / "4agents.yaml")
+    f = Flight(m, FlightOptions(dry_run=True, speedup=50, logs=tmp_path / "logs"))
+    try:
+        task = asyncio.create_task(f.setpoints())
+        await asyncio.sleep(0.05)
+        assert gc.get_freeze_count() > 0
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        assert gc.get_freeze_count() == 0
+    finally:
+        await f.close()

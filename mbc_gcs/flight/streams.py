@@ -14,6 +14,7 @@ link, offboard loss) then act, as they would if the ground station died.
 from __future__ import annotations
 
 import contextlib
+import gc
 from collections.abc import Callable
 from typing import Any
 
@@ -37,7 +38,20 @@ async def heartbeat(outputs: Callable[[], list[Any]], watchdog: Watchdog, clock:
 
 
 async def setpoints(fleet: Fleet, targets: Targets, watchdog: Watchdog, clock: Clock, rate_hz: float) -> None:
-    """Stream ``targets`` to their vehicles at ``rate_hz`` while the controller beats."""
+    """Stream ``targets`` to their vehicles at ``rate_hz`` while the controller beats.
+
+    While it streams, what the process held when it began (modules, the mission, the links, the
+    engine) is out of the garbage collector's way (:func:`gc.freeze`): a full collection over it
+    took 23-68 ms at 250 vehicles, in the event loop, and each one cost every vehicle a
+    set-point deadline. The stream's end gives it back to the collector."""
+    gc.freeze()
+    try:
+        await _stream(fleet, targets, watchdog, clock, rate_hz)
+    finally:
+        gc.unfreeze()
+
+
+async def _stream(fleet: Fleet, targets: Targets, watchdog: Watchdog, clock: Clock, rate_hz: float) -> None:
     async for now in clock.every(1.0 / rate_hz):
         if watchdog.healthy(now):
             with contextlib.ExitStack() as batch:  # a link several vehicles share sends one datagram per tick
