@@ -79,6 +79,10 @@ class Fleet:
         self._next_tick = now
         self.rng = np.random.default_rng(cfg.seed)
         self._limits_version = -1
+        self.land: np.ndarray | None = None
+        """Each vehicle's landing profile from its parameters (slow speed [m/s], the height it
+        applies below, the height above which it descends at its descent limit [m]), shape
+        (N, 3), or None when none has one (the airframe's)."""
         self.speed_limits: np.ndarray | None = None
         """Each vehicle's horizontal, climb and descent limits [m/s] from its parameters, shape
         (N, 3) (a vehicle without them: the airframe's), or None when none has any."""
@@ -111,7 +115,7 @@ class Fleet:
                     perfect_step(self.state, self.sp, self.motors)
             else:  # the tick's physics steps at once, under its set-points (the wind drawn step by step)
                 winds = self.cfg.wind.velocities(self.rng, dt, self._steps_per_tick)
-                Stepper(self.sp, self.cfg.quad, dt, self.motors, self.speed_limits).run(self.state, winds)
+                Stepper(self.sp, self.cfg.quad, dt, self.motors, self.speed_limits, self.land).run(self.state, winds)
             self.state.snapshot = None
             self.t = tick + self._steps_per_tick * dt
             self._next_tick = tick + self._steps_per_tick * dt
@@ -124,6 +128,10 @@ class Fleet:
             return
         self._limits_version = version
         q = self.cfg.quad
+        profiles = [ap.land_profile() for ap in self.autopilots]
+        land = (q.land_speed_m_s, q.land_alt_slow_m, q.land_alt_fast_m)
+        self.land = (None if all(p is None for p in profiles)
+                     else np.array([p if p is not None else land for p in profiles], dtype=float))
         own = [ap.speed_limits() for ap in self.autopilots]
         if all(lim is None for lim in own):
             self.speed_limits = None

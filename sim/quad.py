@@ -72,7 +72,12 @@ class QuadParams:
     """Linear drag coefficient [1/s] (air-relative speed to deceleration; rotor drag of a
     2 kg quadrotor: 10 m/s of wind is 2 m/s^2, a tilt of about 12 degrees to hold against)."""
     land_speed_m_s: float = 0.7
-    """Descent speed when landing [m/s] (MPC_LAND_SPEED)."""
+    """Descent speed when landing, close to the ground [m/s] (MPC_LAND_SPEED)."""
+    land_alt_slow_m: float = 5.0
+    """Below this height a landing descends at ``land_speed_m_s`` [m] (MPC_LAND_ALT2)."""
+    land_alt_fast_m: float = 10.0
+    """Above this height a landing descends at the descent limit; between the two heights the
+    speed blends linearly, as PX4's land task does [m] (MPC_LAND_ALT1)."""
     hover_power_w: float = 180.0
     """Electrical power in hover [W] (battery drain)."""
     battery_wh: float = 80.0
@@ -181,6 +186,7 @@ def step(
     motors_on: BoolArray,
     wind_ned: FloatArray | None = None,
     speed_limits: FloatArray | None = None,
+    land: FloatArray | None = None,
 ) -> FleetState:
     """Advance every vehicle by ``dt`` seconds (in place; returns ``state``).
 
@@ -193,9 +199,11 @@ def step(
         wind_ned: wind velocity [m/s, NED], shape (3,).
         speed_limits: each vehicle's own horizontal, climb and descent limits [m/s], shape
             (N, 3) (its autopilot's parameters); default ``params``'s for all.
+        land: each vehicle's landing profile (slow speed [m/s], below [m], fast above [m]),
+            shape (N, 3); default ``params``'s for all.
     """
     wind = np.zeros(3) if wind_ned is None else wind_ned
-    return Stepper(sp, params, dt, motors_on, speed_limits).advance(state, wind)
+    return Stepper(sp, params, dt, motors_on, speed_limits, land).advance(state, wind)
 
 
 def _jit(fn: Any) -> Any:
@@ -212,19 +220,21 @@ def _jit(fn: Any) -> Any:
 def _physics(pos: FloatArray, vel: FloatArray, acc: FloatArray, yaw: FloatArray, on_ground: BoolArray,  # noqa: PLR0912, PLR0915
              energy: FloatArray, vel_int: FloatArray, sp_pos: FloatArray, has_pos: BoolArray, ff: FloatArray,
              has_vel: BoolArray, any_vel: bool, descend: BoolArray, yaw_sp: FloatArray, has_yaw: BoolArray,
-             motors: BoolArray, lim: FloatArray, on_lim: FloatArray, winds: FloatArray, par: FloatArray,
-             integrate: bool, dt: float) -> None:
+             motors: BoolArray, lim: FloatArray, on_lim: FloatArray, land: FloatArray, winds: FloatArray,
+             par: FloatArray, integrate: bool, dt: float) -> None:
     """Every physics step of a control tick for every vehicle, in place: the arithmetic of the
     cascaded controller and the airframe (see :class:`Stepper`), one vehicle at a time (the
     vehicles do not interact), in the order a vectorised step does it, so the numbers are the
     same to the bit.
 
     ``lim`` and ``on_lim``: per vehicle the horizontal limit, the lower and the upper vertical
-    velocity bound of the set-point and of the flown velocity; ``winds``: the wind at each
-    step, shape (steps, 3); ``par``: pos_p, vel_p, a_xy_max, max_acc_z, k, land_speed, drag,
+    velocity bound of the set-point and of the flown velocity; ``land``: per vehicle the landing's
+    slow descent speed, the height below which it applies and the height above which the landing
+    descends at the descent limit (a blend between them); ``winds``: the wind at each
+    step, shape (steps, 3); ``par``: pos_p, vel_p, a_xy_max, max_acc_z, k, (unused), drag,
     vel_i_xy, vel_i_z, the integral's xy and z bounds, yaw_lim, hover_power.
     """
-    pos_p, vel_p, a_xy_max, acc_z_max, k, land_speed, drag_k = par[0], par[1], par[2], par[3], par[4], par[5], par[6]
+    pos_p, vel_p, a_xy_max, acc_z_max, k, drag_k = par[0], par[1], par[2], par[3], par[4], par[6]
     gi_xy, gi_z, vi_xy_max, vi_z_max, yaw_lim, hover_w = par[7], par[8], par[9], par[10], par[11], par[12]
     two_pi = 2 * math.pi
     for i in range(pos.shape[0]):
@@ -246,8 +256,14 @@ def _physics(pos: FloatArray, vel: FloatArray, acc: FloatArray, yaw: FloatArray,
                     sx, sy, sz = sx + 0.0, sy + 0.0, sz + 0.0
                 if has_vel[i] and not has_pos[i]:
                     sx, sy, sz = ff[i, 0], ff[i, 1], ff[i, 2]
-            if descend[i]:
-                sz = land_speed
+            if descend[i]:  # the landing's descent: fast high up, slow close to the ground
+                slow, below, above, height = land[i, 0], land[i, 1], land[i, 2], -pz
+                if height >= above:
+                    sz = max(lim[i, 2], slow)
+                elif height <= below:
+                    sz = slow
+                else:
+                    sz = slow + (height - below) / (above - below) * (max(lim[i, 2], slow) - slow)
             n2 = sx * sx + sy * sy
             if n2 > lim[i, 0] * lim[i, 0]:
                 scale = lim[i, 0] / math.sqrt(n2)
@@ -334,7 +350,7 @@ class Stepper:
     compiled (:func:`_physics`)."""
 
     def __init__(self, sp: Setpoints, params: QuadParams, dt: float, motors_on: BoolArray,
-                 speed_limits: FloatArray | None = None) -> None:
+                 speed_limits: FloatArray | None = None, land: FloatArray | None = None) -> None:
         self.params, self.dt = params, dt
         n = len(motors_on)
         self.motors = np.ascontiguousarray(motors_on, dtype=np.bool_)
@@ -350,8 +366,12 @@ class Stepper:
             own = np.tile([params.max_speed_xy_m_s, params.max_speed_up_m_s, params.max_speed_down_m_s], (n, 1))
         else:
             own = np.asarray(speed_limits, dtype=float).reshape(n, 3)
+        if land is None:
+            self.land = np.tile([params.land_speed_m_s, params.land_alt_slow_m, params.land_alt_fast_m], (n, 1))
+        else:
+            self.land = np.ascontiguousarray(np.asarray(land, dtype=float).reshape(n, 3))
         self.lim = np.column_stack([own[:, 0], -own[:, 1], own[:, 2]])
-        self.on_lim = np.column_stack([own[:, 0], -own[:, 1], np.maximum(own[:, 2], params.land_speed_m_s)])
+        self.on_lim = np.column_stack([own[:, 0], -own[:, 1], np.maximum(own[:, 2], self.land[:, 0])])
         a_xy_max = min(params.max_acc_xy_m_s2, GRAVITY * math.tan(math.radians(params.max_tilt_deg)))
         self.integrate = params.vel_i_xy > 0 or params.vel_i_z > 0
         vi_max = params.vel_i_max_m_s2 / np.maximum(np.array([params.vel_i_xy, params.vel_i_z]), 1e-9)
@@ -383,7 +403,7 @@ class Stepper:
             vel_int = state.vel_int
         _physics(state.pos_ned, state.vel_ned, state.acc_ned, state.yaw_rad, state.on_ground, state.energy_used_wh,
                  vel_int, self.sp_pos, self.has_pos, self.ff, self.has_vel, self.any_vel, self.descend, self.yaw_sp,
-                 self.has_yaw, self.motors, self.lim, self.on_lim, np.ascontiguousarray(winds, dtype=float), self.par,
+                 self.has_yaw, self.motors, self.lim, self.on_lim, self.land, np.ascontiguousarray(winds, dtype=float), self.par,
                  self.integrate, self.dt)
         return state
 

@@ -315,3 +315,23 @@ def test_a_vehicle_climbs_at_the_rate_its_parameters_say(autopilot: str, param: 
     r = h.send("param_set", target_system=1, target_component=1, param_id=param.encode(), param_value=value, param_type=9)
     assert r and r[0].param_value == pytest.approx(value)
     assert _climb_rate(h, 30.0) == pytest.approx(rate, abs=0.05)
+
+
+def test_each_vehicle_lands_by_its_own_parameters() -> None:
+    """PX4: MPC_LAND_SPEED below MPC_LAND_ALT2, the descent limit above MPC_LAND_ALT1;
+    ArduCopter (4.7 and 4.6 names alike): LAND_SPEED [cm/s] below LAND_ALT_LOW [cm]; a vehicle
+    whose parameters say something impossible lands by the airframe's profile; a PARAM_SET is
+    taken at the next tick."""
+    cfgs = [VehicleConfig(sysid=1, autopilot="px4"), VehicleConfig(sysid=2, autopilot="ardupilot"),
+            VehicleConfig(sysid=3, autopilot="ardupilot-4.6", params={"LAND_SPEED": 30.0}),
+            VehicleConfig(sysid=4, autopilot="px4", params={"MPC_LAND_ALT2": 20.0})]  # above ALT1: unusable
+    fleet = Fleet(FleetConfig(cfgs))
+    fleet.advance(0.1)
+    assert fleet.land is not None
+    assert fleet.land.tolist() == [[0.7, 5.0, 10.0], [0.5, 10.0, 10.0], [0.3, 10.0, 10.0], [0.7, 5.0, 10.0]]
+    gcs, veh = Codec(255, 190), Codec(1, 1)
+    for msg in veh.decode(gcs.encode(("param_set", {"target_system": 1, "target_component": 1, "param_id": b"MPC_LAND_SPEED",
+                                                    "param_value": 0.4, "param_type": 9}))):
+        fleet.handle(0, msg, 0.1)
+    fleet.advance(0.2)
+    assert fleet.land[0].tolist() == pytest.approx([0.4, 5.0, 10.0])  # PARAM_SET carries a float32

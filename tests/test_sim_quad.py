@@ -102,6 +102,39 @@ def test_a_steady_wind_is_held_by_the_integral_without_knowing_it() -> None:
     assert off == pytest.approx(10.0 * p0.drag_per_s / (p0.vel_p * p0.pos_p), rel=0.1)
 
 
+@pytest.mark.parametrize("profile", ["px4", "ardupilot"])
+def test_a_landing_descends_fast_high_up_and_slowly_close_to_the_ground(profile: str) -> None:
+    """PX4's land task: the descent limit (1.5 m/s) above MPC_LAND_ALT1 (10 m), MPC_LAND_SPEED
+    (0.7 m/s) below MPC_LAND_ALT2 (5 m), a linear blend between. ArduCopter's LAND: the descent
+    limit above LAND_ALT_LOW (10 m), LAND_SPEED (0.5 m/s) below it. From 40 m, a landing at the
+    slow speed all the way took 57 s; this one about 29 s (PX4)."""
+    p = QuadParams()
+    land = None if profile == "px4" else np.array([[0.5, 10.0, 10.0]])
+    s = FleetState.on_the_ground(1)
+    s.pos_ned[0] = (0, 0, -40)
+    s.on_ground[:] = False
+    sp = Setpoints.hold(1)
+    sp.descend[:] = True
+    on = np.ones(1, dtype=bool)
+    speed_at: dict[float, float] = {}
+    t = 0.0
+    while not s.on_ground[0] and t < 120:
+        step(s, sp, p, DT, on, land=land)
+        t += DT
+        height = -float(s.pos_ned[0, 2])
+        for mark in (30.0, 12.0, 7.5, 3.0):
+            if mark not in speed_at and height <= mark:
+                speed_at[mark] = float(s.vel_ned[0, 2])
+    assert speed_at[30.0] == pytest.approx(1.5, abs=0.02) and speed_at[12.0] == pytest.approx(1.5, abs=0.02)
+    if profile == "px4":
+        assert speed_at[7.5] == pytest.approx(1.1, abs=0.1)  # halfway through the blend
+        assert speed_at[3.0] == pytest.approx(0.7, abs=0.02)
+        assert 25.0 < t < 33.0
+    else:
+        assert speed_at[7.5] == pytest.approx(0.5, abs=0.02) and speed_at[3.0] == pytest.approx(0.5, abs=0.02)
+        assert 33.0 < t < 42.0
+
+
 def test_battery_drains_only_with_motors_on() -> None:
     h, *_ = fly((0, 0, -10), 60.0)
     s = FleetState.on_the_ground(1)
@@ -165,7 +198,10 @@ def test_the_compiled_physics_is_the_python_physics_bit_for_bit() -> None:
         states = []
         for fn in (compiled, python):
             s, sp, motors, limits = _random_fleet(seed)
-            stepper = quad.Stepper(sp, QuadParams(), DT, motors, limits)
+            r = np.random.default_rng(seed + 1000)
+            below = r.uniform(0, 8, len(motors))
+            land = np.column_stack([r.uniform(0.3, 1.0, len(motors)), below, below + r.uniform(0, 8, len(motors))])
+            stepper = quad.Stepper(sp, QuadParams(), DT, motors, limits, land if seed % 3 == 1 else None)
             winds = np.random.default_rng(seed).uniform(-6, 6, (5, 3))
             quad._physics = fn
             try:

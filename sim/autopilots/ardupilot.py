@@ -50,7 +50,8 @@ PARAMS: dict[str, float] = {
     "WP_SPD": 10.0,  # m/s (4.6: WPNAV_SPEED 1000 cm/s)
     "WP_SPD_UP": 2.5,
     "WP_SPD_DN": 1.5,
-    "LAND_SPEED": 50.0,  # cm/s
+    "LAND_SPEED": 50.0,  # cm/s, below LAND_ALT_LOW
+    "LAND_ALT_LOW": 1000.0,  # cm; above it LAND mode descends at WP_SPD_DN (LAND_SPEED_HIGH 0)
     "FENCE_ENABLE": 1.0,
     "FENCE_RADIUS": 2000.0,
     "FENCE_ALT_MAX": 500.0,
@@ -119,6 +120,7 @@ class ArduPilot(Autopilot):
         return self.params.get("FENCE_ENABLE", 1.0) != 0
 
     speed_params = (("WP_SPD", 1.0), ("WP_SPD_UP", 1.0), ("WP_SPD_DN", 1.0))
+    land_params = (("LAND_SPEED", 0.01), ("LAND_ALT_LOW", 0.01), ("LAND_ALT_LOW", 0.01))
 
     def fence_limits(self) -> tuple[float, float]:
         return self.params["FENCE_RADIUS"], self.params["FENCE_ALT_MAX"]

@@ -248,6 +248,24 @@ class Autopilot:
             out.append(v * factor)
         return (out[0], out[1], out[2]) if len(out) == 3 else None
 
+    land_params: ClassVar[tuple[tuple[str, float], ...]] = ()
+    """The parameters of a landing's descent, each with its factor to m/s or m: the slow speed
+    close to the ground, the height below which it applies, the height above which the
+    landing descends at the descent limit."""
+
+    def land_profile(self) -> tuple[float, float, float] | None:
+        """(slow speed [m/s], below [m], fast above [m]) from the parameters; None when one is
+        missing or out of order (the airframe's own profile applies)."""
+        out = []
+        for name, factor in self.land_params:
+            v = self.params.get(name)
+            if v is None or not _finite(v) or v * factor < 0:
+                return None
+            out.append(v * factor)
+        if len(out) != 3 or not out[0] > 0 or out[1] > out[2]:
+            return None
+        return (out[0], out[1], out[2])
+
     def fence_limits(self) -> tuple[float, float]:
         """(radius from home, ceiling) [m]; 0 means no limit."""
         raise NotImplementedError

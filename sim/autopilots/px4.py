@@ -60,6 +60,8 @@ PARAMS: dict[str, float] = {
     "MPC_Z_VEL_MAX_DN": 1.5,
     "MPC_TILTMAX_AIR": 35.0,
     "MPC_LAND_SPEED": 0.7,
+    "MPC_LAND_ALT1": 10.0,  # above: the landing descends at MPC_Z_VEL_MAX_DN; down to ALT2 a blend
+    "MPC_LAND_ALT2": 5.0,  # below: MPC_LAND_SPEED
     "GF_MAX_HOR_DIST": 2000.0,
     "GF_MAX_VER_DIST": 500.0,
     "MAV_SYS_ID": 1.0,
@@ -133,6 +135,7 @@ class PX4(Autopilot):
         return ((custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF)
 
     speed_params = (("MPC_XY_VEL_MAX", 1.0), ("MPC_Z_VEL_MAX_UP", 1.0), ("MPC_Z_VEL_MAX_DN", 1.0))
+    land_params = (("MPC_LAND_SPEED", 1.0), ("MPC_LAND_ALT2", 1.0), ("MPC_LAND_ALT1", 1.0))
 
     def fence_limits(self) -> tuple[float, float]:
         return self.params["GF_MAX_HOR_DIST"], self.params["GF_MAX_VER_DIST"]
