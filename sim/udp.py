@@ -10,10 +10,11 @@ newer ones.
 
 All the sockets of one event loop share a reading budget per pass of the loop
 (:data:`READ_BUDGET_S`): once their reading (and the handling of what they read) has taken that
-long in this pass, the rest waits for the next one. epoll reports them again at once (level-triggered), so
-nothing is lost or reordered, and the timers due in this pass (a set-point stream's tick) run
-after at most the budget's worth of reading instead of after every socket's batch: at 250
-vehicles one pass could hold 250 x 16 datagrams, about 0.15 s, and the stream missed its ticks.
+long in this pass, each further socket reads one datagram and the rest waits for the next pass.
+epoll reports them again at once (level-triggered), so nothing is lost or reordered, and the
+timers due in this pass (a set-point stream's tick) run after the budget's worth of reading and
+a datagram per socket instead of after every socket's batch: at 250 vehicles one pass could hold
+250 x 16 datagrams, about 0.15 s, and the stream missed its ticks.
 
 Used by the simulator's vehicles and by the ground station's UDP links (the ground station
 imports it from here: it is transport, not simulation).
@@ -119,8 +120,9 @@ class UdpSocket:
         budget, loop = self._budget, self._loop
         if budget is None or loop is None:
             return
-        if budget.left_s <= 0.0:  # this pass has read enough: the next one reads on
-            return
+        # once this pass has read its budget, each further socket reads one datagram: every socket
+        # moves on in every pass (the loop reports them in the same order each time, so a budget
+        # that stopped them altogether starved the last ones, a radio's, on a loaded machine)
         budget.spend(loop)
         t0 = time.perf_counter()
         try:

@@ -266,9 +266,9 @@ async def test_a_batch_packs_frames_for_one_peer_into_few_datagrams() -> None:
 
 async def test_one_pass_of_the_event_loop_reads_for_at_most_the_budget_and_loses_nothing() -> None:
     """Four sockets with 16 datagrams each waiting, 2 ms of handling per datagram: a timer due
-    now runs after a few datagrams (the pass's reading budget, 5 ms), not after all 64 (about
-    0.13 s: a set-point tick kept waiting behind a burst of telemetry); every datagram is read
-    later, in order."""
+    now runs after a few datagrams (the pass's reading budget, 5 ms, then one per further
+    socket), not after all 64 (about 0.13 s: a set-point tick kept waiting behind a burst of
+    telemetry); every socket reads in every pass; every datagram is read later, in order."""
     import socket
     import time
 
@@ -296,7 +296,8 @@ async def test_one_pass_of_the_event_loop_reads_for_at_most_the_budget_and_loses
         end = time.monotonic() + 10.0
         while len(handled) < 64 and time.monotonic() < end:
             await asyncio.sleep(0.01)
-        assert before_timer and before_timer[0] <= READ_BUDGET_S / 0.002 + 2, before_timer
+        assert before_timer and before_timer[0] <= READ_BUDGET_S / 0.002 + 1 + 3, before_timer
+        assert {k for k, _ in handled[: before_timer[0]]} == {0, 1, 2, 3}  # none waits a whole pass
         assert len(handled) == 64
         for k in range(4):
             assert [d for kk, d in handled if kk == k] == [bytes([j]) for j in range(16)]
