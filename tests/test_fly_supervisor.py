@@ -256,3 +256,31 @@ async def test_the_engine_and_j_opt_are_prepared_off_the_event_loop(tmp_path: Pa
     assert took > 0.5  # it did real work (a fresh cache)
     gaps = [b - a for a, b in zip(sends, sends[1:])]
     assert len(sends) >= 8 * took and max(gaps) < 0.35, (took, max(gaps))  # 10 Hz went on
+
+
+async def test_the_iterations_start_before_j_opt_is_known(tmp_path: Path, monkeypatch) -> None:
+    """J_opt only says how far J is from its bound: the first iterations run without it (their
+    progress has no J/J_opt) instead of keeping the vehicles hovering while it is computed
+    (here 1.5 wall s, 37 mission s at 25x); it shows once known, and the summary has its own."""
+    import mbc_gcs.flight.loop as loop_mod
+
+    real = loop_mod.j_opt_beside
+
+    async def slow_j_opt(grid: object, n: int) -> float:
+        await asyncio.sleep(1.5)
+        return await real(grid, n)
+
+    monkeypatch.setattr(loop_mod, "j_opt_beside", slow_j_opt)
+    ratios: list[object] = []
+
+    def progress(it: int, total: int, info: dict[str, object]) -> None:
+        ratios.append(info["j_ratio"])
+
+    m = load_mission(_mission(tmp_path, 60))
+    summary, run = await fly(m, FlightOptions(dry_run=True, speedup=25, logs=tmp_path / "logs", progress=progress))
+    assert summary["iterations"] == 60 and summary["landed_all"]
+    assert ratios[0] is None and isinstance(ratios[-1], float) and ratios[-1] > 1.0
+    start = next(e["t"] for e in summary["events"] if e["event"] == "mbc_start")
+    first = next(json.loads(x)["t"] for x in (run / "iterations.jsonl").read_text().splitlines() if '"iteration"' in x)
+    assert first - start < 10.0, (start, first)  # not the 37 s J_opt took
+    assert summary["j_opt"] > 0 and summary["j_ratio"] >= 1.0

@@ -7,7 +7,10 @@ position (mission ENU, from the telemetry cache), runs one engine step
 iterations.jsonl. It ends at the iteration count, on a stop request, or when no vehicle is left
 in the MBC set (every one taken by an operator: an operator stop; otherwise an abort). The engine
 (in a worker thread) and J_opt (in a worker process, :func:`j_opt_beside`) are prepared from
-bring-up on (:meth:`prepare`).
+bring-up on (:meth:`prepare`). The iterations start as soon as the engine is built: J_opt only
+says how far J is from its bound (the progress line, the live view; the summary computes its
+own), and waiting for it kept the vehicles hovering for a second of wall time (35 mission s in
+a 50x dry run).
 """
 
 from __future__ import annotations
@@ -97,9 +100,10 @@ class MbcLoop:
         self.total = ctx.opts.iterations or ctx.mission.controller.iterations
         self.iteration = 0
         self.started = asyncio.Event()
-        """Set when the first iteration starts (the engine and J_opt ready, the start record written)."""
+        """Set when the first iteration starts (the engine ready, the start record written)."""
         self.j_now: float | None = None
         self.j_opt_n: float | None = None
+        """J_opt for the vehicles that fly, once it is known (None before: the first iterations)."""
         self.min_sep_m: float | None = None
         self.commanded: dict[int, np.ndarray] = {}
         self.lag = LagDetector(len(fleet.ids))
@@ -107,6 +111,8 @@ class MbcLoop:
         self.js: list[float] = []
         self.engine: Engine | None = None
         self._prepared: asyncio.Future[tuple[Engine, float]] | None = None
+        self._engine_ready: asyncio.Future[Engine] | None = None
+        self._j_opt_task: asyncio.Task[None] | None = None
         self.links = links
         self.mode = ctx.opts.mode or ctx.mission.controller.mode
         self.bcast = GroundBroadcast(ctx, flog, links) if self.mode == "broadcast" else None
@@ -144,6 +150,7 @@ class MbcLoop:
     def start_preparing(self) -> None:
         """Build the engine (a worker thread) and J_opt (a worker process), beside the bring-up."""
         if self._prepared is None:
+            self._engine_ready = asyncio.ensure_future(asyncio.to_thread(self._build))
             self._prepared = asyncio.ensure_future(self._compute(len(self.fleet.ids)))
 
     async def prepare(self, n_active: int) -> tuple[Engine, float]:
@@ -158,20 +165,34 @@ class MbcLoop:
             jo = await j_opt_beside(engine.grid, n_active)
         return engine, jo
 
-    async def _compute(self, n: int) -> tuple[Engine, float]:
-        def build() -> Engine:
-            engine = Engine(self.m, iterations=self.total)
-            engine.grid.warm()
-            return engine
+    def _build(self) -> Engine:
+        engine = Engine(self.m, iterations=self.total)
+        engine.grid.warm()
+        return engine
 
-        engine = await asyncio.to_thread(build)
+    async def _compute(self, n: int) -> tuple[Engine, float]:
+        assert self._engine_ready is not None
+        engine = await asyncio.shield(self._engine_ready)
         return engine, await j_opt_beside(engine.grid, n)
+
+    async def _j_opt_later(self, n_active: int) -> None:
+        """J_opt for ``n_active`` vehicles into :attr:`j_opt_n` when it is ready (meanwhile the
+        progress shows J alone); a J_opt that fails is said and left unknown."""
+        try:
+            _, self.j_opt_n = await self.prepare(n_active)
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:  # noqa: BLE001 (a worker process that died: the flight goes on)
+            self.ctx.say(f"J_opt could not be computed ({e}): the progress shows J alone")
 
     async def run(self, flying: list[int]) -> dict[str, Any]:
         """Fly the MBC iterations with the vehicles in ``flying``; returns :meth:`result`."""
         fleet, ids = self.fleet, self.fleet.ids
         fleet.active[:] = [aid in flying for aid in ids]
-        engine, self.j_opt_n = await self.prepare(int(fleet.active.sum()))
+        self.start_preparing()
+        assert self._engine_ready is not None
+        engine = await asyncio.shield(self._engine_ready)  # J_opt follows during the first iterations
+        self._j_opt_task = asyncio.ensure_future(self._j_opt_later(int(fleet.active.sum())))
         speed = self.ctx.speed
         if speed is not None:
             engine.use_limits(speed.limits)
@@ -275,6 +296,8 @@ class MbcLoop:
             self.flog.record({"iteration": it, "t": round(self.clock.now(), 3), "measured_enu": pos.tolist(),
                               "commanded_enu": r.targets.tolist(), "j": r.j, "j_alt": r.j_alt, "sigma": r.sigma.tolist(),
                               "a": r.a, "c": r.c, "active": [ids[k] for k in np.flatnonzero(stepped)], "events": r.events})
+            if it + 1 == iters:  # a flight shorter than J_opt's computation: its last report has it
+                await self._j_opt_known(watchdog, period)
             if self.opts.progress:
                 ratio = r.j_total / self.j_opt_n if self.j_opt_n else None
                 ret = self.opts.progress(it + 1, iters, {"j": r.j_total, "j_ratio": ratio, "active": int(stepped.sum())})
@@ -283,6 +306,14 @@ class MbcLoop:
             t_next += period
             await self._until(t_next)
         self._count_downlink()
+
+    async def _j_opt_known(self, watchdog: Any, period: float) -> None:
+        """Wait (beating the watchdog every ``period``, the vehicles holding their last targets)
+        until J_opt is known, or a stop."""
+        task, stop = self._j_opt_task, self.outcome.stop
+        while task is not None and not task.done() and not stop.is_set():
+            watchdog.beat(self.clock.now())
+            await asyncio.wait({task}, timeout=period / self.clock.speedup)
 
     async def _until(self, t: float) -> None:
         """Wait until the flight's clock reads ``t`` (or a stop). A dry run's clock stands still
@@ -325,9 +356,23 @@ class MbcLoop:
                 "mode": self.mode, "downlink": list(self.downlink),
                 "broadcast": None if self.bcast is None else self.bcast}
 
+    async def aclose(self) -> None:
+        """:meth:`cancel`, then wait until the cancelled work has unwound (the J_opt process
+        killed and reaped)."""
+        self.cancel()
+        pending = [t for t in (self._j_opt_task, self._prepared) if t is not None]
+        await asyncio.gather(*pending, return_exceptions=True)
+
     def cancel(self) -> None:
         """Stop waiting for the preparation (the engine's thread finishes on its own; the J_opt
         process is killed when the cancelled task unwinds)."""
+        if self._j_opt_task is not None and not self._j_opt_task.done():
+            self._j_opt_task.cancel()
+        if self._engine_ready is not None:
+            if not self._engine_ready.done():
+                self._engine_ready.cancel()
+            elif not self._engine_ready.cancelled():
+                self._engine_ready.exception()  # retrieved (run() may never have awaited it)
         if self._prepared is None:
             return
         if self._prepared.done():

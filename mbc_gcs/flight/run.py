@@ -170,7 +170,7 @@ class Flight:
         if self.web is not None:
             await self.web.stop()
             self.web = None
-        self.loop.cancel()
+        await self.loop.aclose()
         for t in self._tasks:
             t.cancel()
         for t in self._tasks:
