@@ -22,7 +22,9 @@ CPU of the ground-station process (all threads) as a fraction of one core, resid
 vehicle (after connecting minus before), the receiver-side gaps between set-points (p50, p99,
 max), p99 jitter (|gap - 100 ms|, mbc only: MAVSDK's mixed 10 + 20 Hz stream has no single
 period), and deadlines met: a deadline is missed for every 100 ms a vehicle goes without a new
-set-point beyond a 50 ms grace (a gap of 150 ms or less misses none). "Vehicles one core holds at
+set-point beyond a 50 ms grace (a gap of 150 ms or less misses none). The ``wire_`` figures take
+the same from the kernel's receive time stamp of each set-point's datagram (SO_TIMESTAMPNS): when
+it reached the vehicle's socket, whether or not the busy simulator read it at once. "Vehicles one core holds at
 10 Hz" is N / CPU fraction, an extrapolation from this run.
 
     python bench/streaming.py [--vehicles 100] [--seconds 20] [--backends mbc,mavsdk] [--name streaming]
@@ -58,10 +60,58 @@ def _rss_mb() -> float:
 
 
 # -- the simulator process -----------------------------------------------------------------------
+def _kernel_timestamps() -> dict[str, float | None]:
+    """Make the simulator's UDP sockets read with the kernel's receive time stamp
+    (SO_TIMESTAMPNS, the wall clock): the time a set-point arrived, however late the busy
+    simulator reads it. Returns where the stamp of the datagram being handled is kept."""
+    import socket
+    import struct
+
+    from sim.udp import UdpSocket
+
+    so_timestampns = getattr(socket, "SO_TIMESTAMPNS", 35)
+    rx: dict[str, float | None] = {"t": None}
+    plain_open = UdpSocket.open
+
+    def open_stamped(self: Any, host: str, port: int) -> int:
+        bound = plain_open(self, host, port)
+        self.sock.setsockopt(socket.SOL_SOCKET, so_timestampns, 1)
+        return bound
+
+    def read(self: Any, stop_at: float = float("inf")) -> None:
+        sock = self.sock
+        for _ in range(self.batch):
+            if sock is None or sock is not self.sock:
+                return
+            try:
+                data, anc, _flags, addr = sock.recvmsg(65535, 64)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                continue
+            rx["t"] = None
+            for level, kind, cdata in anc:
+                if level == socket.SOL_SOCKET and kind == so_timestampns and len(cdata) >= 16:
+                    sec, nsec = struct.unpack("qq", cdata[:16])
+                    rx["t"] = sec + nsec * 1e-9
+            self.on_datagram(data, addr)
+            if time.perf_counter() >= stop_at:
+                return
+
+    UdpSocket.open = open_stamped  # type: ignore[method-assign]
+    if hasattr(UdpSocket, "_read"):  # (a tree before the per-pass budget read in _readable itself)
+        UdpSocket._read = read  # type: ignore[method-assign]
+    else:  # pragma: no cover - older trees, for side-by-side runs
+        UdpSocket._readable = read  # type: ignore[method-assign]
+    return rx
+
+
 def sim_process(n: int, ports_q: Any, cmd_q: Any, out_q: Any) -> None:
     from sim.autopilots import VehicleConfig
     from sim.fleet import FleetConfig
     from sim.server import FleetServer
+
+    rx = _kernel_timestamps()
 
     async def main() -> None:
         cfgs = [VehicleConfig(sysid=i + 1, autopilot="px4", ekf_delay_s=0.0,
@@ -69,11 +119,15 @@ def sim_process(n: int, ports_q: Any, cmd_q: Any, out_q: Any) -> None:
                 for i in range(n)]
         srv = FleetServer(FleetConfig(cfgs), layout="udp-server", speedup=1.0)
         arrivals: list[list[float]] = [[] for _ in range(n)]
+        wire: list[list[float]] = [[] for _ in range(n)]
         handle = srv.fleet.handle
+        mono_minus_real = time.monotonic() - time.time()
 
         def timed(i: int, msg: Any, now: float) -> Any:
             if msg.get_msgId() == 84:  # SET_POSITION_TARGET_LOCAL_NED
                 arrivals[i].append(time.monotonic())
+                if rx["t"] is not None:  # when the kernel took the datagram, on the monotonic clock
+                    wire[i].append(rx["t"] + mono_minus_real)
             elif msg.get_msgId() == 76 and msg.command == 511:  # keep the stream set fixed for both
                 return []
             return handle(i, msg, now)
@@ -93,7 +147,7 @@ def sim_process(n: int, ports_q: Any, cmd_q: Any, out_q: Any) -> None:
                 if cmd == "mark":
                     marks.append((time.monotonic(), sum(srv.sent)))
         await srv.stop()
-        out_q.put({"arrivals": arrivals, "marks": marks})
+        out_q.put({"arrivals": arrivals, "wire": wire, "marks": marks})
 
     asyncio.run(main())
 
@@ -214,11 +268,14 @@ def gcs_mavsdk(ports: list[int], seconds: float, out_q: Any) -> None:
 
 
 # -- analysis ------------------------------------------------------------------------------------
-def analyse(res: dict[str, Any], arrivals: list[list[float]], n: int) -> dict[str, Any]:
+def analyse(res: dict[str, Any], arrivals: list[list[float]], n: int, wire: list[list[float]] | None = None) -> dict[str, Any]:
     w0, w1 = res["window"]
     wall = w1 - w0
     d = deadlines(arrivals, (w0, w1), PERIOD_S)
     gaps = d.pop("gaps")
+    # on the wire: when the simulator's kernel received each set-point (the simulator's own
+    # lateness in reading it, at 250 vehicles a busy core's, left out)
+    dw = deadlines(wire, (w0, w1), PERIOD_S) if wire and any(wire) else None
     cpu_frac = res["cpu_s"] / wall
     out = {
         "backend": res["backend"], "vehicles": n, "connected": res["connected"], "discovery_s": round(res["discovery_s"], 2),
@@ -228,6 +285,8 @@ def analyse(res: dict[str, Any], arrivals: list[list[float]], n: int) -> dict[st
         **{k: d[k] for k in ("setpoints_per_vehicle_s", "gap_p50_ms", "gap_p99_ms", "gap_max_ms", "deadlines_met_pct")},
         "vehicles_per_core_at_10hz": int(n / cpu_frac) if cpu_frac > 0 else None,
     }
+    if dw is not None:
+        out.update({f"wire_{k}": dw[k] for k in ("gap_p99_ms", "gap_max_ms", "deadlines_met_pct")})
     if res["backend"] == "mbc":  # a single 10 Hz stream (MAVSDK adds its own 20 Hz re-sends)
         out["jitter_p99_ms"] = round(float(np.percentile(np.abs(gaps - PERIOD_S), 99)) * 1e3, 2)
     # sender side: when the API call returned (mbc: the datagram was handed to the kernel)
@@ -265,7 +324,7 @@ def main() -> None:
         cmd_q.put("stop")
         sim_out = out_q.get(timeout=120)
         sim.join(30)
-        rows.append(analyse(res, sim_out["arrivals"], args.vehicles))
+        rows.append(analyse(res, sim_out["arrivals"], args.vehicles, sim_out.get("wire")))
         print(f"{backend}: {rows[-1]}", flush=True)
     print(write(args.name, {"period_s": PERIOD_S, "vehicle_streams_hz": STREAMS_HZ, "runs": rows}))
 
