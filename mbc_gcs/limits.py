@@ -164,12 +164,19 @@ class StepCaps:
         return {"norm_m": self.norm_m, "horizontal_m": self.horizontal_m, "up_m": self.up_m, "down_m": self.down_m}
 
     def outside(self, d: FloatArray, tol: float = 1e-9) -> NDArray[np.bool_]:
-        """Which steps (rows of ``d``, 2 or 3 columns) break a cap by more than ``tol``."""
-        r2 = np.sum(d[:, :2] * d[:, :2], axis=1)
-        n2 = r2 + (d[:, 2] * d[:, 2] if d.shape[1] > 2 else 0.0)
-        out: NDArray[np.bool_] = (n2 > (self.norm_m + tol) ** 2) | (r2 > (self.horizontal_m + tol) ** 2)
+        """Which steps (rows of ``d``, 2 or 3 columns) break a cap by more than ``tol``.
+
+        (Written out column by column: called three times per engine step, numpy's per-call
+        cost was most of it.)"""
+        x, y = d[:, 0], d[:, 1]
+        r2 = x * x + y * y
+        out: NDArray[np.bool_]
         if d.shape[1] > 2:
-            out |= (d[:, 2] > self.up_m + tol) | (d[:, 2] < -self.down_m - tol)
+            z = d[:, 2]
+            out = ((r2 + z * z > (self.norm_m + tol) ** 2) | (r2 > (self.horizontal_m + tol) ** 2)
+                   | (z > self.up_m + tol) | (z < -self.down_m - tol))
+        else:
+            out = (r2 > (self.norm_m + tol) ** 2) | (r2 > (self.horizontal_m + tol) ** 2)
         return out
 
     def project(self, d: FloatArray) -> FloatArray:

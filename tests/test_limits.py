@@ -55,6 +55,27 @@ def test_projection_is_the_nearest_step_inside_the_caps(caps: StepCaps) -> None:
     assert np.all(cos > 1 - 1e-9)
 
 
+def test_a_step_is_outside_when_it_breaks_any_cap_row_by_row() -> None:
+    """``outside`` against the caps written out per row in plain floats, in 2D and 3D, with and
+    without a tolerance, on random steps and on steps exactly at a cap."""
+    caps = StepCaps(5.0, 4.0, 3.0, 1.5)
+    rng = np.random.default_rng(11)
+    for cols in (2, 3):
+        d = rng.normal(0.0, 3.0, (3000, cols))
+        d[:4, :] = 0.0
+        d[0, 0], d[1, 1] = 4.0, -4.0  # at the horizontal cap
+        if cols == 3:
+            d[2, 2], d[3, 2] = 3.0, -1.5  # at the vertical caps
+        for tol in (0.0, 1e-9):
+            got = caps.outside(d, tol=tol)
+            for row, bad in zip(d, got):
+                r2 = float(row[0]) ** 2 + float(row[1]) ** 2
+                z = float(row[2]) if cols == 3 else 0.0
+                want = (r2 + z * z > (5.0 + tol) ** 2 or r2 > (4.0 + tol) ** 2 or z > 3.0 + tol or z < -1.5 - tol)
+                assert bool(bad) == want, (row, tol)
+            assert not got[:4].any()
+
+
 def test_only_the_norm_binding_scales_as_before() -> None:
     caps = StepCaps(5.0, 12.0, 30.0, 30.0)
     d = np.array([[30.0, 40.0, 0.0], [0.0, 6.0, 8.0], [1.0, 1.0, 1.0]])
