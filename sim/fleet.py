@@ -109,7 +109,7 @@ class Fleet:
                     append((i, spec))
                 for spec in ap.telemetry(tick, skip_local_position=i in bulk):
                     append((i, spec))
-            self._read_speed_limits()
+            self._read_limits()
             if self.cfg.perfect:
                 for _ in range(self._steps_per_tick):
                     perfect_step(self.state, self.sp, self.motors)
@@ -121,23 +121,18 @@ class Fleet:
             self._next_tick = tick + self._steps_per_tick * dt
         return out
 
-    def _read_speed_limits(self) -> None:
-        """Each vehicle flies the speed limits its parameters say (re-read after a PARAM_SET)."""
+    def _read_limits(self) -> None:
+        """Each vehicle flies the speed limits and lands by the profile its parameters say
+        (re-read after a PARAM_SET)."""
         version = sum(ap.params_version for ap in self.autopilots)
         if version == self._limits_version:
             return
         self._limits_version = version
         q = self.cfg.quad
-        profiles = [ap.land_profile() for ap in self.autopilots]
-        land = (q.land_speed_m_s, q.land_alt_slow_m, q.land_alt_fast_m)
-        self.land = (None if all(p is None for p in profiles)
-                     else np.array([p if p is not None else land for p in profiles], dtype=float))
-        own = [ap.speed_limits() for ap in self.autopilots]
-        if all(lim is None for lim in own):
-            self.speed_limits = None
-            return
-        base = (q.max_speed_xy_m_s, q.max_speed_up_m_s, q.max_speed_down_m_s)
-        self.speed_limits = np.array([lim if lim is not None else base for lim in own], dtype=float)
+        self.land = _per_vehicle([ap.land_profile() for ap in self.autopilots],
+                                 (q.land_speed_m_s, q.land_alt_slow_m, q.land_alt_fast_m))
+        self.speed_limits = _per_vehicle([ap.speed_limits() for ap in self.autopilots],
+                                         (q.max_speed_xy_m_s, q.max_speed_up_m_s, q.max_speed_down_m_s))
 
     def _bulk_local_position(self, tick: float, out: list[tuple[int, MessageSpec]]) -> set[int]:
         """LOCAL_POSITION_NED for every vehicle that streams it at the control rate, packed from
@@ -171,3 +166,11 @@ class Fleet:
     def handle(self, index: int, msg: Any, now: float) -> list[MessageSpec]:
         """Deliver a received message to vehicle ``index``."""
         return self.autopilots[index].handle(msg, now)
+
+
+def _per_vehicle(own: list[tuple[float, float, float] | None], airframe: tuple[float, float, float]) -> np.ndarray | None:
+    """A row per vehicle: its own values, or the airframe's where it has none; None when no
+    vehicle has its own (the physics then uses the airframe's for all)."""
+    if all(v is None for v in own):
+        return None
+    return np.array([v if v is not None else airframe for v in own], dtype=float)

@@ -240,13 +240,10 @@ class Autopilot:
     def speed_limits(self) -> tuple[float, float, float] | None:
         """(horizontal, climb, descent) [m/s] from the parameters; None when one is missing or
         not positive (the airframe's own limits apply)."""
-        out = []
-        for name, factor in self.speed_params:
-            v = self.params.get(name)
-            if v is None or not v * factor > 0 or not _finite(v):
-                return None
-            out.append(v * factor)
-        return (out[0], out[1], out[2]) if len(out) == 3 else None
+        out = self._scaled_params(self.speed_params)
+        if out is None or not all(v > 0 for v in out):
+            return None
+        return out
 
     land_params: ClassVar[tuple[tuple[str, float], ...]] = ()
     """The parameters of a landing's descent, each with its factor to m/s or m: the slow speed
@@ -256,15 +253,20 @@ class Autopilot:
     def land_profile(self) -> tuple[float, float, float] | None:
         """(slow speed [m/s], below [m], fast above [m]) from the parameters; None when one is
         missing or out of order (the airframe's own profile applies)."""
+        out = self._scaled_params(self.land_params)
+        if out is None or not out[0] > 0 or out[1] < 0 or out[1] > out[2]:
+            return None
+        return out
+
+    def _scaled_params(self, specs: tuple[tuple[str, float], ...]) -> tuple[float, float, float] | None:
+        """Three parameters, each times its factor; None unless there are three, all set and finite."""
         out = []
-        for name, factor in self.land_params:
+        for name, factor in specs:
             v = self.params.get(name)
-            if v is None or not _finite(v) or v * factor < 0:
+            if v is None or not _finite(v):
                 return None
             out.append(v * factor)
-        if len(out) != 3 or not out[0] > 0 or out[1] > out[2]:
-            return None
-        return (out[0], out[1], out[2])
+        return (out[0], out[1], out[2]) if len(out) == 3 else None
 
     def fence_limits(self) -> tuple[float, float]:
         """(radius from home, ceiling) [m]; 0 means no limit."""
