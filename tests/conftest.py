@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 
 from mbc_gcs.mission import Mission, parse_mission
 
@@ -108,6 +109,24 @@ def thesis_raw(n: int = 9, **controller: Any) -> dict[str, Any]:
         "altitude": {"policy": "target", "target_m": 200},
         "safety": {"geofence": {"min": [-10, -10, 0], "max": [210, 210, 205]}, "geofence_margin_m": 5},
     }
+
+
+def pair_mission(tmp_path: Path, name: str, ports: list[int], domain: dict[str, Any], controller: dict[str, Any],
+                 altitude: dict[str, Any]) -> Path:
+    """A mission file for two vehicles of :func:`start_sim_process` (on ``ports``), 5 m apart."""
+    raw = {
+        "fileversion": 1, "name": name,
+        "origin": {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0},
+        "domain": domain,
+        "agents": [{"id": 1, "start": [0, 0, 0], "url": f"udpout://127.0.0.1:{ports[0]}"},
+                   {"id": 2, "start": [5, 0, 0], "url": f"udpout://127.0.0.1:{ports[1]}"}],
+        "controller": controller,
+        "altitude": altitude,
+        "safety": {"min_separation_m": 3, "geofence_margin_m": 2},
+    }
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return path
 
 
 def make_mission(raw: dict[str, Any]) -> Mission:

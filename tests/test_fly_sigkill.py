@@ -11,8 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-import yaml
-from conftest import ROOT, start_sim_process
+from conftest import ROOT, pair_mission, start_sim_process
 from pymavlink import mavutil
 
 
@@ -21,18 +20,8 @@ def test_sigkill_vehicles_hold_then_land_and_the_log_is_readable(tmp_path: Path)
     gcs: subprocess.Popen[str] | None = None
     clients: list = []
     try:
-        raw = {
-            "fileversion": 1, "name": "killed",
-            "origin": {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0},
-            "domain": {"min": [-20, -20, 0], "max": [60, 60, 40]},
-            "agents": [{"id": 1, "start": [0, 0, 0], "url": f"udpout://127.0.0.1:{ports[0]}"},
-                       {"id": 2, "start": [5, 0, 0], "url": f"udpout://127.0.0.1:{ports[1]}"}],
-            "controller": {"iterations": 300, "grid_m": 2.0},
-            "altitude": {"target_m": 20},
-            "safety": {"min_separation_m": 3, "geofence_margin_m": 2},
-        }
-        mission = tmp_path / "m.yaml"
-        mission.write_text(yaml.safe_dump(raw))
+        mission = pair_mission(tmp_path, "killed", ports, {"min": [-20, -20, 0], "max": [60, 60, 40]},
+                               {"iterations": 300, "grid_m": 2.0}, {"target_m": 20})
         logs = tmp_path / "logs"
         gcs = subprocess.Popen([sys.executable, "-m", "mbc_gcs", "fly", str(mission), "--no-tui", "--logs", str(logs)],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)

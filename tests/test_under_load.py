@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from conftest import ROOT, start_sim_process
+from conftest import ROOT, pair_mission, start_sim_process
 
 from mbc_gcs import coverage
 from mbc_gcs.engine import Engine
@@ -69,18 +69,8 @@ async def test_a_slow_engine_step_does_not_stop_the_set_point_stream(tmp_path: P
     calls = _slow_third_step(monkeypatch)
     sim, ports = start_sim_process(2, "--speedup", "2")
     try:
-        raw = {
-            "fileversion": 1, "name": "slow-step",
-            "origin": {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0},
-            "domain": {"min": [-10, -10, 0], "max": [40, 40, 15]},
-            "agents": [{"id": 1, "start": [0, 0, 0], "url": f"udpout://127.0.0.1:{ports[0]}"},
-                       {"id": 2, "start": [5, 0, 0], "url": f"udpout://127.0.0.1:{ports[1]}"}],
-            "controller": {"iterations": 5, "grid_m": 1.0},
-            "altitude": {"policy": "target", "target_m": 8},
-            "safety": {"min_separation_m": 3, "geofence_margin_m": 2},
-        }
-        mission = tmp_path / "slow.yaml"
-        mission.write_text(yaml.safe_dump(raw))
+        mission = pair_mission(tmp_path, "slow-step", ports, {"min": [-10, -10, 0], "max": [40, 40, 15]},
+                               {"iterations": 5, "grid_m": 1.0}, {"policy": "target", "target_m": 8})
         summary, _ = await fly(load_mission(mission), FlightOptions(logs=tmp_path / "logs"))
     finally:
         sim.terminate()
