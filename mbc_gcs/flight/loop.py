@@ -260,7 +260,6 @@ class MbcLoop:
                 r = engine.step(pos, stepped)
             else:
                 r = await asyncio.to_thread(engine.step, pos, stepped)
-            now = self.clock.now()
             for k, aid in enumerate(ids):
                 if stepped[k] and active[k]:
                     # streamed until its agent takes over: a ramp from where it is to the target in
@@ -365,18 +364,12 @@ class MbcLoop:
 
     def cancel(self) -> None:
         """Stop waiting for the preparation (the engine's thread finishes on its own; the J_opt
-        process is killed when the cancelled task unwinds)."""
-        if self._j_opt_task is not None and not self._j_opt_task.done():
-            self._j_opt_task.cancel()
-        if self._engine_ready is not None:
-            if not self._engine_ready.done():
-                self._engine_ready.cancel()
-            elif not self._engine_ready.cancelled():
-                self._engine_ready.exception()  # retrieved (run() may never have awaited it)
-        if self._prepared is None:
-            return
-        if self._prepared.done():
-            if not self._prepared.cancelled():
-                self._prepared.exception()  # retrieved, so never reported as unretrieved
-        else:
-            self._prepared.cancel()
+        process is killed when the cancelled task unwinds). One that has ended has its outcome
+        retrieved, so that an error nobody awaited is never reported as unretrieved."""
+        for fut in (self._j_opt_task, self._engine_ready, self._prepared):
+            if fut is None:
+                continue
+            if not fut.done():
+                fut.cancel()
+            elif not fut.cancelled():
+                fut.exception()
