@@ -129,9 +129,10 @@ class Preflight:
             self.say(line)
         mode = self.opts.mode or self.m.controller.mode
         if mode == "broadcast" and lim != mission_lim:
+            slower = [axis for axis in AXES if getattr(lim, axis) < getattr(mission_lim, axis)]
             lower = [f"{axis} {getattr(lim, axis):g} m/s ({src[axis]}), below the mission's {getattr(mission_lim, axis):g} "
-                     f"({mission_src[axis]})" for axis in AXES if getattr(lim, axis) < getattr(mission_lim, axis)]
-            fix = ", ".join(f"{axis}: {getattr(lim, axis):g}" for axis in AXES if getattr(lim, axis) < getattr(mission_lim, axis))
+                     f"({mission_src[axis]})" for axis in slower]
+            fix = ", ".join(f"{axis}: {getattr(lim, axis):g}" for axis in slower)
             raise FlightError(["broadcast mode: the vehicles fly slower than the mission's speed limits, and every agent "
                                "steps by the mission's: " + "; ".join(lower),
                                f"set controller.speed_limits {{{fix}}} in the mission"])
