@@ -231,11 +231,11 @@ def _physics(pos: FloatArray, vel: FloatArray, acc: FloatArray, yaw: FloatArray,
     velocity bound of the set-point and of the flown velocity; ``land``: per vehicle the landing's
     slow descent speed, the height below which it applies and the height above which the landing
     descends at the descent limit (a blend between them); ``winds``: the wind at each
-    step, shape (steps, 3); ``par``: pos_p, vel_p, a_xy_max, max_acc_z, k, (unused), drag,
+    step, shape (steps, 3); ``par``: pos_p, vel_p, a_xy_max, max_acc_z, k, drag,
     vel_i_xy, vel_i_z, the integral's xy and z bounds, yaw_lim, hover_power.
     """
-    pos_p, vel_p, a_xy_max, acc_z_max, k, drag_k = par[0], par[1], par[2], par[3], par[4], par[6]
-    gi_xy, gi_z, vi_xy_max, vi_z_max, yaw_lim, hover_w = par[7], par[8], par[9], par[10], par[11], par[12]
+    pos_p, vel_p, a_xy_max, acc_z_max, k, drag_k = par[0], par[1], par[2], par[3], par[4], par[5]
+    gi_xy, gi_z, vi_xy_max, vi_z_max, yaw_lim, hover_w = par[6], par[7], par[8], par[9], par[10], par[11]
     two_pi = 2 * math.pi
     for i in range(pos.shape[0]):
         px, py, pz = pos[i, 0], pos[i, 1], pos[i, 2]
@@ -376,8 +376,8 @@ class Stepper:
         self.integrate = params.vel_i_xy > 0 or params.vel_i_z > 0
         vi_max = params.vel_i_max_m_s2 / np.maximum(np.array([params.vel_i_xy, params.vel_i_z]), 1e-9)
         k = min(1.0, dt / params.attitude_tau_s) if params.attitude_tau_s > 0 else 1.0
-        self.par = np.array([params.pos_p, params.vel_p, a_xy_max, params.max_acc_z_m_s2, k, params.land_speed_m_s,
-                             params.drag_per_s, params.vel_i_xy, params.vel_i_z, vi_max[0], vi_max[1],
+        self.par = np.array([params.pos_p, params.vel_p, a_xy_max, params.max_acc_z_m_s2, k, params.drag_per_s,
+                             params.vel_i_xy, params.vel_i_z, vi_max[0], vi_max[1],
                              math.radians(params.max_yaw_rate_deg_s), params.hover_power_w])
 
     def advance(self, state: FleetState, wind: FloatArray) -> FleetState:
