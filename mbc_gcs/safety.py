@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from .coverage import _compiled
 from .limits import StepCaps
 
 __all__ = ("SafetyFilter", "SafetyReport", "segment_box_hits", "swept_min_distance")
@@ -254,15 +255,18 @@ class SafetyFilter:
         members = np.unique(pairs)
         step = p - x
         q = p.copy()
-        groups = [members[label[members] == lab] for lab in np.unique(label[members])]
-        for group in groups:
-            q[group] = x[group] + step[group].mean(axis=0)
+        # each group's mean step, its members' steps summed in index order as
+        # step[group].mean(axis=0) sums them (np.bincount adds in the order it is given)
+        _, gid = np.unique(label[members], return_inverse=True)
+        size = np.bincount(gid)
+        mean = np.stack([np.bincount(gid, weights=step[members, d]) for d in range(step.shape[1])], axis=1) / size[:, None]
+        q[members] = x[members] + mean[gid]
         # a group whose mean step would carry one of them into an obstacle (or out of the fence)
         # keeps its own steps: the fallback then holds one of each broken pair
         solo = self.solo_violations(x, q) & ~self.solo_violations(x, p)
-        for group in groups:
-            if np.any(solo[group]):
-                q[group] = p[group]
+        if solo.any():
+            back = np.bincount(gid, weights=solo[members], minlength=len(size))[gid] > 0
+            q[members[back]] = p[members[back]]
         return q, pairs
 
     def _near(self, x: FloatArray, reach: float, near: _Near | None) -> tuple[NDArray[np.intp], FloatArray]:
@@ -331,26 +335,7 @@ class SafetyFilter:
         order = np.argsort(ends, kind="stable")
         of_pair = np.concatenate([np.arange(len(cand))] * 2)[order]
         start = np.searchsorted(ends[order], np.arange(n + 1))
-        while True:
-            bp = np.flatnonzero(broken)
-            if bp.size == 0:
-                return
-            bi, bj = ci[bp], cj[bp]
-            on_held = held[bi] | held[bj]
-            if np.any(on_held):
-                hold = np.unique(np.concatenate([bi[on_held], bj[on_held]]))
-                hold = hold[~held[hold]]
-            else:
-                count = np.bincount(np.concatenate([bi, bj]), minlength=n)
-                hold = np.array([n - 1 - int(np.argmax(count[::-1]))])
-            held[hold] = True
-            p[hold] = x[hold]
-            if hold.size == 1:
-                k = int(hold[0])
-                touched = of_pair[start[k] : start[k + 1]]
-            else:
-                touched = np.unique(np.concatenate([of_pair[start[k] : start[k + 1]] for k in hold]))
-            broken[touched] = swept_min_distance(x, p, cand[touched]) < floor[touched]
+        _hold_pairs(x, p, held, np.ascontiguousarray(ci), np.ascontiguousarray(cj), floor, broken, start, of_pair)
 
     # -- the check ---------------------------------------------------------------------------
     def violations(self, x: FloatArray, p: FloatArray) -> NDArray[np.bool_]:
@@ -449,3 +434,76 @@ def _pairs_within(p: FloatArray, r: float) -> NDArray[np.intp]:
         return np.stack([iu[keep], ju[keep]], axis=1)
     pairs: NDArray[np.intp] = cKDTree(p).query_pairs(r, output_type="ndarray").astype(np.intp)
     return pairs
+
+
+@_compiled
+def _hold_pairs(x: FloatArray, p: FloatArray, held: NDArray[np.bool_], ci: NDArray[np.intp], cj: NDArray[np.intp],
+                floor: FloatArray, broken: NDArray[np.bool_], start: NDArray[np.intp],
+                of_pair: NDArray[np.intp]) -> None:  # pragma: no cover - compiled
+    """:meth:`SafetyFilter._hold`'s loop over broken pairs, in place on ``p``, ``held`` and
+    ``broken``: while a pair (``ci``, ``cj``) breaks the separation, hold the free agents of the
+    broken pairs that have a held agent, or else the agent in the most broken pairs (ties: the
+    higher index); then check again the pairs of the agents just held (``of_pair[start[k]:
+    start[k + 1]]`` are agent k's), by :func:`swept_min_distance`'s arithmetic in its order, so
+    the same numbers to the bit. One compiled loop instead of a round of numpy calls per hold
+    (64 rounds per iteration at 1,024 agents)."""
+    n = x.shape[0]
+    npairs = ci.shape[0]
+    count = np.zeros(n, dtype=np.int64)
+    hold = np.empty(n, dtype=np.intp)
+    mark = np.zeros(n, dtype=np.bool_)
+    while True:
+        nhold = 0
+        any_broken = False
+        for q in range(npairs):
+            if broken[q]:
+                any_broken = True
+                a, b = ci[q], cj[q]
+                if held[a] and not held[b] and not mark[b]:
+                    mark[b] = True
+                    hold[nhold] = b
+                    nhold += 1
+                elif held[b] and not held[a] and not mark[a]:
+                    mark[a] = True
+                    hold[nhold] = a
+                    nhold += 1
+        if not any_broken:
+            return
+        if nhold == 0:
+            count[:] = 0
+            for q in range(npairs):
+                if broken[q]:
+                    count[ci[q]] += 1
+                    count[cj[q]] += 1
+            best = -1
+            arg = 0
+            for k in range(n):
+                if count[k] >= best:
+                    best = count[k]
+                    arg = k
+            hold[0] = arg
+            nhold = 1
+        for h in range(nhold):
+            k = hold[h]
+            mark[k] = False
+            held[k] = True
+            for d in range(3):
+                p[k, d] = x[k, d]
+        for h in range(nhold):
+            k = hold[h]
+            for s in range(start[k], start[k + 1]):
+                q = of_pair[s]
+                i, j = ci[q], cj[q]
+                r00 = x[i, 0] - x[j, 0]
+                r01 = x[i, 1] - x[j, 1]
+                r02 = x[i, 2] - x[j, 2]
+                d0 = (p[i, 0] - x[i, 0]) - (p[j, 0] - x[j, 0])
+                d1 = (p[i, 1] - x[i, 1]) - (p[j, 1] - x[j, 1])
+                d2 = (p[i, 2] - x[i, 2]) - (p[j, 2] - x[j, 2])
+                dd = (d0 * d0 + d1 * d1) + d2 * d2
+                t = -((r00 * d0 + r01 * d1) + r02 * d2) / dd if dd > 0 else 0.0
+                t = min(max(t, 0.0), 1.0)
+                e0 = r00 + t * d0
+                e1 = r01 + t * d1
+                e2 = r02 + t * d2
+                broken[q] = math.sqrt((e0 * e0 + e1 * e1) + e2 * e2) < floor[q]

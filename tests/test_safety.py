@@ -134,3 +134,56 @@ def test_a_nan_proposal_holds_exactly_when_neighbours_crowd_it() -> None:
         np.testing.assert_array_equal(out[k], x[k])
         assert k in rep.held
         check(f, x, out)
+
+
+def _hold_pairs_reference(x, p, held, cand, floor, broken) -> None:  # type: ignore[no-untyped-def]
+    """The fallback's pair loop as numpy wrote it before it was compiled: every round checks
+    every candidate pair again."""
+    n = len(x)
+    ci, cj = cand[:, 0], cand[:, 1]
+    while True:
+        bp = np.flatnonzero(broken)
+        if bp.size == 0:
+            return
+        bi, bj = ci[bp], cj[bp]
+        on_held = held[bi] | held[bj]
+        if np.any(on_held):
+            hold = np.unique(np.concatenate([bi[on_held], bj[on_held]]))
+            hold = hold[~held[hold]]
+        else:
+            count = np.bincount(np.concatenate([bi, bj]), minlength=n)
+            hold = np.array([n - 1 - int(np.argmax(count[::-1]))])
+        held[hold] = True
+        p[hold] = x[hold]
+        broken[:] = swept_min_distance(x, p, cand) < floor
+
+
+@pytest.mark.parametrize("n", [30, 200])
+def test_the_compiled_fallback_holds_as_the_numpy_loop_did(n: int) -> None:
+    # Crowded random teams with wild proposals: the compiled loop holds the same agents and
+    # gives the same commands to the bit as a loop that checks every pair each round.
+    from mbc_gcs import safety
+
+    rng = np.random.default_rng(11)
+    held_any = 0
+    for _ in range(30):
+        side = 3.0 * np.sqrt(n)
+        x = rng.uniform(0.0, side, (n, 3))
+        p = x + rng.normal(0.0, 2.5, x.shape)
+        f = make_filter(obstacles=[], min_separation_m=2.0, fence_hi=np.array([side, side, side]))
+        held = rng.random(n) < 0.05
+        p[held] = x[held]
+        cand, floor, broken = f._pair_check(x, p, None)
+        p_ref, held_ref, broken_ref = p.copy(), held.copy(), broken.copy()
+        _hold_pairs_reference(x, p_ref, held_ref, cand, floor, broken_ref)
+        ends = np.concatenate([cand[:, 0], cand[:, 1]])
+        order = np.argsort(ends, kind="stable")
+        of_pair = np.concatenate([np.arange(len(cand))] * 2)[order]
+        start = np.searchsorted(ends[order], np.arange(n + 1))
+        safety._hold_pairs(x, p, held, np.ascontiguousarray(cand[:, 0]), np.ascontiguousarray(cand[:, 1]),
+                           floor, broken, start, of_pair)
+        np.testing.assert_array_equal(held, held_ref)
+        np.testing.assert_array_equal(p, p_ref)
+        assert not broken.any()
+        held_any += int(held.sum())
+    assert held_any > 30 * n * 0.05 * 1.5  # the loop did hold agents beyond those held on entry
