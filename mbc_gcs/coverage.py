@@ -33,7 +33,8 @@ __all__ = ("Box", "CoverageGrid", "PassResult")
 FloatArray = NDArray[np.float64]
 
 TREE_ABOVE = 48
-"""Above this many agents the passes use a k-d tree instead of a sweep over agents."""
+"""Above this many agents the passes look up each cell's nearest agents in buckets (:func:`_knn`)
+instead of sweeping over every agent."""
 
 CANDIDATES = 8
 """How many nearest agents a cell near a boundary is evaluated against (many agents)."""
@@ -80,10 +81,8 @@ class PassResult:
     """First moment sum w q of each agent's cell [m x mass], shape (N, n)."""
     spread: FloatArray
     """sum w |q - x_i|^2 over each agent's cell (midpoint rule) [m^2 x mass], shape (N,)."""
-    tree: Any = None
-    """The k-d tree of the positions, when the pass used one (many agents)."""
     near: tuple[FloatArray, NDArray[np.intp]] | None = None
-    """With the tree: each cell's distances to its three nearest agents and their indices, shape
+    """With many agents: each cell's distances to its three nearest agents and their indices, shape
     (M, 3) each (the chain's candidates for most cells near a boundary)."""
 
 
@@ -164,6 +163,117 @@ def _sweep(f0: Any, f1: Any, f2: Any, weights: Any, wpoints: Any, wq2: Any) -> A
                 q2sum[own] += wq2[k]
                 k += 1
     return owner, best_out, gap, mass, moment, q2sum
+
+
+@_compiled
+def _knn(points: Any, agents: Any, k: int, per_bucket: float = 2.0) -> Any:  # pragma: no cover - compiled
+    """The ``k`` nearest agents of every point (shapes (M, n) and (N, n), n = 2 or 3): their
+    distances, ascending, and indices, shape (M, k) each; ties go to the lower index, and past
+    the N-th the distance is inf and the index N (as cKDTree.query pads). A squared distance
+    is summed axis by axis from 0 as cKDTree sums it, so the distances are the same to the bit.
+
+    The agents are sorted into buckets of a uniform grid (about two per bucket); a point looks
+    at the buckets in rings round its own until the ring's distance passes its k-th nearest.
+    """
+    m, n = points.shape
+    na = agents.shape[0]
+    lo = np.empty(3)
+    ext = np.zeros(3)
+    for d in range(n):
+        a = min(points[:, d].min(), agents[:, d].min()) if na else points[:, d].min()
+        b = max(points[:, d].max(), agents[:, d].max()) if na else points[:, d].max()
+        lo[d] = a
+        ext[d] = b - a
+    # the bucket size: about two agents per bucket over the axes longer than a bucket
+    h = 0.0
+    for _ in range(n):
+        vol = 1.0
+        cnt = 0
+        for d in range(n):
+            if ext[d] > h:
+                vol *= ext[d]
+                cnt += 1
+        if cnt == 0:
+            break
+        h_new = (vol * per_bucket / max(na, 1)) ** (1.0 / cnt)
+        if h_new == h:
+            break
+        h = h_new
+    if not h > 0.0:
+        h = 1.0
+    nb = np.ones(3, dtype=np.int64)
+    for d in range(n):
+        nb[d] = min(int(ext[d] / h) + 1, 4096)
+    nbuck = nb[0] * nb[1] * nb[2]
+    bucket = np.empty(na, dtype=np.int64)
+    for i in range(na):
+        lin = 0
+        for d in range(3):
+            c = 0
+            if d < n:
+                c = min(max(int((agents[i, d] - lo[d]) / h), 0), nb[d] - 1)
+            lin = lin * nb[d] + c
+        bucket[i] = lin
+    start = np.zeros(nbuck + 1, dtype=np.int64)
+    for i in range(na):
+        start[bucket[i] + 1] += 1
+    for b in range(nbuck):
+        start[b + 1] += start[b]
+    fill = start[:-1].copy()
+    order = np.empty(na, dtype=np.int64)
+    for i in range(na):  # in index order within a bucket
+        order[fill[bucket[i]]] = i
+        fill[bucket[i]] += 1
+    dist = np.empty((m, k))
+    idx = np.empty((m, k), dtype=np.intp)
+    bd = np.empty(k)
+    bi = np.empty(k, dtype=np.intp)
+    cc = np.zeros(3, dtype=np.int64)
+    for p in range(m):
+        for s in range(k):
+            bd[s] = np.inf
+            bi[s] = na
+        for d in range(3):
+            cc[d] = 0
+            if d < n:
+                cc[d] = min(max(int((points[p, d] - lo[d]) / h), 0), nb[d] - 1)
+        r = 0
+        while True:
+            for i0 in range(max(cc[0] - r, 0), min(cc[0] + r, nb[0] - 1) + 1):
+                for i1 in range(max(cc[1] - r, 0), min(cc[1] + r, nb[1] - 1) + 1):
+                    for i2 in range(max(cc[2] - r, 0), min(cc[2] + r, nb[2] - 1) + 1):
+                        if max(abs(i0 - cc[0]), max(abs(i1 - cc[1]), abs(i2 - cc[2]))) != r:
+                            continue
+                        b = (i0 * nb[1] + i1) * nb[2] + i2
+                        for t in range(start[b], start[b + 1]):
+                            j = order[t]
+                            s2 = 0.0
+                            for d in range(n):
+                                e = points[p, d] - agents[j, d]
+                                s2 += e * e
+                            if s2 < bd[k - 1] or (s2 == bd[k - 1] and j < bi[k - 1]):
+                                u = k - 1
+                                while u > 0 and (s2 < bd[u - 1] or (s2 == bd[u - 1] and j < bi[u - 1])):
+                                    bd[u] = bd[u - 1]
+                                    bi[u] = bi[u - 1]
+                                    u -= 1
+                                bd[u] = s2
+                                bi[u] = j
+            # an agent outside the rings so far lies beyond a face of their box that has
+            # buckets beyond it: at least the distance to the nearest such face away
+            bound = np.inf
+            for d in range(n):
+                if cc[d] - r > 0:
+                    bound = min(bound, points[p, d] - (lo[d] + (cc[d] - r) * h))
+                if cc[d] + r < nb[d] - 1:
+                    bound = min(bound, (lo[d] + (cc[d] + r + 1) * h) - points[p, d])
+            if bound == np.inf or bd[k - 1] < bound * bound:
+                break
+            r += 1
+        for s in range(k):
+            dist[p, s] = np.sqrt(bd[s])
+            idx[p, s] = bi[s]
+    return dist, idx
 
 
 class CoverageGrid:
@@ -265,7 +375,7 @@ class CoverageGrid:
         x = np.asarray(x, dtype=float)
         nagents = x.shape[0]
         if nagents > TREE_ABOVE:
-            return self._tree_pass(x)
+            return self._bucket_pass(x)
         fields = self._sq_dist_fields(x)
         # float32 for the sweep over agents; only the owner and the gap come out of it. Cells
         # near a boundary, where float32 rounding could matter, are unsafe in chain_values and
@@ -274,19 +384,16 @@ class CoverageGrid:
         owner, best32, gap, mass, moment, q2sum = _sweep(fields[0], fields[1], f2, self.weights, self._wpoints, self._wq2)
         return self._finish_pass(x, owner, best32, gap, sums=(mass, moment, q2sum))
 
-    def _tree_pass(self, x: FloatArray) -> PassResult:
-        """The full pass for many agents: a k-d tree gives the two nearest agents of each cell."""
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(x)
-        d, idx = tree.query(self.points, k=3 if len(x) >= 3 else 2)
-        res = self._finish_pass(x, idx[:, 0].astype(np.intp), (d[:, 0] ** 2).astype(np.float32), d[:, 1] - d[:, 0], tree)
+    def _bucket_pass(self, x: FloatArray) -> PassResult:
+        """The full pass for many agents: the three nearest agents of each cell, from buckets."""
+        d, idx = _knn(self.points, x, 3 if len(x) >= 3 else 2)
+        res = self._finish_pass(x, idx[:, 0], (d[:, 0] ** 2).astype(np.float32), d[:, 1] - d[:, 0])
         if d.shape[1] == 3:
-            res.near = (d, idx.astype(np.intp, copy=False))
+            res.near = (d, idx)
         return res
 
     def _finish_pass(
-        self, x: FloatArray, owner: NDArray[np.intp], best32: NDArray[np.floating[Any]], gap: FloatArray, tree: Any = None,
+        self, x: FloatArray, owner: NDArray[np.intp], best32: NDArray[np.floating[Any]], gap: FloatArray,
         sums: tuple[FloatArray, FloatArray, FloatArray] | None = None,
     ) -> PassResult:
         """The pass's masses, moments, centroids and J from its owners (``sums``: the owners'
@@ -320,7 +427,6 @@ class CoverageGrid:
             gap_d=gap,
             moment=moment,
             spread=spread,
-            tree=tree,
         )
 
     def _unsafe_tree(
@@ -334,27 +440,22 @@ class CoverageGrid:
         d_max). Cells where that fails are done against every agent. ``cells``: the indices of
         the cells ``q``, to take the three nearest from the base pass where it has them.
         """
-        from scipy.spatial import cKDTree
-
-        tree = base.tree if base.tree is not None else cKDTree(x)
         nagents = x.shape[0]
         kc = min(nagents, CANDIDATES)
         reach = 2.0 * d_max + 1e-3
         if base.near is not None and cells is not None and kc >= 3:
             # most cells near a boundary have only two candidates, which the base pass's three
-            # nearest show; the k-d tree is asked again for the others only
+            # nearest show; the others are looked up again
             d3, i3 = base.near[0][cells], base.near[1][cells]
             d = np.full((len(q), kc + 1), np.inf)
             cand = np.zeros((len(q), kc + 1), dtype=np.intp)
             d[:, :3], cand[:, :3] = d3, i3
             more = np.flatnonzero(d3[:, 2] - d3[:, 0] <= reach)
             if more.size:
-                dm, cm = tree.query(q[more], k=min(nagents, kc + 1))
+                dm, cm = _knn(q[more], x, min(nagents, kc + 1))
                 d[more, : dm.shape[1]], cand[more, : dm.shape[1]] = dm, cm
         else:
-            d, cand = tree.query(q, k=min(nagents, kc + 1))
-            if d.ndim == 1:
-                d, cand = d[:, None], cand[:, None]
+            d, cand = _knn(q, x, min(nagents, kc + 1))
         complete = np.ones(len(q), dtype=bool) if d.shape[1] <= kc else d[:, kc] - d[:, 0] > reach
         cand = cand[:, :kc]
         out = np.zeros(pos.shape[0])
@@ -382,8 +483,8 @@ class CoverageGrid:
         if rest.size:
             qr, wr = q[rest], wu[rest]
             for c in range(pos.shape[0]):
-                dd, _ = cKDTree(pos[c]).query(qr, k=1)
-                out[c] += (dd**2) @ wr
+                dd, _ = _knn(qr, pos[c], 1)
+                out[c] += (dd[:, 0] ** 2) @ wr
         return out
 
     def refined_value(self, x: FloatArray, base: PassResult | None = None, sub: int | None = None) -> float:
@@ -464,7 +565,8 @@ class CoverageGrid:
         if base is None:
             base = self.full_pass(x)
         nagents = x.shape[0]
-        d_max = float(np.sqrt(np.max(np.sum(disp**2, axis=2)))) if disp.size else 0.0
+        disp2 = np.sum(disp**2, axis=2)  # once for both uses (its memory order steers einsum's sums)
+        d_max = float(np.sqrt(np.max(disp2))) if disp.size else 0.0
         w = self.weights
         # Rigorous: every distance moves by at most d_max, so the owner cannot change while the
         # second nearest is more than 2 d_max farther. The margin covers the float32 sweep's rounding (relative 1e-7 of d^2 <= 1e-3 m here).
@@ -495,7 +597,7 @@ class CoverageGrid:
         j_safe = (
             spread.sum()
             - 2.0 * np.einsum("cnd,nd->c", disp, b_vec)
-            + np.einsum("cn,n->c", np.sum(disp**2, axis=2), mass)
+            + np.einsum("cn,n->c", disp2, mass)
         )
         j_unsafe = np.zeros(disp.shape[0])
         if unsafe_idx.size:

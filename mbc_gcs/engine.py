@@ -49,10 +49,13 @@ __all__ = (
 
 FloatArray = NDArray[np.float64]
 
-NUMERICS = 2
+NUMERICS = 3
 """The engine's floating-point numerics: a log's commanded positions re-run bit for bit only
 with the numerics that flew it (``replay --verify``). 1: before 2026-12-20; 2: the bucketed
-candidate sums of the many-agent chain and the idempotent step cap. Flight logs record it."""
+candidate sums of the many-agent chain and the idempotent step cap; 3 (2026-12-21): above 48
+agents a cell's nearest agents come from the coverage grid's own bucket search, equidistant
+agents (two at one spot) in index order, where the k-d tree ordered them by its traversal.
+Flight logs record it."""
 
 NO_MOTION_WINDOW = 10
 """Iterations of swallowed steps (far from the centroids) before the no-motion warning."""

@@ -137,3 +137,39 @@ def test_the_compiled_sweep_is_the_python_sweep_and_the_brute_force_owner(n: int
         assert np.allclose(d2[np.arange(len(d2)), a.owner], nearest, rtol=1e-5, atol=1e-4)
         if agents > 2:
             assert not np.any(a.owner == 2)
+
+
+@pytest.mark.parametrize(("dims", "agents", "k"), [(2, 1024, 3), (2, 60, 9), (3, 300, 3), (3, 100, 9), (2, 5, 8)])
+def test_the_bucket_search_finds_the_nearest_agents_as_the_k_d_tree_does(dims: int, agents: int, k: int) -> None:
+    # Random agents (some outside the grid's box, some stacked in a thin layer): the same
+    # distances to the bit and the same indices as cKDTree, padded with inf and N past the N-th.
+    from scipy.spatial import cKDTree
+
+    from mbc_gcs.coverage import _knn
+
+    rng = np.random.default_rng(dims * 1000 + agents)
+    hi = np.array([200.0, 150.0, 30.0][:dims])
+    x = rng.uniform(-20.0, 1.1 * hi, (agents, dims))
+    x[: agents // 4, -1] = 7.5  # a layer: many agents at one altitude (one coordinate)
+    pts = CoverageGrid(np.zeros(dims), hi, 4.0 if dims == 2 else 6.0).points
+    d_ref, i_ref = cKDTree(x).query(pts, k=k)
+    d, i = _knn(pts, x, k)
+    np.testing.assert_array_equal(d, d_ref)
+    np.testing.assert_array_equal(i, i_ref)
+
+
+def test_the_bucket_search_gives_equidistant_agents_in_index_order() -> None:
+    # Two agents at one spot (one above the other, seen from the ground) and a symmetric pair:
+    # every cell lists them lower index first, whatever order they were bucketed in.
+    from mbc_gcs.coverage import _knn
+
+    x = np.array([[50.0, 50.0], [10.0, 10.0], [50.0, 50.0], [30.0, 70.0], [70.0, 30.0]])
+    x = np.vstack([x, np.random.default_rng(0).uniform(0.0, 100.0, (60, 2)) + 200.0])
+    pts = CoverageGrid([0.0, 0.0], [100.0, 100.0], 5.0).points
+    d, i = _knn(pts, x, 3)
+    for row_d, row_i in zip(d, i):
+        for s in range(2):
+            if row_d[s] == row_d[s + 1]:
+                assert row_i[s] < row_i[s + 1]
+    cell = int(np.flatnonzero(np.all(np.abs(pts - [52.5, 52.5]) < 1e-9, axis=1))[0])
+    assert i[cell, :2].tolist() == [0, 2]
