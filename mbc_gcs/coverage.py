@@ -357,6 +357,7 @@ class CoverageGrid:
         more than COM_OF_LOSS_T (1 s on PX4) trips every vehicle's offboard-loss failsafe."""
         x = np.stack([self.lo, self.hi])
         self.full_pass(x)
+        _knn(self.points[:2], np.ascontiguousarray(x), 2)  # the many-agent passes' search
 
     # -- full passes -------------------------------------------------------------------------
     def _sq_dist_fields(self, x: FloatArray) -> list[FloatArray]:
@@ -386,7 +387,7 @@ class CoverageGrid:
 
     def _bucket_pass(self, x: FloatArray) -> PassResult:
         """The full pass for many agents: the three nearest agents of each cell, from buckets."""
-        d, idx = _knn(self.points, x, 3 if len(x) >= 3 else 2)
+        d, idx = _knn(self.points, np.ascontiguousarray(x), 3 if len(x) >= 3 else 2)
         res = self._finish_pass(x, idx[:, 0], (d[:, 0] ** 2).astype(np.float32), d[:, 1] - d[:, 0])
         if d.shape[1] == 3:
             res.near = (d, idx)
@@ -452,10 +453,10 @@ class CoverageGrid:
             d[:, :3], cand[:, :3] = d3, i3
             more = np.flatnonzero(d3[:, 2] - d3[:, 0] <= reach)
             if more.size:
-                dm, cm = _knn(q[more], x, min(nagents, kc + 1))
+                dm, cm = _knn(q[more], np.ascontiguousarray(x), min(nagents, kc + 1))
                 d[more, : dm.shape[1]], cand[more, : dm.shape[1]] = dm, cm
         else:
-            d, cand = _knn(q, x, min(nagents, kc + 1))
+            d, cand = _knn(np.ascontiguousarray(q), np.ascontiguousarray(x), min(nagents, kc + 1))
         complete = np.ones(len(q), dtype=bool) if d.shape[1] <= kc else d[:, kc] - d[:, 0] > reach
         cand = cand[:, :kc]
         out = np.zeros(pos.shape[0])
@@ -483,7 +484,7 @@ class CoverageGrid:
         if rest.size:
             qr, wr = q[rest], wu[rest]
             for c in range(pos.shape[0]):
-                dd, _ = _knn(qr, pos[c], 1)
+                dd, _ = _knn(qr, np.ascontiguousarray(pos[c]), 1)
                 out[c] += (dd[:, 0] ** 2) @ wr
         return out
 

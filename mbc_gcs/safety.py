@@ -335,7 +335,17 @@ class SafetyFilter:
         order = np.argsort(ends, kind="stable")
         of_pair = np.concatenate([np.arange(len(cand))] * 2)[order]
         start = np.searchsorted(ends[order], np.arange(n + 1))
-        _hold_pairs(x, p, held, np.ascontiguousarray(ci), np.ascontiguousarray(cj), floor, broken, start, of_pair)
+        _hold_pairs(np.ascontiguousarray(x), p, held, np.ascontiguousarray(ci), np.ascontiguousarray(cj), floor, broken, start, of_pair)
+
+    @staticmethod
+    def warm() -> None:
+        """Compile the fallback's loop now (seconds on a fresh numba cache), so the first hold
+        of a flight does not stall the event loop beside it (see :meth:`CoverageGrid.warm`)."""
+        x = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]])
+        p = np.array([[2.0, 0.0, 0.0], [3.0, 0.0, 0.0]])  # a pair that closes to 1 m of 2
+        pair = np.array([0], dtype=np.intp)
+        _hold_pairs(x, p, np.zeros(2, dtype=bool), pair, pair + 1, np.full(1, 2.0), np.ones(1, dtype=bool),
+                    np.array([0, 1, 2], dtype=np.intp), np.array([0, 0], dtype=np.intp))
 
     # -- the check ---------------------------------------------------------------------------
     def violations(self, x: FloatArray, p: FloatArray) -> NDArray[np.bool_]:
@@ -481,6 +491,8 @@ def _hold_pairs(x: FloatArray, p: FloatArray, held: NDArray[np.bool_], ci: NDArr
                 if count[k] >= best:
                     best = count[k]
                     arg = k
+            if held[arg]:  # only pairs of two held agents are left: holding cannot mend them
+                return
             hold[0] = arg
             nhold = 1
         for h in range(nhold):

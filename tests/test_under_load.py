@@ -37,6 +37,32 @@ def test_a_warmed_grid_compiles_nothing_more_in_flight(name: str) -> None:
     assert len(coverage._sweep.signatures) == before
 
 
+def test_a_warmed_many_agent_engine_compiles_nothing_more_in_flight() -> None:
+    # 64 agents (above the 48 where the passes search buckets) packed at the separation on the
+    # ground, so the safety filter's fallback holds some from the first steps on.
+    from mbc_gcs import safety
+    from mbc_gcs.mission import parse_mission
+
+    raw = yaml.safe_load((ROOT / "missions" / "9agents.yaml").read_text())
+    raw["agents"] = {"count": 64, "layout": {"kind": "grid", "x": [5, 40], "y": [5, 40], "z": 0}}
+    raw["safety"]["min_separation_m"] = 4.9
+    engine = Engine(parse_mission(raw, source="<64 packed>"), iterations=4)
+    engine.grid.warm()
+    engine.safety.warm()
+    kernels = (coverage._knn, safety._hold_pairs)
+    before = [len(k.signatures) for k in kernels]
+    assert min(before) >= 1
+    xs, ys = np.meshgrid(np.linspace(5, 40, 8), np.linspace(5, 40, 8))
+    x = np.stack([xs.ravel(), ys.ravel(), np.zeros(64)], axis=1)
+    held = 0
+    for _ in range(4):
+        r = engine.step(x)
+        held += len(r.safety.held)
+        x = r.targets
+    assert held > 0
+    assert [len(k.signatures) for k in kernels] == before
+
+
 def test_a_fleet_has_its_physics_compiled_before_its_first_tick() -> None:
     fleet = Fleet(FleetConfig(vehicles=[VehicleConfig(sysid=1), VehicleConfig(sysid=2, autopilot="ardupilot")]))
     before = len(quad._physics.signatures)
