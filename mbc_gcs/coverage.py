@@ -229,51 +229,173 @@ def _knn(points: Any, agents: Any, k: int, per_bucket: float = 2.0) -> Any:  # p
     bd = np.empty(k)
     bi = np.empty(k, dtype=np.intp)
     cc = np.zeros(3, dtype=np.int64)
+    # the agents of the block of buckets round the last point's bucket, gathered once for the
+    # run of points (cells in grid order) that share it
+    cand_i = np.empty(na, dtype=np.intp)
+    cand_x = np.empty((na, 3))
+    # the points taken bucket by bucket (a counting sort), so each block is gathered once
+    pbucket = np.empty(m, dtype=np.int64)
+    pstart = np.zeros(nbuck + 1, dtype=np.int64)
     for p in range(m):
+        lin = 0
+        for d in range(3):
+            c = 0
+            if d < n:
+                c = min(max(int((points[p, d] - lo[d]) / h), 0), nb[d] - 1)
+            lin = lin * nb[d] + c
+        pbucket[p] = lin
+        pstart[lin + 1] += 1
+    for b in range(nbuck):
+        pstart[b + 1] += pstart[b]
+    porder = np.empty(m, dtype=np.int64)
+    for p in range(m):
+        porder[pstart[pbucket[p]]] = p
+        pstart[pbucket[p]] += 1
+    ncand = 0
+    last = -1
+    for tp in range(m):
+        p = porder[tp]
         for s in range(k):
             bd[s] = np.inf
             bi[s] = na
+        lin = pbucket[p]
         for d in range(3):
             cc[d] = 0
             if d < n:
                 cc[d] = min(max(int((points[p, d] - lo[d]) / h), 0), nb[d] - 1)
-        r = 0
-        while True:
-            for i0 in range(max(cc[0] - r, 0), min(cc[0] + r, nb[0] - 1) + 1):
-                for i1 in range(max(cc[1] - r, 0), min(cc[1] + r, nb[1] - 1) + 1):
-                    for i2 in range(max(cc[2] - r, 0), min(cc[2] + r, nb[2] - 1) + 1):
-                        if max(abs(i0 - cc[0]), max(abs(i1 - cc[1]), abs(i2 - cc[2]))) != r:
-                            continue
+        if lin != last:
+            last = lin
+            ncand = 0
+            for i0 in range(max(cc[0] - 1, 0), min(cc[0] + 1, nb[0] - 1) + 1):
+                for i1 in range(max(cc[1] - 1, 0), min(cc[1] + 1, nb[1] - 1) + 1):
+                    for i2 in range(max(cc[2] - 1, 0), min(cc[2] + 1, nb[2] - 1) + 1):
                         b = (i0 * nb[1] + i1) * nb[2] + i2
                         for t in range(start[b], start[b + 1]):
-                            j = order[t]
-                            s2 = 0.0
-                            for d in range(n):
-                                e = points[p, d] - agents[j, d]
-                                s2 += e * e
-                            if s2 < bd[k - 1] or (s2 == bd[k - 1] and j < bi[k - 1]):
-                                u = k - 1
-                                while u > 0 and (s2 < bd[u - 1] or (s2 == bd[u - 1] and j < bi[u - 1])):
-                                    bd[u] = bd[u - 1]
-                                    bi[u] = bi[u - 1]
-                                    u -= 1
-                                bd[u] = s2
-                                bi[u] = j
-            # an agent outside the rings so far lies beyond a face of their box that has
-            # buckets beyond it: at least the distance to the nearest such face away
-            bound = np.inf
+                            cand_i[ncand] = order[t]
+                            ncand += 1
+            cand_i[:ncand].sort()  # in index order: a strict < then keeps ties in index order
+            for t in range(ncand):
+                for d in range(n):
+                    cand_x[t, d] = agents[cand_i[t], d]
+        if k == 3:
+            b0 = b1 = b2 = np.inf
+            j0 = j1 = j2 = na
+            for t in range(ncand):
+                s2 = 0.0
+                for d in range(n):
+                    e = points[p, d] - cand_x[t, d]
+                    s2 += e * e
+                if s2 < b2:
+                    if s2 < b1:
+                        b2, j2 = b1, j1
+                        if s2 < b0:
+                            b1, j1 = b0, j0
+                            b0, j0 = s2, cand_i[t]
+                        else:
+                            b1, j1 = s2, cand_i[t]
+                    else:
+                        b2, j2 = s2, cand_i[t]
+            bd[0], bd[1], bd[2] = b0, b1, b2
+            bi[0], bi[1], bi[2] = j0, j1, j2
+            ncand_scan = 0
+        else:
+            ncand_scan = ncand
+        for t in range(ncand_scan):
+            j = cand_i[t]
+            s2 = 0.0
             for d in range(n):
-                if cc[d] - r > 0:
-                    bound = min(bound, points[p, d] - (lo[d] + (cc[d] - r) * h))
-                if cc[d] + r < nb[d] - 1:
-                    bound = min(bound, (lo[d] + (cc[d] + r + 1) * h) - points[p, d])
-            if bound == np.inf or bd[k - 1] < bound * bound:
-                break
-            r += 1
+                e = points[p, d] - cand_x[t, d]
+                s2 += e * e
+            if s2 < bd[k - 1] or (s2 == bd[k - 1] and j < bi[k - 1]):
+                u = k - 1
+                while u > 0 and (s2 < bd[u - 1] or (s2 == bd[u - 1] and j < bi[u - 1])):
+                    bd[u] = bd[u - 1]
+                    bi[u] = bi[u - 1]
+                    u -= 1
+                bd[u] = s2
+                bi[u] = j
+        bound = np.inf
+        for d in range(n):
+            if cc[d] - 1 > 0:
+                bound = min(bound, points[p, d] - (lo[d] + (cc[d] - 1) * h))
+            if cc[d] + 1 < nb[d] - 1:
+                bound = min(bound, (lo[d] + (cc[d] + 2) * h) - points[p, d])
+        if not (bound == np.inf or bd[k - 1] < bound * bound):
+            # the k-th nearest may lie beyond the block: on ring by ring
+            _knn_rings(points, p, agents, lo, h, nb, cc, start, order, bd, bi)
         for s in range(k):
             dist[p, s] = np.sqrt(bd[s])
             idx[p, s] = bi[s]
     return dist, idx
+
+
+@_compiled
+def _knn_rings(points: Any, p: int, agents: Any, lo: Any, h: float, nb: Any, cc: Any, start: Any, order: Any,
+               bd: Any, bi: Any) -> None:  # pragma: no cover - compiled
+    """:func:`_knn`'s search for one point ``p`` whose k nearest the block round its bucket
+    may not hold: the rings of buckets round its own (``cc``) from the second on, into ``bd``
+    and ``bi`` (which hold the block's nearest)."""
+    n = points.shape[1]
+    k = bd.shape[0]
+    r = 2
+    while True:
+        for i0 in range(max(cc[0] - r, 0), min(cc[0] + r, nb[0] - 1) + 1):
+            for i1 in range(max(cc[1] - r, 0), min(cc[1] + r, nb[1] - 1) + 1):
+                for i2 in range(max(cc[2] - r, 0), min(cc[2] + r, nb[2] - 1) + 1):
+                    if max(abs(i0 - cc[0]), max(abs(i1 - cc[1]), abs(i2 - cc[2]))) != r:
+                        continue
+                    b = (i0 * nb[1] + i1) * nb[2] + i2
+                    for t in range(start[b], start[b + 1]):
+                        j = order[t]
+                        s2 = 0.0
+                        for d in range(n):
+                            e = points[p, d] - agents[j, d]
+                            s2 += e * e
+                        if s2 < bd[k - 1] or (s2 == bd[k - 1] and j < bi[k - 1]):
+                            u = k - 1
+                            while u > 0 and (s2 < bd[u - 1] or (s2 == bd[u - 1] and j < bi[u - 1])):
+                                bd[u] = bd[u - 1]
+                                bi[u] = bi[u - 1]
+                                u -= 1
+                            bd[u] = s2
+                            bi[u] = j
+        # an agent outside the rings so far lies beyond a face of their box that has
+        # buckets beyond it: at least the distance to the nearest such face away
+        bound = np.inf
+        for d in range(n):
+            if cc[d] - r > 0:
+                bound = min(bound, points[p, d] - (lo[d] + (cc[d] - r) * h))
+            if cc[d] + r < nb[d] - 1:
+                bound = min(bound, (lo[d] + (cc[d] + r + 1) * h) - points[p, d])
+        if bound == np.inf or bd[k - 1] < bound * bound:
+            break
+        r += 1
+
+
+@_compiled
+def _candidate_sums(pos: Any, q: Any, w: Any, cand: Any, need: Any) -> Any:  # pragma: no cover - compiled
+    """sum_u w[u] min_s |pos[c, cand[u, s]] - q[u]|^2 over the first ``need[u]`` candidates of
+    each cell u, for every configuration c: shape (C,). ``pos`` (C, N, n), ``q`` (U, n). The
+    squared distances are summed axis by axis, the cells in order."""
+    nconf = pos.shape[0]
+    n = q.shape[1]
+    out = np.zeros(nconf)
+    for u in range(q.shape[0]):
+        wu = w[u]
+        k = need[u]
+        for c in range(nconf):
+            best = np.inf
+            for s in range(k):
+                j = cand[u, s]
+                e = pos[c, j, 0] - q[u, 0]
+                d2 = e * e
+                for dd in range(1, n):
+                    e = pos[c, j, dd] - q[u, dd]
+                    d2 += e * e
+                if d2 < best:
+                    best = d2
+            out[c] += best * wu
+    return out
 
 
 class CoverageGrid:
@@ -358,6 +480,9 @@ class CoverageGrid:
         x = np.stack([self.lo, self.hi])
         self.full_pass(x)
         _knn(self.points[:2], np.ascontiguousarray(x), 2)  # the many-agent passes' search
+        # and the many-agent chain's sums over its candidates (shapes as _unsafe_tree gives them)
+        _candidate_sums(np.ascontiguousarray(x[None, :, :]), self.points[:1].copy(), self.weights[:1].copy(),
+                        np.zeros((1, 1), dtype=np.intp), np.ones(1, dtype=np.int64))
 
     # -- full passes -------------------------------------------------------------------------
     def _sq_dist_fields(self, x: FloatArray) -> list[FloatArray]:
@@ -462,24 +587,10 @@ class CoverageGrid:
         out = np.zeros(pos.shape[0])
         ok = np.flatnonzero(complete)
         if ok.size:
-            qc, wc, cc = q[ok], wu[ok], cand[ok]
             # A cell needs only its candidates within the nearest's distance + 2 d_max: the
-            # others cannot be nearest in any configuration. Cells are taken in groups by that
-            # count; the minima are those of every candidate, and the sums keep their order.
+            # others cannot be nearest in any configuration.
             need = np.maximum(np.sum(d[ok, :kc] - d[ok, :1] <= reach, axis=1), 1)
-            groups = [(np.flatnonzero(need == k), k) for k in np.unique(need)]
-            chunk = max(1, int(4_000_000 // max(1, ok.size * kc * self.n)))
-            best = np.empty((min(chunk, pos.shape[0]), ok.size))
-            for start in range(0, pos.shape[0], chunk):
-                block = np.ascontiguousarray(pos[start : start + chunk].transpose(1, 0, 2))  # (N, C, n)
-                rows = best[: block.shape[1]]
-                for sel, k in groups:
-                    qs = qc[sel]
-                    low = _sq_dist(block[cc[sel, 0]], qs)
-                    for col in range(1, k):  # the running minimum over the cell's candidates
-                        np.minimum(low, _sq_dist(block[cc[sel, col]], qs), out=low)
-                    rows[:, sel] = low.T
-                out[start : start + chunk] += rows @ wc
+            out += _candidate_sums(np.ascontiguousarray(pos), q[ok], wu[ok], np.ascontiguousarray(cand[ok]), need)
         rest = np.flatnonzero(~complete)
         if rest.size:
             qr, wr = q[rest], wu[rest]

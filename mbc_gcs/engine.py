@@ -54,8 +54,9 @@ NUMERICS = 3
 with the numerics that flew it (``replay --verify``). 1: before 2026-12-20; 2: the bucketed
 candidate sums of the many-agent chain and the idempotent step cap; 3 (2026-12-21): above 48
 agents a cell's nearest agents come from the coverage grid's own bucket search, equidistant
-agents (two at one spot) in index order, where the k-d tree ordered them by its traversal.
-Flight logs record it."""
+agents (two at one spot) in index order, where the k-d tree ordered them by its traversal,
+and the many-agent chain sums its cells near a boundary in cell order (a compiled loop; BLAS's
+matrix product summed them before, in an order of its own). Flight logs record it."""
 
 NO_MOTION_WINDOW = 10
 """Iterations of swallowed steps (far from the centroids) before the no-motion warning."""
