@@ -212,13 +212,23 @@ class SafetyFilter:
         pushed = np.zeros(len(p), dtype=bool)
         if self.d_s <= 0 or len(p) < 2:
             return p, 0
+        # The pairs within d_s + 2 m of where the rounds started are looked up once: while no
+        # agent has been pushed more than 1 m from there, every pair now closer than d_s is
+        # among them.
+        margin = 1.0
+        p0 = p
+        cand = _pairs_within(p0, self.d_s + 2.0 * margin)
         for _ in range(6):
-            pairs = _pairs_within(p, self.d_s)
-            if pairs.size == 0:
-                break
-            i, j = pairs[:, 0], pairs[:, 1]
-            r = p[i] - p[j]
+            if float(np.max(np.abs(p - p0), initial=0.0)) * math.sqrt(3.0) > margin:
+                p0 = p
+                cand = _pairs_within(p0, self.d_s + 2.0 * margin)
+            r = p[cand[:, 0]] - p[cand[:, 1]]
             dist = np.sqrt(np.sum(r * r, axis=1))
+            close = dist < self.d_s
+            if not close.any():
+                break
+            pairs, r, dist = cand[close], r[close], dist[close]
+            i, j = pairs[:, 0], pairs[:, 1]
             e = np.where(dist[:, None] > 1e-9, r / np.maximum(dist, 1e-9)[:, None], [1.0, 0, 0])
             overlap = self.d_s - dist + 2e-3
             wi = movable[i].astype(float)
@@ -288,7 +298,9 @@ class SafetyFilter:
         break it, shape (P,)."""
         step = np.sqrt(np.sum((p - x) ** 2, axis=1))
         reach = self.d_s + 2.0 * float(step.max(initial=0.0)) + 1e-6
-        pairs, now = self._near(x, reach, near)
+        # (near's reach has 1e-6 m to spare: a capped step longer than the cap by rounding
+        # alone does not make the pairs be looked up again)
+        pairs, now = self._near(x, min(reach, near.reach) if near is not None and reach <= near.reach + 1e-9 else reach, near)
         floor = np.minimum(self.d_s, now) - 1e-9
         broken = swept_min_distance(x, p, pairs) < floor
         return pairs, floor, broken
