@@ -9,7 +9,8 @@ second (the cores used), J/J_opt, the 5 % convergence iteration, the tracking er
 iteration after each target (mean, p95, from the log) and whether every vehicle landed.
 
     python bench/dry_cores.py [--mission missions/9agents.yaml | --agents 100] [--iterations N]
-                              [--speedups 25,50] [--in-process-speedup 25] [--reps 3] [--name NAME]
+                              [--speedups 25,50] [--lags 0.2,0.05] [--in-process-speedup 25] [--reps 3]
+                              [--name NAME]
 
 ``--agents N`` flies the 9-agent mission with N agents on a grid (x 10-190 m, y 0-60 m).
 Writes bench/results/<NAME>.json (default dry_cores).
@@ -75,6 +76,8 @@ def main() -> None:
     ap.add_argument("--agents", type=int, help="the 9-agent mission with this many agents on a grid")
     ap.add_argument("--iterations", type=int)
     ap.add_argument("--speedups", default="25,50", help="speed-ups of the simulator-process arms (comma-separated)")
+    ap.add_argument("--lags", default="", help="--sim-lag values: each speed-up's arm once per value (comma-separated; "
+                                                "default: fly's own)")
     ap.add_argument("--in-process-speedup", type=float, default=25.0, help="the in-process arm's (0: no such arm)")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--name", default="dry_cores")
@@ -82,9 +85,12 @@ def main() -> None:
     arms: list[tuple[str, list[str]]] = []
     if args.in_process_speedup > 0:
         arms.append((f"in-process {args.in_process_speedup:g}x", ["--sim-in-process", "--speedup", str(args.in_process_speedup)]))
+    lags = [g.strip() for g in args.lags.split(",") if g.strip()] or [None]
     for s in args.speedups.split(","):
-        if s.strip():
-            arms.append((f"process {float(s):g}x", ["--speedup", s.strip()]))
+        for lag in lags:
+            if s.strip():
+                arms.append((f"process {float(s):g}x" + (f" lag {float(lag):g}" if lag else ""),
+                             ["--speedup", s.strip(), *(["--sim-lag", lag] if lag else [])]))
     its = ["--iterations", str(args.iterations)] if args.iterations else []
     with tempfile.TemporaryDirectory() as tmp:
         mission = Path(args.mission).resolve()

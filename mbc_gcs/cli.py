@@ -148,6 +148,10 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument("--sim-noise", type=float, default=0.0, metavar="M", help="dry run: position noise standard deviation [m]")
     fly.add_argument("--sim-param", action="append", default=[], metavar="NAME=VALUE",
                      help="dry run: a parameter every simulated autopilot starts with, e.g. MPC_Z_VEL_MAX_UP=2 (repeatable)")
+    fly.add_argument("--sim-lag", type=float, default=None, metavar="S",
+                     help="dry run: how far [mission s] the simulation may run past this side's last look at the clock "
+                          "(default 0.2; smaller keeps the ground station's wall-time delays out of the mission at a high "
+                          "--speedup, at some wall time)")
     fly.add_argument("--sim-in-process", action="store_true",
                      help="dry run: run the simulated vehicles in this process's event loop instead of a process of their "
                           "own (one core for both: slower with many vehicles)")
@@ -549,10 +553,14 @@ def cmd_fly(args: argparse.Namespace) -> int:
         bad.append("--web-control puts a button on the browser view: give --web too")
     wind = tuple(args.sim_wind) if args.sim_wind else (0.0, 0.0, 0.0)
     sim_given = (args.sim_packet_loss or args.sim_gusts or args.sim_noise or args.sim_wind or args.sim_param
-                 or args.sim_in_process)
+                 or args.sim_in_process or args.sim_lag is not None)
     if sim_given and not args.dry_run:
-        bad.append("--sim-packet-loss, --sim-wind, --sim-gusts, --sim-noise, --sim-param and --sim-in-process shape the "
-                   "simulated vehicles of a dry run (--dry-run)")
+        bad.append("--sim-packet-loss, --sim-wind, --sim-gusts, --sim-noise, --sim-param, --sim-lag and --sim-in-process "
+                   "shape the simulated vehicles of a dry run (--dry-run)")
+    if args.sim_lag is not None and not (0.005 <= args.sim_lag <= 5.0):
+        bad.append(f"--sim-lag {args.sim_lag:g}: give 0.005 to 5 mission seconds")
+    if args.sim_lag is not None and args.sim_in_process:
+        bad.append("--sim-lag bounds a simulator in its own process: not with --sim-in-process")
     sim_params: dict[str, float] = {}
     for item in args.sim_param:
         name, _, value = item.partition("=")
@@ -604,7 +612,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
                          monitor=dash.update if dash is not None else None, mode=args.mode,
                          broadcast_loss=args.broadcast_loss, broadcast_cut=cut, web=web, web_control=args.web_control,
                          sim_packet_loss=args.sim_packet_loss, sim_wind_ned=wind, sim_gusts_m_s=args.sim_gusts, sim_noise_m=args.sim_noise,
-                         sim_params=sim_params, sim_process=not args.sim_in_process)
+                         sim_params=sim_params, sim_process=not args.sim_in_process,
+                         **({"sim_lag_s": args.sim_lag} if args.sim_lag is not None else {}))
     try:
         if dash is not None:
             with dash:

@@ -329,6 +329,9 @@ def test_eight_dry_runs_two_at_a_time_without_port_clashes_or_cross_talk(tmp_pat
     (["--dry-run", "--sim-packet-loss", "1.5"], "--sim-packet-loss: a share from 0 to 0.9"),
     (["--dry-run", "--sim-wind", "1", "nan", "0"], "--sim-wind needs finite numbers"),
     (["--dry-run", "--sim-gusts", "-1"], "--sim-gusts and --sim-noise are >= 0"),
+    (["--sim-lag", "0.05"], "shape the simulated vehicles of a dry run"),
+    (["--dry-run", "--sim-lag", "0"], "--sim-lag 0: give 0.005 to 5 mission seconds"),
+    (["--dry-run", "--sim-lag", "0.1", "--sim-in-process"], "--sim-lag bounds a simulator in its own process"),
 ])
 def test_fly_refuses_bad_simulator_conditions(args: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["fly", str(MISSIONS / "4agents.yaml"), "--no-tui", *args]) == 2
@@ -345,7 +348,7 @@ async def test_the_simulator_conditions_reach_the_simulated_vehicles(own_process
 
     fleet = Fleet(load_mission(MISSIONS / "4agents.yaml"))
     opts = FlightOptions(dry_run=True, sim_packet_loss=0.2, sim_wind_ned=(3.0, -1.0, 0.0), sim_gusts_m_s=1.5, sim_noise_m=0.3,
-                         sim_process=own_process)
+                         sim_process=own_process, sim_lag_s=0.07)
     sim, urls = await start_simulator(fleet, Clock(25.0), opts)
     try:
         assert len(urls) == 4
@@ -353,6 +356,8 @@ async def test_the_simulator_conditions_reach_the_simulated_vehicles(own_process
         assert sorted(faults) == [0, 1, 2, 3] and all(f.packet_loss == 0.2 for f in faults.values())
         assert sim.cfg.wind.mean_ned == (3.0, -1.0, 0.0) and sim.cfg.wind.gust_m_s == 1.5
         assert all(v.position_noise_m == 0.3 for v in sim.cfg.vehicles)
+        if own_process:
+            assert sim.follower_lag_s == 0.07 and sim.clock.follower_lag_s == 0.07
     finally:
         await sim.stop()
 

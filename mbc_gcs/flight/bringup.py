@@ -63,7 +63,7 @@ async def start_simulator(fleet: Fleet, clock: Clock, opts: FlightOptions) -> tu
         from sim.process import FleetProcess
 
         level = logging.getLogger("sim").getEffectiveLevel()
-        sim = FleetProcess(FleetConfig(cfgs, wind=wind), log_level=level, **server)
+        sim = FleetProcess(FleetConfig(cfgs, wind=wind), log_level=level, follower_lag_s=opts.sim_lag_s, **server)
     else:
         sim = FleetServer(FleetConfig(cfgs, wind=wind), **server)
     await sim.start()

@@ -90,6 +90,10 @@ class FlightOptions:
     """Dry runs: the simulated fleet in a process of its own (its own core; the mission clock
     shared, held back whenever this side falls behind); False: in the ground station's event
     loop, as before (one core)."""
+    sim_lag_s: float = 0.2
+    """Dry runs with the fleet in its own process: how far [mission s] the simulation may run
+    past the last time this side's event loop looked at the clock (its pulse, every quarter of
+    this); ``mbc-gcs fly --sim-lag``."""
     stop_action: str | None = None
     """On Ctrl-C / SIGTERM / a stalled controller: land, rtl or hold (default: the mission's
     ``stop_action``)."""
