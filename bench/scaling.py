@@ -5,7 +5,7 @@ reach-100.yaml and scaling-flights.yaml (those that exist), prints the markdown 
 figures to docs/figures/scaling-*.png and the aggregated figures to bench/results/scaling.json.
 
     mbc-gcs sweep studies/scaling.yaml            # and the other three
-    python bench/scaling.py [--sweeps sweeps]     # then paste the tables into docs/scaling.md
+    python bench/scaling.py [--sweeps sweeps] [--merge]   # then paste the tables into docs/scaling.md
 
 Also prints J_opt against the hexagonal bound: for a uniform density on a convex polygon of at most
 six sides (the 200 m square), no N points do better than N regular hexagons of area A / N (Fejes
@@ -17,6 +17,7 @@ neighbourhood; J_opt far above it would say they did not.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import statistics
 import sys
@@ -139,33 +140,36 @@ def scaling_tables(rows: list[dict[str, Any]], out: dict[str, Any]) -> None:
     out["hex"] = hexes
 
 
-def plots(rows: list[dict[str, Any]], tag: str) -> list[Path]:
+def plots(agg: dict[str, Any], tag: str) -> list[Path]:
+    """The two figures, from the aggregated figures (``scaling_tables``' "d/N/variant" entries)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ns = sorted({r["agents.count"] for r in rows})
+    def cell(dim: int, n: int, v: str) -> dict[str, Any] | None:
+        return agg.get(f"{dim}d/{n}/{v}")
+
+    ns = sorted({int(k.split("/")[1]) for k in agg})
     made = []
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
     for ax, dim in zip(axes, (3, 2), strict=True):
         for v in VARIANTS:
             xs, ms, lo, hi = [], [], [], []
             for n in ns:
-                g = [r["j_ratio"] for r in by(rows, **{"agents.count": n, "controller.dimension": dim, "controller.variant": v})]
-                if g:
-                    q = sorted(max(v - 1.0, 1e-5) for v in g)  # the excess over the optimum (log axis)
+                c = cell(dim, n, v)
+                if c:  # the excess over the optimum (log axis)
                     xs.append(n)
-                    ms.append(statistics.median(q))
-                    lo.append(q[0])
-                    hi.append(q[-1])
+                    ms.append(max(c["j_ratio_median"] - 1.0, 1e-5))
+                    lo.append(max(c["j_ratio_min"] - 1.0, 1e-5))
+                    hi.append(max(c["j_ratio_max"] - 1.0, 1e-5))
             if xs:
                 line = ax.plot(xs, ms, marker="o", label=v.upper() if v != "lloyd" else "capped Lloyd")[0]
                 ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.15)
         ax.axhline(0.02, color="k", lw=0.8, ls="--")
         ax.axhline(0.05, color="k", lw=0.8, ls=":")
-        ax.text(xs[0] if xs else 4, 0.021, "2 %", fontsize=8)
-        ax.text(xs[0] if xs else 4, 0.052, "5 %", fontsize=8)
+        ax.text(ns[0] if ns else 4, 0.021, "2 %", fontsize=8)
+        ax.text(ns[0] if ns else 4, 0.052, "5 %", fontsize=8)
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("agents N")
@@ -181,15 +185,9 @@ def plots(rows: list[dict[str, Any]], tag: str) -> list[Path]:
 
     fig, ax = plt.subplots(figsize=(6, 4.2))
     for v in VARIANTS:
-        xs, ys = [], []
-        for n in ns:
-            g = by(rows, **{"agents.count": n, "controller.dimension": 3, "controller.variant": v})
-            m = med([r["per_iteration_ms"] for r in g])
-            if m is not None:
-                xs.append(n)
-                ys.append(m)
-        if xs:
-            ax.plot(xs, ys, marker="o", label=v.upper() if v != "lloyd" else "capped Lloyd")
+        pts = [(n, c["per_iteration_ms_median"]) for n in ns if (c := cell(3, n, v)) and c.get("per_iteration_ms_median")]
+        if pts:
+            ax.plot([n for n, _ in pts], [m for _, m in pts], marker="o", label=v.upper() if v != "lloyd" else "capped Lloyd")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("agents N")
@@ -273,6 +271,10 @@ def flights_table(rows: list[dict[str, Any]], out: dict[str, Any]) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sweeps", default=str(ROOT / "sweeps"), help="folder holding the studies' output folders")
+    ap.add_argument("--merge", action="store_true",
+                    help="keep bench/results/scaling.json's figures for what the sweeps here do not hold (a study run a "
+                         "slice at a time, here or elsewhere): the tables print the sweeps here, the figures and the JSON "
+                         "hold both")
     args = ap.parse_args()
     base = Path(args.sweeps)
     out: dict[str, Any] = {}
@@ -282,13 +284,23 @@ def main() -> int:
     both = small + large
     if both:
         scaling_tables(both, out)
-        for p in plots(both, ""):
-            print(f"\nwrote {p.relative_to(ROOT)}")
     for name in ("reach-100", "reach-1024"):
         if (base / name).exists() and ok(load_rows(base / name)):
             reach_table(ok(load_rows(base / name)), out, name)
     if (base / "scaling-flights").exists():
         flights_table(load_rows(base / "scaling-flights"), out)
+    if args.merge:
+        kept = json.loads((ROOT / "bench" / "results" / "scaling.json").read_text())
+        for section, figures in kept.items():
+            if section == "machine":
+                continue
+            if isinstance(figures, dict):
+                out[section] = {**figures, **out.get(section, {})}
+            else:
+                out.setdefault(section, figures)
+    if out.get("scaling"):
+        for p in plots(out["scaling"], ""):
+            print(f"\nwrote {p.relative_to(ROOT)}")
     print(f"\nwrote {write('scaling', out)}")
     return 0
 
