@@ -106,6 +106,16 @@ def swept_min_distance(x: FloatArray, p: FloatArray, pairs: NDArray[np.intp]) ->
     """
     if pairs.size == 0:
         return np.zeros(0)
+    x = np.ascontiguousarray(x, dtype=float)
+    p = np.ascontiguousarray(p, dtype=float)
+    if x.shape[1] != 3:
+        return _swept_numpy(x, p, pairs)
+    dist: FloatArray = _swept(x, p, np.ascontiguousarray(pairs, dtype=np.intp))
+    return dist
+
+
+def _swept_numpy(x: FloatArray, p: FloatArray, pairs: NDArray[np.intp]) -> FloatArray:
+    """:func:`swept_min_distance` in numpy, for any number of axes (the compiled one's reference)."""
     i, j = pairs[:, 0], pairs[:, 1]
     r0 = x[i] - x[j]
     dr = (p[i] - x[i]) - (p[j] - x[j])
@@ -116,6 +126,29 @@ def swept_min_distance(x: FloatArray, p: FloatArray, pairs: NDArray[np.intp]) ->
     r = r0 + t[:, None] * dr
     dist: FloatArray = np.sqrt(np.sum(r * r, axis=1))
     return dist
+
+
+@_compiled
+def _swept(x: FloatArray, p: FloatArray, pairs: NDArray[np.intp]) -> FloatArray:  # pragma: no cover - compiled
+    """:func:`_swept_numpy` for three axes in one compiled loop: the same arithmetic in the same
+    order (the sums axis by axis), so the same numbers to the bit."""
+    out = np.empty(pairs.shape[0])
+    for q in range(pairs.shape[0]):
+        i, j = pairs[q, 0], pairs[q, 1]
+        r00 = x[i, 0] - x[j, 0]
+        r01 = x[i, 1] - x[j, 1]
+        r02 = x[i, 2] - x[j, 2]
+        d0 = (p[i, 0] - x[i, 0]) - (p[j, 0] - x[j, 0])
+        d1 = (p[i, 1] - x[i, 1]) - (p[j, 1] - x[j, 1])
+        d2 = (p[i, 2] - x[i, 2]) - (p[j, 2] - x[j, 2])
+        dd = (d0 * d0 + d1 * d1) + d2 * d2
+        t = -((r00 * d0 + r01 * d1) + r02 * d2) / dd if dd > 0 else 0.0
+        t = min(max(t, 0.0), 1.0)
+        e0 = r00 + t * d0
+        e1 = r01 + t * d1
+        e2 = r02 + t * d2
+        out[q] = math.sqrt((e0 * e0 + e1 * e1) + e2 * e2)
+    return out
 
 
 class SafetyFilter:
@@ -351,13 +384,15 @@ class SafetyFilter:
 
     @staticmethod
     def warm() -> None:
-        """Compile the fallback's loop now (seconds on a fresh numba cache), so the first hold
-        of a flight does not stall the event loop beside it (see :meth:`CoverageGrid.warm`)."""
+        """Compile the fallback's loop and the swept distances now (seconds on a fresh numba
+        cache), so the first check of a flight does not stall the event loop beside it (see
+        :meth:`CoverageGrid.warm`)."""
         x = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]])
         p = np.array([[2.0, 0.0, 0.0], [3.0, 0.0, 0.0]])  # a pair that closes to 1 m of 2
         pair = np.array([0], dtype=np.intp)
         _hold_pairs(x, p, np.zeros(2, dtype=bool), pair, pair + 1, np.full(1, 2.0), np.ones(1, dtype=bool),
                     np.array([0, 1, 2], dtype=np.intp), np.array([0, 0], dtype=np.intp))
+        swept_min_distance(x, p, np.array([[0, 1]], dtype=np.intp))
 
     # -- the check ---------------------------------------------------------------------------
     def violations(self, x: FloatArray, p: FloatArray) -> NDArray[np.bool_]:

@@ -187,3 +187,16 @@ def test_the_compiled_fallback_holds_as_the_numpy_loop_did(n: int) -> None:
         assert not broken.any()
         held_any += int(held.sum())
     assert held_any > 30 * n * 0.05 * 1.5  # the loop did hold agents beyond those held on entry
+
+
+def test_the_compiled_swept_distance_is_the_numpy_one_to_the_bit() -> None:
+    from mbc_gcs.safety import _swept_numpy
+
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-50.0, 50.0, (300, 3))
+    p = x + rng.normal(0.0, 3.0, x.shape)
+    p[::7] = x[::7]  # some agents hold: parallel or zero relative steps
+    p[1::11] = x[1::11] + 1.5  # some move together: dd == 0
+    iu, ju = np.triu_indices(300, 1)
+    pairs = np.stack([iu, ju], axis=1)
+    np.testing.assert_array_equal(swept_min_distance(x, p, pairs), _swept_numpy(x, p, pairs))
