@@ -20,3 +20,7 @@ grid:
   controller.seed: {range: [0, 10]}
 set:
   controller.iterations: 500
+  # as the rest of docs/scaling.md's tables planned (a 5 m step in any direction, before the
+  # vehicle-aware caps): climb and descend at up to 5 m per 1 s iteration
+  controller.speed_limits.up_m_s: 5
+  controller.speed_limits.down_m_s: 5
