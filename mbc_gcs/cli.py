@@ -150,8 +150,8 @@ def _parser() -> argparse.ArgumentParser:
                      help="dry run: a parameter every simulated autopilot starts with, e.g. MPC_Z_VEL_MAX_UP=2 (repeatable)")
     fly.add_argument("--sim-lag", type=float, default=None, metavar="S",
                      help="dry run: how far [mission s] the simulation may run past this side's last look at the clock "
-                          "(default 0.2; smaller keeps the ground station's wall-time delays out of the mission at a high "
-                          "--speedup, at some wall time)")
+                          "(default 0.05: the ground station's wall-time delays reach the vehicles as at most this much "
+                          "mission time; larger runs faster on a busy machine and is less faithful)")
     fly.add_argument("--sim-in-process", action="store_true",
                      help="dry run: run the simulated vehicles in this process's event loop instead of a process of their "
                           "own (one core for both: slower with many vehicles)")

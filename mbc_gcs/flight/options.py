@@ -90,10 +90,13 @@ class FlightOptions:
     """Dry runs: the simulated fleet in a process of its own (its own core; the mission clock
     shared, held back whenever this side falls behind); False: in the ground station's event
     loop, as before (one core)."""
-    sim_lag_s: float = 0.2
+    sim_lag_s: float = 0.05
     """Dry runs with the fleet in its own process: how far [mission s] the simulation may run
     past the last time this side's event loop looked at the clock (its pulse, every quarter of
-    this); ``mbc-gcs fly --sim-lag``."""
+    this); ``mbc-gcs fly --sim-lag``. Every wall-time delay of this side (a busy event loop, a
+    descheduled process) reaches the vehicles as at most this much mission time: at 0.2 s the
+    9-agent dry run converged 3-8 iterations later than at 0.05, the more so at a high speed-up
+    or on a busy host (docs/benchmarks.md, "The follower's lag")."""
     stop_action: str | None = None
     """On Ctrl-C / SIGTERM / a stalled controller: land, rtl or hold (default: the mission's
     ``stop_action``)."""
