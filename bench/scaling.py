@@ -203,6 +203,16 @@ def plots(agg: dict[str, Any], tag: str) -> list[Path]:
     return made
 
 
+def with_set(rows: list[dict[str, Any]], folder: Path) -> list[dict[str, Any]]:
+    """The rows with the study's fixed values (its ``set``, from the copy the sweep keeps in its
+    folder) as columns where a row has none: a value that is no grid axis is not in the rows."""
+    import yaml
+
+    study = folder / "study.yaml"
+    fixed = (yaml.safe_load(study.read_text()) or {}).get("set", {}) if study.exists() else {}
+    return [{**fixed, **r} for r in rows]
+
+
 def config(r: dict[str, Any]) -> tuple[Any, Any, Any]:
     """A reach study's controller setting: variant, codes (the default when not an axis), annealing."""
     return r["controller.variant"], r.get("controller.perturbation", "foldover"), r.get("controller.anneal")
@@ -221,7 +231,10 @@ def reach_table(rows: list[dict[str, Any]], out: dict[str, Any], name: str) -> N
         if c not in configs:
             configs.append(c)
     for var, pert, ann in configs:
-        codes = pert if rows[0]["agents"] <= 511 else "random signs, K = 20"  # the codes give way above 511 agents
+        first = next(r for r in rows if config(r) == (var, pert, ann))
+        # above 511 agents the codes give way to random signs unless max_hadamard_k lets them grow
+        codes = pert if rows[0]["agents"] <= 511 else (
+            "random signs, K = 20" if first.get("signs") == "rademacher" else f"{first.get('signs')}, K = {first.get('k_effective'):,}")
         label = "capped Lloyd" if var == "lloyd" else f"MBC, {codes}" + (", no annealing" if ann in (None, "null") else "")
         for gain in sorted({r["controller.gains.step_gain"] for r in rows}):
             g = [r for r in rows if config(r) == (var, pert, ann)
@@ -285,9 +298,9 @@ def main() -> int:
     both = small + large
     if both:
         scaling_tables(both, out)
-    for name in ("reach-100", "reach-1024"):
+    for name in ("reach-100", "reach-1024", "reach-1024-codes"):
         if (base / name).exists() and ok(load_rows(base / name)):
-            reach_table(ok(load_rows(base / name)), out, name)
+            reach_table(with_set(ok(load_rows(base / name)), base / name), out, name)
     if (base / "scaling-flights").exists():
         flights_table(load_rows(base / "scaling-flights"), out)
     if args.merge:
