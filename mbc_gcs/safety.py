@@ -134,21 +134,27 @@ def _swept(x: FloatArray, p: FloatArray, pairs: NDArray[np.intp]) -> FloatArray:
     order (the sums axis by axis), so the same numbers to the bit."""
     out = np.empty(pairs.shape[0])
     for q in range(pairs.shape[0]):
-        i, j = pairs[q, 0], pairs[q, 1]
-        r00 = x[i, 0] - x[j, 0]
-        r01 = x[i, 1] - x[j, 1]
-        r02 = x[i, 2] - x[j, 2]
-        d0 = (p[i, 0] - x[i, 0]) - (p[j, 0] - x[j, 0])
-        d1 = (p[i, 1] - x[i, 1]) - (p[j, 1] - x[j, 1])
-        d2 = (p[i, 2] - x[i, 2]) - (p[j, 2] - x[j, 2])
-        dd = (d0 * d0 + d1 * d1) + d2 * d2
-        t = -((r00 * d0 + r01 * d1) + r02 * d2) / dd if dd > 0 else 0.0
-        t = min(max(t, 0.0), 1.0)
-        e0 = r00 + t * d0
-        e1 = r01 + t * d1
-        e2 = r02 + t * d2
-        out[q] = math.sqrt((e0 * e0 + e1 * e1) + e2 * e2)
+        out[q] = _swept_pair(x, p, pairs[q, 0], pairs[q, 1])
     return out
+
+
+@_compiled
+def _swept_pair(x: FloatArray, p: FloatArray, i: int, j: int) -> float:  # pragma: no cover - compiled
+    """The closest approach of agents i and j flying x -> p (three axes), by
+    :func:`_swept_numpy`'s arithmetic in its order."""
+    r00 = x[i, 0] - x[j, 0]
+    r01 = x[i, 1] - x[j, 1]
+    r02 = x[i, 2] - x[j, 2]
+    d0 = (p[i, 0] - x[i, 0]) - (p[j, 0] - x[j, 0])
+    d1 = (p[i, 1] - x[i, 1]) - (p[j, 1] - x[j, 1])
+    d2 = (p[i, 2] - x[i, 2]) - (p[j, 2] - x[j, 2])
+    dd = (d0 * d0 + d1 * d1) + d2 * d2
+    t = -((r00 * d0 + r01 * d1) + r02 * d2) / dd if dd > 0 else 0.0
+    t = min(max(t, 0.0), 1.0)
+    e0 = r00 + t * d0
+    e1 = r01 + t * d1
+    e2 = r02 + t * d2
+    return math.sqrt((e0 * e0 + e1 * e1) + e2 * e2)
 
 
 class SafetyFilter:
@@ -315,9 +321,10 @@ class SafetyFilter:
     def _near(self, x: FloatArray, reach: float, near: _Near | None) -> tuple[NDArray[np.intp], FloatArray]:
         """Pairs (i < j) of ``x`` closer than ``reach`` and their distances; from ``near`` (the
         pairs of the same ``x`` within a longer reach, found once per call of :meth:`apply`) when
-        it reaches that far."""
-        if near is not None and reach <= near.reach:
-            keep = near.now < reach
+        it reaches that far: near's reach has 1e-6 m to spare, so a reach longer by rounding
+        alone (a capped step a hair over the cap) is still served from it)."""
+        if near is not None and reach <= near.reach + 1e-9:
+            keep = near.now < min(reach, near.reach)
             return near.pairs[keep], near.now[keep]
         pairs = _pairs_within(x, reach)
         now = np.sqrt(np.sum((x[pairs[:, 0]] - x[pairs[:, 1]]) ** 2, axis=1))
@@ -331,9 +338,7 @@ class SafetyFilter:
         break it, shape (P,)."""
         step = np.sqrt(np.sum((p - x) ** 2, axis=1))
         reach = self.d_s + 2.0 * float(step.max(initial=0.0)) + 1e-6
-        # (near's reach has 1e-6 m to spare: a capped step longer than the cap by rounding
-        # alone does not make the pairs be looked up again)
-        pairs, now = self._near(x, min(reach, near.reach) if near is not None and reach <= near.reach + 1e-9 else reach, near)
+        pairs, now = self._near(x, reach, near)
         floor = np.minimum(self.d_s, now) - 1e-9
         broken = swept_min_distance(x, p, pairs) < floor
         return pairs, floor, broken
@@ -501,9 +506,9 @@ def _hold_pairs(x: FloatArray, p: FloatArray, held: NDArray[np.bool_], ci: NDArr
     ``broken``: while a pair (``ci``, ``cj``) breaks the separation, hold the free agents of the
     broken pairs that have a held agent, or else the agent in the most broken pairs (ties: the
     higher index); then check again the pairs of the agents just held (``of_pair[start[k]:
-    start[k + 1]]`` are agent k's), by :func:`swept_min_distance`'s arithmetic in its order, so
-    the same numbers to the bit. One compiled loop instead of a round of numpy calls per hold
-    (64 rounds per iteration at 1,024 agents)."""
+    start[k + 1]]`` are agent k's) by :func:`_swept_pair`, so the same numbers to the bit. One
+    compiled loop instead of a round of numpy calls per hold (64 rounds per iteration at 1,024
+    agents)."""
     n = x.shape[0]
     npairs = ci.shape[0]
     count = np.zeros(n, dtype=np.int64)
@@ -552,17 +557,4 @@ def _hold_pairs(x: FloatArray, p: FloatArray, held: NDArray[np.bool_], ci: NDArr
             k = hold[h]
             for s in range(start[k], start[k + 1]):
                 q = of_pair[s]
-                i, j = ci[q], cj[q]
-                r00 = x[i, 0] - x[j, 0]
-                r01 = x[i, 1] - x[j, 1]
-                r02 = x[i, 2] - x[j, 2]
-                d0 = (p[i, 0] - x[i, 0]) - (p[j, 0] - x[j, 0])
-                d1 = (p[i, 1] - x[i, 1]) - (p[j, 1] - x[j, 1])
-                d2 = (p[i, 2] - x[i, 2]) - (p[j, 2] - x[j, 2])
-                dd = (d0 * d0 + d1 * d1) + d2 * d2
-                t = -((r00 * d0 + r01 * d1) + r02 * d2) / dd if dd > 0 else 0.0
-                t = min(max(t, 0.0), 1.0)
-                e0 = r00 + t * d0
-                e1 = r01 + t * d1
-                e2 = r02 + t * d2
-                broken[q] = math.sqrt((e0 * e0 + e1 * e1) + e2 * e2) < floor[q]
+                broken[q] = _swept_pair(x, p, ci[q], cj[q]) < floor[q]
