@@ -36,6 +36,10 @@ TREE_ABOVE = 48
 """Above this many agents the passes look up each cell's nearest agents in buckets (:func:`_knn`)
 instead of sweeping over every agent."""
 
+BUCKET_AGENTS = 2.0
+"""About this many agents per bucket in the many-agent passes' search (:func:`_knn`: the fastest
+or about so of 1, 2, 4 and 8, timed at 60 to 1,024 agents)."""
+
 CANDIDATES = 8
 """How many nearest agents a cell near a boundary is evaluated against (many agents)."""
 
@@ -166,7 +170,7 @@ def _sweep(f0: Any, f1: Any, f2: Any, weights: Any, wpoints: Any, wq2: Any) -> A
 
 
 @_compiled
-def _knn(points: Any, agents: Any, k: int, per_bucket: float = 2.0) -> Any:  # pragma: no cover - compiled
+def _knn(points: Any, agents: Any, k: int) -> Any:  # pragma: no cover - compiled
     """The ``k`` nearest agents of every point (shapes (M, n) and (N, n), n = 2 or 3): their
     distances, ascending, and indices, shape (M, k) each; ties go to the lower index, and past
     the N-th the distance is inf and the index N (as cKDTree.query pads). A squared distance
@@ -195,7 +199,7 @@ def _knn(points: Any, agents: Any, k: int, per_bucket: float = 2.0) -> Any:  # p
                 cnt += 1
         if cnt == 0:
             break
-        h_new = (vol * per_bucket / max(na, 1)) ** (1.0 / cnt)
+        h_new = (vol * BUCKET_AGENTS / max(na, 1)) ** (1.0 / cnt)
         if h_new == h:
             break
         h = h_new
@@ -301,19 +305,11 @@ def _knn(points: Any, agents: Any, k: int, per_bucket: float = 2.0) -> Any:  # p
         else:
             ncand_scan = ncand
         for t in range(ncand_scan):
-            j = cand_i[t]
             s2 = 0.0
             for d in range(n):
                 e = points[p, d] - cand_x[t, d]
                 s2 += e * e
-            if s2 < bd[k - 1] or (s2 == bd[k - 1] and j < bi[k - 1]):
-                u = k - 1
-                while u > 0 and (s2 < bd[u - 1] or (s2 == bd[u - 1] and j < bi[u - 1])):
-                    bd[u] = bd[u - 1]
-                    bi[u] = bi[u - 1]
-                    u -= 1
-                bd[u] = s2
-                bi[u] = j
+            _insert(bd, bi, s2, cand_i[t])
         bound = np.inf
         for d in range(n):
             if cc[d] - 1 > 0:
@@ -327,6 +323,21 @@ def _knn(points: Any, agents: Any, k: int, per_bucket: float = 2.0) -> Any:  # p
             dist[p, s] = np.sqrt(bd[s])
             idx[p, s] = bi[s]
     return dist, idx
+
+
+@_compiled
+def _insert(bd: Any, bi: Any, s2: float, j: int) -> None:  # pragma: no cover - compiled
+    """Put agent ``j`` at squared distance ``s2`` into the k nearest so far (``bd`` ascending,
+    ``bi`` their indices; ties in index order), if it is one of them."""
+    k = bd.shape[0]
+    if s2 < bd[k - 1] or (s2 == bd[k - 1] and j < bi[k - 1]):
+        u = k - 1
+        while u > 0 and (s2 < bd[u - 1] or (s2 == bd[u - 1] and j < bi[u - 1])):
+            bd[u] = bd[u - 1]
+            bi[u] = bi[u - 1]
+            u -= 1
+        bd[u] = s2
+        bi[u] = j
 
 
 @_compiled
@@ -351,14 +362,7 @@ def _knn_rings(points: Any, p: int, agents: Any, lo: Any, h: float, nb: Any, cc:
                         for d in range(n):
                             e = points[p, d] - agents[j, d]
                             s2 += e * e
-                        if s2 < bd[k - 1] or (s2 == bd[k - 1] and j < bi[k - 1]):
-                            u = k - 1
-                            while u > 0 and (s2 < bd[u - 1] or (s2 == bd[u - 1] and j < bi[u - 1])):
-                                bd[u] = bd[u - 1]
-                                bi[u] = bi[u - 1]
-                                u -= 1
-                            bd[u] = s2
-                            bi[u] = j
+                        _insert(bd, bi, s2, j)
         # an agent outside the rings so far lies beyond a face of their box that has
         # buckets beyond it: at least the distance to the nearest such face away
         bound = np.inf
