@@ -8,10 +8,13 @@ messages are encoded, so sequence numbers and signing timestamps stay monotonic.
 from __future__ import annotations
 
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
+
+from ._jit import jit
 
 _mcrf4xx: Callable[..., int] | None
 try:  # the C CRC pymavlink itself uses when present
@@ -19,7 +22,7 @@ try:  # the C CRC pymavlink itself uses when present
 except ImportError:  # pragma: no cover
     _mcrf4xx = None
 
-__all__ = ("Codec", "MessageSpec", "mavlink")
+__all__ = ("Codec", "CodecSet", "MessageSpec", "mavlink", "payload_dtype")
 
 MessageSpec = tuple[str, dict[str, Any]]
 
@@ -43,6 +46,118 @@ def _fast_info(name: str) -> _FastInfo:
     info = (cls.id, cls.crc_extra, struct.Struct(fmt), order, scalar)
     _FAST[name] = info
     return info
+
+
+def payload_dtype(name: str) -> np.dtype:
+    """The numpy record of message ``name``'s payload in wire order (little-endian, packed):
+    an array of them is the payloads of many vehicles at once (:meth:`CodecSet.encode_block`). Array
+    fields are sub-arrays of their element type, ``char`` fields fixed byte strings."""
+    cls = getattr(mavlink, f"MAVLink_{name}_message")
+    fmt = cls.unpacker.format.lstrip("<")
+    fields: list[tuple[Any, ...]] = []
+    k = 0
+    for fname in cls.ordered_fieldnames:
+        # each field is one struct code, with a count for arrays and char strings
+        count = ""
+        while fmt[k].isdigit():
+            count += fmt[k]
+            k += 1
+        code = fmt[k]
+        k += 1
+        base = {"B": "u1", "b": "i1", "H": "<u2", "h": "<i2", "I": "<u4", "i": "<i4", "Q": "<u8", "q": "<i8",
+                "f": "<f4", "d": "<f8", "c": "S1"}.get(code)
+        if code == "s":
+            fields.append((fname, f"S{count or 1}"))
+        elif base is None:  # pragma: no cover - every MAVLink type is above
+            raise ValueError(f"{name}: struct code {code!r}")
+        elif count and int(count) > 1:
+            fields.append((fname, base, (int(count),)))
+        else:
+            fields.append((fname, base))
+    dt = np.dtype(fields)
+    if dt.itemsize != cls.unpacker.size:  # pragma: no cover - a layout numpy pads differently
+        raise ValueError(f"{name}: record of {dt.itemsize} bytes against {cls.unpacker.size}")
+    return dt
+
+
+def _frames(payload: np.ndarray, seq: np.ndarray, sysid: np.ndarray, compid: np.ndarray, msgid: int,
+            crc_extra: int) -> tuple[np.ndarray, np.ndarray]:
+    """Unsigned MAVLink 2 frames of one message for many senders: row r's payload (trailing
+    zeros cut, at least one byte), header with ``seq[r]``, ``sysid[r]``, ``compid[r]``, and the
+    X.25 CRC with ``crc_extra``. Returns the frames end to end and the offset of each (R + 1)."""
+    rows, width = payload.shape
+    out = np.empty(rows * (width + 12), dtype=np.uint8)
+    offsets = np.empty(rows + 1, dtype=np.int64)
+    pos = 0
+    for r in range(rows):
+        n = width
+        while n > 1 and payload[r, n - 1] == 0:
+            n -= 1
+        offsets[r] = pos
+        out[pos] = 0xFD
+        out[pos + 1] = n
+        out[pos + 2] = 0
+        out[pos + 3] = 0
+        out[pos + 4] = seq[r]
+        out[pos + 5] = sysid[r]
+        out[pos + 6] = compid[r]
+        out[pos + 7] = msgid & 0xFF
+        out[pos + 8] = (msgid >> 8) & 0xFF
+        out[pos + 9] = (msgid >> 16) & 0xFF
+        for j in range(n):
+            out[pos + 10 + j] = payload[r, j]
+        crc = 0xFFFF
+        for j in range(1, 11 + n):
+            b = out[pos + j] if j < 10 + n else crc_extra
+            tmp = (b ^ (crc & 0xFF)) & 0xFF
+            tmp = (tmp ^ (tmp << 4)) & 0xFF
+            crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+        out[pos + 10 + n] = crc & 0xFF
+        out[pos + 11 + n] = crc >> 8
+        pos += 12 + n
+    offsets[rows] = pos
+    return out, offsets
+
+
+_frames_compiled = jit(_frames)
+
+
+class CodecSet:
+    """The codecs of many endpoints (a fleet's vehicles), for sending one message from many
+    of them at once (:meth:`encode_block`)."""
+
+    def __init__(self, codecs: Sequence[Codec]) -> None:
+        self.codecs = list(codecs)
+        self._sysid = np.array([c.sysid for c in self.codecs], dtype=np.uint8)
+        self._compid = np.array([c.compid for c in self.codecs], dtype=np.uint8)
+
+    def encode_block(self, rows: list[int], name: str, payloads: np.ndarray) -> list[bytes]:
+        """``payloads[k]`` (a :func:`payload_dtype` record of ``name``) sent by codec
+        ``rows[k]``: the same bytes as that codec's :meth:`Codec.encode` of each in turn
+        (tested); each codec's sequence advances by one. Signing codecs encode theirs one by
+        one (through pymavlink)."""
+        count = len(rows)
+        if count == 0:
+            return []
+        mavs = [self.codecs[i].mav for i in rows]
+        if _mcrf4xx is None or any(m.signing.sign_outgoing for m in mavs):
+            return [self.codecs[i].encode((name, {"__payload__": payloads[k].tobytes()})) for k, i in enumerate(rows)]
+        msgid, crc_extra = (_FAST.get(name) or _fast_info(name))[:2]
+        seq = np.fromiter([m.seq for m in mavs], dtype=np.uint8, count=count)
+        idx = np.asarray(rows)
+        raw = np.ascontiguousarray(payloads).view(np.uint8).reshape(count, payloads.dtype.itemsize)
+        buf, offsets = _frames_compiled(raw, seq, self._sysid[idx], self._compid[idx], msgid, crc_extra)
+        data = buf.tobytes()
+        bounds = offsets.tolist()
+        for m in mavs:
+            m.seq = (m.seq + 1) & 0xFF
+        return [data[bounds[k]:bounds[k + 1]] for k in range(count)]
+
+
+def warm_up() -> None:
+    """Compile the block framer now (a simulator that compiled it at its first tick would stop
+    for a second with its clock running)."""
+    _frames_compiled(np.zeros((1, 2), dtype=np.uint8), np.zeros(1, np.uint8), np.ones(1, np.uint8), np.ones(1, np.uint8), 0, 50)
 
 
 def _unpack_payload(name: str, payload: bytes) -> dict[str, Any]:
@@ -144,23 +259,18 @@ class Codec:
         mav = self.mav
         seq = mav.seq
         mav.seq = (seq + 1) % 256
-        mav.total_packets_sent += 1
         header = _HEADER.pack(mavlink.PROTOCOL_MARKER_V2, len(payload), 0, 0, seq, mav.srcSystem, mav.srcComponent,
                               msgid & 0xFFFF, msgid >> 16)
         body = header[1:] + payload
         assert _mcrf4xx is not None  # the callers fall back to pymavlink without it
         crc = _mcrf4xx(body + bytes((crc_extra,)), 0xFFFF)
-        frame = header + payload + _CRC.pack(crc)
-        mav.total_bytes_sent += len(frame)
-        return frame
+        return header + payload + _CRC.pack(crc)
 
     def _encode_pymavlink(self, name: str, fields: dict[str, Any]) -> bytes:
         mav = self.mav
         frame = bytes(getattr(mav, f"{name}_encode")(**fields).pack(mav))
         # pack() does not advance the sequence (MAVLink.send does); this is the one place that does
         mav.seq = (mav.seq + 1) % 256
-        mav.total_packets_sent += 1
-        mav.total_bytes_sent += len(frame)
         return frame
 
     def reset_parser(self) -> None:

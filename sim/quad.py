@@ -23,10 +23,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from ._jit import jit
 
 __all__ = ("GRAVITY", "FleetState", "QuadParams", "Setpoints", "Stepper", "Wind", "perfect_step", "step")
 
@@ -160,9 +161,6 @@ class FleetState:
     """Battery energy used [Wh], shape (N,)."""
     vel_int: FloatArray | None = None
     """The velocity controller's integral of the velocity error [m], shape (N, 3) (None: zero)."""
-    snapshot: tuple[list[list[float]], list[list[float]]] | None = None
-    """Positions and velocities as Python lists, taken by the fleet once per control tick for the
-    telemetry (None: read the arrays)."""
 
     @classmethod
     def on_the_ground(cls, n: int) -> FleetState:
@@ -206,17 +204,7 @@ def step(
     return Stepper(sp, params, dt, motors_on, speed_limits, land).advance(state, wind)
 
 
-def _jit(fn: Any) -> Any:
-    """Compile ``fn`` with numba (cached on disk) when numba is there; else run it as Python
-    (the same numbers, about a thousand times slower)."""
-    try:
-        from numba import njit
-    except ImportError:  # pragma: no cover - numba is a dependency
-        return fn
-    return njit(cache=True, nogil=True)(fn)
-
-
-@_jit
+@jit
 def _physics(pos: FloatArray, vel: FloatArray, acc: FloatArray, yaw: FloatArray, on_ground: BoolArray,  # noqa: PLR0912, PLR0915
              energy: FloatArray, vel_int: FloatArray, sp_pos: FloatArray, has_pos: BoolArray, ff: FloatArray,
              has_vel: BoolArray, any_vel: bool, descend: BoolArray, yaw_sp: FloatArray, has_yaw: BoolArray,
@@ -353,15 +341,9 @@ class Stepper:
                  speed_limits: FloatArray | None = None, land: FloatArray | None = None) -> None:
         self.params, self.dt = params, dt
         n = len(motors_on)
-        self.motors = np.ascontiguousarray(motors_on, dtype=np.bool_)
-        self.sp_pos = np.ascontiguousarray(sp.pos_ned, dtype=float)
-        self.has_pos = ~np.isnan(self.sp_pos[:, 0])
-        self.ff = np.ascontiguousarray(sp.vel_ned, dtype=float)
-        self.has_vel = ~np.isnan(self.ff[:, 0])
-        self.any_vel = bool(self.has_vel.any())
-        self.descend = np.ascontiguousarray(sp.descend, dtype=np.bool_)
-        self.yaw_sp = np.ascontiguousarray(sp.yaw_rad, dtype=float)
-        self.has_yaw = ~np.isnan(self.yaw_sp)
+        self.sp, self.motors_on = sp, motors_on
+        self._read_setpoints()
+        self._stale = False
         if speed_limits is None:
             own = np.tile([params.max_speed_xy_m_s, params.max_speed_up_m_s, params.max_speed_down_m_s], (n, 1))
         else:
@@ -380,13 +362,29 @@ class Stepper:
                              params.vel_i_xy, params.vel_i_z, vi_max[0], vi_max[1],
                              math.radians(params.max_yaw_rate_deg_s), params.hover_power_w])
 
+    def _read_setpoints(self) -> None:
+        sp = self.sp
+        self.motors = np.ascontiguousarray(self.motors_on, dtype=np.bool_)
+        self.sp_pos = np.ascontiguousarray(sp.pos_ned, dtype=float)
+        self.has_pos = ~np.isnan(self.sp_pos[:, 0])
+        self.ff = np.ascontiguousarray(sp.vel_ned, dtype=float)
+        self.has_vel = ~np.isnan(self.ff[:, 0])
+        self.any_vel = bool(self.has_vel.any())
+        self.descend = np.ascontiguousarray(sp.descend, dtype=np.bool_)
+        self.yaw_sp = np.ascontiguousarray(sp.yaw_rad, dtype=float)
+        self.has_yaw = ~np.isnan(self.yaw_sp)
+
     def advance(self, state: FleetState, wind: FloatArray) -> FleetState:
         """One physics step of ``dt`` in wind ``wind`` [m/s, NED] (in place; returns ``state``)."""
         return self.run(state, np.asarray(wind, dtype=float).reshape(1, 3))
 
     def run(self, state: FleetState, winds: FloatArray) -> FleetState:
         """One physics step per row of ``winds`` (the wind at each [m/s, NED], shape (steps, 3);
-        in place; returns ``state``)."""
+        in place; returns ``state``), under the set-points and motor flags as they are now (a
+        stepper may run again after they changed: it reads them each time)."""
+        if self._stale:
+            self._read_setpoints()
+        self._stale = True
         for name in ("pos_ned", "vel_ned", "acc_ned", "yaw_rad", "energy_used_wh"):
             arr = getattr(state, name)
             if not (isinstance(arr, np.ndarray) and arr.dtype == np.float64 and arr.flags.c_contiguous and arr.flags.writeable):

@@ -34,8 +34,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .clock import ClockBoard, SharedSimClock, SimClock
-from .codec import Codec, MessageSpec, mavlink
-from .fleet import Fleet, FleetConfig
+from .codec import Codec, CodecSet, MessageSpec, mavlink
+from .fleet import Block, Fleet, FleetConfig
 from .udp import UdpSocket
 
 __all__ = ("Faults", "FleetServer", "SimClock")
@@ -204,6 +204,7 @@ class FleetServer:
         # not go back across restarts, and peers reject new streams far behind their own clock)
         stamp = int((time.time() - 1420070400) * 1e5)
         self.codecs = [Codec(v.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, signing_key, initial_timestamp=stamp) for v in cfg.vehicles]
+        self._codec_set = CodecSet(self.codecs)
         self.faults = faults or {}
         if gcs_port == "default":
             gcs_port = GCS_PORT if layout == "px4" and base_port is None else None
@@ -400,6 +401,31 @@ class FleetServer:
         else:
             self._transmit(i, data)
 
+    def _send_block(self, block: Block, now: float, batch: dict[int, list[bytes]]) -> None:
+        """One message for several vehicles, framed at once (vehicles with faults drop theirs
+        as :meth:`_send` does)."""
+        rows = block.rows
+        payloads = block.payloads
+        if self.faults:
+            keep = []
+            for k, i in enumerate(rows):
+                f = self.faults.get(i)
+                if f is not None and (not self._link_up(i, now) or (f.packet_loss and self._rng.random() < f.packet_loss)):
+                    continue
+                keep.append(k)
+            if len(keep) < len(rows):
+                rows = [rows[k] for k in keep]
+                payloads = payloads[keep]
+        frames = self._codec_set.encode_block(rows, block.name, payloads)
+        sent = self.sent
+        for i, data in zip(rows, frames):
+            sent[i] += 1
+            got = batch.get(i)
+            if got is None:
+                batch[i] = [data]
+            else:
+                got.append(data)
+
     def _flush(self, batch: dict[int, list[bytes]]) -> None:
         """Send each vehicle's frames of one pass, several per datagram (up to 1400 bytes), as
         PX4 packs its UDP output."""
@@ -455,12 +481,11 @@ class FleetServer:
 
     def _apply_faults(self, now: float) -> None:
         for i, f in self.faults.items():
-            ap = self.fleet.autopilots[i]
             for name, at, fault in (("failure", f.failure_at, "failure"), ("gps", f.gps_loss_at, "gps_loss"),
                                     ("battery", f.low_battery_at, "low_battery")):
                 if at is not None and now >= at and name not in f._done:
                     f._done.add(name)
-                    ap.inject(fault, now)
+                    self.fleet.inject(i, fault, now)
 
     async def _run(self) -> None:
         next_sim = 0.0
@@ -472,8 +497,11 @@ class FleetServer:
                 continue
             self._apply_faults(now)
             batch: dict[int, list[bytes]] = {}
-            for i, spec in self.fleet.advance(now):
-                self._send(i, spec, now, batch)
+            for item in self.fleet.step(now):
+                if isinstance(item, Block):
+                    self._send_block(item, now, batch)
+                else:
+                    self._send(item[0], item[1], now, batch)
             self._flush(batch)
             next_sim = self.fleet._next_tick
             # the clock waits for the physics: at most max_lag_s ahead of the fleet's state

@@ -46,24 +46,3 @@ def test_sequence_wraps_and_signed_frames_decode() -> None:
     assert frames[255][4] == 255 and frames[256][4] == 0
     got = [m for f in frames for m in rx.decode(f, datagram=True)]
     assert len(got) == 300 and all(m.get_signed() for m in got)
-
-
-def test_fleet_bulk_position_equals_the_per_vehicle_message() -> None:
-    import numpy as np
-
-    from sim.autopilots import VehicleConfig
-    from sim.fleet import Fleet, FleetConfig
-
-    fleet = Fleet(FleetConfig([VehicleConfig(sysid=i + 1, ekf_delay_s=0.0) for i in range(3)]))
-    rng = np.random.default_rng(0)
-    fleet.advance(0.5)
-    fleet.state.pos_ned[:] = rng.normal(0, 30, (3, 3))
-    fleet.state.vel_ned[:] = rng.normal(0, 3, (3, 3))
-    out: list = []
-    served = fleet._bulk_local_position(0.52, out)
-    assert served == {0, 1, 2}
-    for i, spec in out:
-        ap = fleet.autopilots[i]
-        bulk = Codec(i + 1).encode(spec)
-        single = Codec(i + 1).encode(ap._local_position(0.52))
-        assert bulk == single

@@ -1,8 +1,9 @@
 """What every simulated autopilot does, whatever its personality (sans-IO).
 
 :class:`Autopilot` is the shared core: parameters, commands and their ACKs, set-point acceptance,
-the arming checks, the stream scheduler, battery, failsafes on GPS and battery, the landed
-detection and the packing of every telemetry message. What differs between PX4 and ArduPilot
+the arming checks, the streams asked for (the fleet schedules them), battery, failsafes on GPS
+and battery, the landed detection and the packing of every telemetry message (the position,
+attitude and set-point messages as records that the fleet packs for many vehicles at once). What differs between PX4 and ArduPilot
 (modes and their encodings, arming and take-off rules, the frames accepted, fence parameters,
 the data-link and offboard failsafes, status texts, default streams, parameter names) is left to
 one subclass per personality (:mod:`sim.autopilots.px4`, :mod:`sim.autopilots.ardupilot`), which
@@ -25,10 +26,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..codec import MessageSpec, mavlink
+from .._jit import jit
+from ..codec import MessageSpec, mavlink, payload_dtype
 from ..quad import FleetState, QuadParams, Setpoints
 
-__all__ = ("ACCEPTED", "DENIED", "FAILED", "IN_PROGRESS", "TEMPORARILY_REJECTED", "UNSUPPORTED", "Autopilot", "Mode", "VehicleConfig")
+__all__ = ("ACCEPTED", "DENIED", "FAILED", "IN_PROGRESS", "STREAM_IDS", "TEMPORARILY_REJECTED", "UNSUPPORTED", "Autopilot", "Mode",
+           "VehicleConfig", "attitude_records", "global_position_records", "local_position_records", "position_target_records")
 
 EARTH_RADIUS_M = 6378137.0
 UINT16_MAX = 65535
@@ -75,6 +78,11 @@ DENIED: int = mavlink.MAV_RESULT_DENIED
 UNSUPPORTED: int = mavlink.MAV_RESULT_UNSUPPORTED
 FAILED: int = mavlink.MAV_RESULT_FAILED
 IN_PROGRESS: int = mavlink.MAV_RESULT_IN_PROGRESS
+
+BATTERY_RTL = 0.12
+"""Below this battery fraction a flying vehicle returns (the low-battery failsafe)."""
+BATTERY_LAND = 0.07
+"""Below this it lands where it is."""
 
 MAX_SETPOINT_M = 1.0e5
 """Set-points farther than this from home are rejected as garbage [m]."""
@@ -203,18 +211,35 @@ class Autopilot:
         self.gps_ok = True
         self.failed = False
         self.battery_override: float | None = None
-        # streams: message id -> interval [s]
-        self.intervals: dict[int, float] = {mid: 1.0 / hz for mid, hz in self.default_rates_hz.items()}
-        self.next_due: dict[int, float] = {}
+        # streams: message id -> interval [s]; the fleet schedules them (sim.fleet)
+        self._intervals: dict[int, float] = {mid: 1.0 / hz for mid, hz in self.default_rates_hz.items()}
+        self.streams_version = 0
+        """Counts changes of :attr:`intervals` (the fleet re-reads them when it changes)."""
+        self.stream_restarts: set[int] = set()
+        """Streams whose schedule starts again (due at once), taken by the fleet."""
         self.statustext_queue: list[MessageSpec] = []
         self.in_progress: tuple[int, int, int, float] | None = None
         """A command answered IN_PROGRESS that completes later: (command, sysid, compid, since)."""
         self.announcing = True
         """:meth:`announcements` has something left to say."""
         self._last_sp: tuple[Any, ...] | None = None
+        self._sp_written = False
+        self._settled = False
+        """The last update changed nothing (no text, no reply, the same set-point)."""
         self.home_ned = (0.0, 0.0, 0.0)
         """Home in the local frame (the origin is where the vehicle booted, ``cfg.home_*``). Both
         autopilots move home to where the vehicle arms; PX4 also to where it lands."""
+
+    @property
+    def intervals(self) -> dict[int, float]:
+        """The streams sent: message id -> interval [s]. Change it by assigning a new dict (or
+        through :meth:`handle`), so the fleet sees the change."""
+        return self._intervals
+
+    @intervals.setter
+    def intervals(self, value: dict[int, float]) -> None:
+        self._intervals = dict(value)
+        self.streams_version += 1
 
     # -- the hooks a personality fills in ----------------------------------------------------
     def custom_mode(self) -> int:
@@ -295,6 +320,11 @@ class Autopilot:
 
     def offboard_failsafe(self, now: float) -> None:
         """Checked every update while armed in the control mode (PX4: set-point stream loss in OFFBOARD)."""
+
+    def offboard_deadline(self) -> float:
+        """The simulation time after which :meth:`offboard_failsafe` may act, with no new
+        set-point (inf: it never acts on time alone)."""
+        return math.inf
 
     def progress(self, now: float) -> list[MessageSpec]:
         """Called each update while :attr:`in_progress` is set: finish (or fail) the command and
@@ -530,7 +560,7 @@ class Autopilot:
         if cmd == m.MAV_CMD_REQUEST_MESSAGE:
             if not _finite(p[0]):
                 return [self._ack(msg, cmd, DENIED)]
-            spec = self._one_message(int(p[0]), now)
+            spec = self.stream_message(int(p[0]), now)
             return [self._ack(msg, cmd, ACCEPTED if spec else UNSUPPORTED)] + ([spec] if spec else [])
         if cmd == m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return [self._ack(msg, cmd, ACCEPTED), self._autopilot_version()]
@@ -626,7 +656,8 @@ class Autopilot:
                 self.intervals[mid] = 1.0 / default
         else:
             self.intervals[mid] = max(us * 1e-6, 0.002)
-        self.next_due.pop(mid, None)
+        self.streams_version += 1
+        self.stream_restarts.add(mid)
         return ACCEPTED
 
     def _on_request_data_stream(self, msg: Any, now: float) -> list[MessageSpec]:
@@ -640,6 +671,7 @@ class Autopilot:
                 self.intervals[mid] = 1.0 / rate
             else:
                 self.intervals.pop(mid, None)
+        self.streams_version += 1
         return []
 
     def _target_frame(self, msg: Any, allowed: tuple[int, ...]) -> tuple[int, int] | None:
@@ -758,16 +790,43 @@ class Autopilot:
         self._now = now
         if self.failed:
             return []
+        self._sp_written = False
         if not self.armed and self.in_progress is None and not self.statustext_queue:
             # idle on the ground: nothing to decide (the hot path for parked fleets)
             self._write_sp()
+            self._settled = not self._sp_written
             return _NOTHING
         out = self.progress(now) if self.in_progress is not None else []
         self._failsafes(now)
         self._flight_logic(now)
         out.extend(self.statustext_queue)
         self.statustext_queue = []
+        # nothing said and the set-point as it was: the state is what the next update sees
+        self._settled = not out and not self._sp_written
         return out
+
+    def quiet_until(self) -> float:
+        """How long :meth:`update` has nothing to do, judged after it ran: the simulation time
+        of its next deadline (a failsafe's timeout; inf: none), or -inf when it must run every
+        control tick. Quiet states are the steady ones: failed, idle on the ground, or flying
+        a set-point or a hold in the air. A quiet vehicle's update stays a no-op only while no
+        message arrives, no fault is injected, it stays in the air and its battery stays above
+        the failsafe's threshold: the fleet watches those (:meth:`sim.fleet.Fleet.step`)."""
+        if self.failed:
+            return math.inf
+        if not self._settled or self.statustext_queue or self.in_progress is not None:
+            return -math.inf  # it changed something (a mode, a set-point, a text): run once more
+        if not self.armed:
+            return math.inf
+        if (self.on_ground or not self.taken_off or self._landing or self._returning or self._taking_off
+                or not self.gps_ok or self.battery_remaining() < BATTERY_RTL):
+            return -math.inf
+        if self.hold_ned is None and not (self._offboard and self.target is not None):
+            return -math.inf  # a hold where the vehicle is: the set-point follows it
+        deadline = self.offboard_deadline() if self._offboard else math.inf
+        if self.gcs_heartbeat_at is not None and not self.gcs_lost:
+            deadline = min(deadline, self.gcs_heartbeat_at + self.datalink_timeout_s())
+        return deadline - 1e-6  # a little early: the checks compare differences, not this sum
 
     def _failsafes(self, now: float) -> None:
         if not self.armed:
@@ -782,14 +841,15 @@ class Autopilot:
         if in_air and not self.gps_ok and not self._landing:
             self._land("Failsafe: GPS lost, ")
         rem = self.battery_remaining()
-        if in_air and rem < 0.12 and not self._landing and not self._returning:
-            self._rtl("Failsafe: low battery, ") if rem >= 0.07 else self._land("Failsafe: battery critical, ")
+        if in_air and rem < BATTERY_RTL and not self._landing and not self._returning:
+            self._rtl("Failsafe: low battery, ") if rem >= BATTERY_LAND else self._land("Failsafe: battery critical, ")
 
     def _write_sp(self, pos: Any = None, vel: Any = None, yaw: Any = None, descend: bool = False) -> None:
         key = (pos, vel, yaw, descend)
         if key == self._last_sp:
             return  # unchanged: skip the array writes (the hot path at 50 Hz x N vehicles)
         self._last_sp = key
+        self._sp_written = True
         i = self.i
         self.sp.pos_ned[i] = pos if pos is not None else (math.nan, math.nan, math.nan)
         self.sp.vel_ned[i] = vel if vel is not None else (math.nan, math.nan, math.nan)
@@ -900,38 +960,29 @@ class Autopilot:
             return noisy
         return p
 
+    def _boot_array(self) -> np.ndarray:
+        return np.array([self.boot])
+
     def _local_position(self, now: float) -> MessageSpec | None:
         if not self.estimate_ok:
             return None
-        snap = self.fleet.snapshot
-        if snap is not None and self.cfg.position_noise_m <= 0.0:
-            x, y, z = snap[0][self.i]
-            vx, vy, vz = snap[1][self.i]
-        else:
-            x, y, z = self._noisy(self.pos_ned).tolist()
-            vx, vy, vz = self.vel_ned.tolist()
-        return ("local_position_ned", {"time_boot_ms": int((now - self.boot) * 1000) & 0xFFFFFFFF, "x": x, "y": y, "z": z,
-                                       "vx": vx, "vy": vy, "vz": vz})
+        i = self.i
+        rec = local_position_records(now, self._boot_array(), self._noisy(self.pos_ned)[None, :], self.fleet.vel_ned[i:i + 1])
+        return ("local_position_ned", {"__payload__": rec.tobytes()})
 
     def _global_position(self, now: float) -> MessageSpec | None:
         if not self.estimate_ok:
             return None
-        n, e, d = self._noisy(self.pos_ned).tolist()
-        vn, ve, vd = self.vel_ned.tolist()
-        lat, lon = self.ned_to_global(n, e)
-        hdg = int(math.degrees(float(self.fleet.yaw_rad[self.i])) % 360 * 100 + 0.5) % 36000
-        return ("global_position_int", {"time_boot_ms": self._time_boot_ms(now), "lat": int(lat * 1e7 + 0.5), "lon": int(lon * 1e7 + 0.5),
-                                        "alt": int((self.cfg.home_alt_m - d) * 1000 + 0.5), "relative_alt": int(-d * 1000 + 0.5),
-                                        "vx": int(vn * 100), "vy": int(ve * 100), "vz": int(vd * 100), "hdg": hdg})
+        i, c = self.i, self.cfg
+        home = np.array([[c.home_lat_deg, c.home_lon_deg, c.home_alt_m]])
+        rec = global_position_records(now, self._boot_array(), home, self._noisy(self.pos_ned)[None, :], self.fleet.vel_ned[i:i + 1],
+                                      self.fleet.yaw_rad[i:i + 1])
+        return ("global_position_int", {"__payload__": rec.tobytes()})
 
     def _attitude(self, now: float) -> MessageSpec:
-        an, ae, _ = self.fleet.acc_ned[self.i].tolist()
-        yaw = float(self.fleet.yaw_rad[self.i])
-        c, s = math.cos(yaw), math.sin(yaw)
-        roll = math.atan2(-s * an + c * ae, 9.80665)
-        pitch = -math.atan2(c * an + s * ae, 9.80665)
-        return ("attitude", {"time_boot_ms": self._time_boot_ms(now), "roll": roll, "pitch": pitch,
-                             "yaw": yaw, "rollspeed": 0.0, "pitchspeed": 0.0, "yawspeed": 0.0})
+        i = self.i
+        rec = attitude_records(now, self._boot_array(), self.fleet.acc_ned[i:i + 1], self.fleet.yaw_rad[i:i + 1])
+        return ("attitude", {"__payload__": rec.tobytes()})
 
     def _gps_raw(self, now: float) -> MessageSpec:
         p = self.pos_ned
@@ -966,13 +1017,11 @@ class Autopilot:
         return ("extended_sys_state", {"vtol_state": mavlink.MAV_VTOL_STATE_UNDEFINED, "landed_state": self.landed_state()})
 
     def _position_target(self, now: float) -> MessageSpec | None:
-        pos = self.sp.pos_ned[self.i]
-        if np.isnan(pos[0]):
+        i = self.i
+        if np.isnan(self.sp.pos_ned[i, 0]):
             return None
-        return ("position_target_local_ned", {"time_boot_ms": self._time_boot_ms(now), "coordinate_frame": mavlink.MAV_FRAME_LOCAL_NED,
-                                              "type_mask": TM_POSITION_ONLY, "x": float(pos[0]), "y": float(pos[1]), "z": float(pos[2]),
-                                              "vx": 0.0, "vy": 0.0, "vz": 0.0, "afx": 0.0, "afy": 0.0, "afz": 0.0,
-                                              "yaw": 0.0, "yaw_rate": 0.0})
+        rec = position_target_records(now, self._boot_array(), self.sp.pos_ned[i:i + 1])
+        return ("position_target_local_ned", {"__payload__": rec.tobytes()})
 
     def _autopilot_version(self) -> MessageSpec:
         return ("autopilot_version", {"capabilities": CAPABILITIES, "flight_sw_version": self.flight_sw_version, "middleware_sw_version": 0,
@@ -985,43 +1034,129 @@ class Autopilot:
         return ("gps_global_origin", {"latitude": int(round(c.home_lat_deg * 1e7)), "longitude": int(round(c.home_lon_deg * 1e7)),
                                       "altitude": int(round(c.home_alt_m * 1000)), "time_usec": int(now * 1e6)})
 
-    def _one_message(self, mid: int, now: float) -> MessageSpec | None:
+    def stream_message(self, mid: int, now: float) -> MessageSpec | None:
+        """Message ``mid`` as this vehicle would send it at ``now`` (None: nothing to say, as
+        a position before the estimate is good)."""
+        self._now = now
         fn = _MAKERS.get(mid)
         return fn(self, now) if fn else None
 
-    def telemetry(self, now: float, skip_local_position: bool = False) -> list[MessageSpec]:
-        """The stream messages due at ``now`` (a failed vehicle sends nothing).
 
-        Args:
-            now: simulation time [s].
-            skip_local_position: the fleet packs LOCAL_POSITION_NED for this tick itself.
-        """
-        self._now = now
-        if self.failed:
-            return []
-        out = self.announcements(now) if self.announcing else []
-        next_due = self.next_due
-        for mid, interval in self.intervals.items():
-            due = next_due.get(mid, now)
-            if now + 1e-9 >= due:
-                if mid == _LOCAL_POSITION and skip_local_position:
-                    continue
-                fn = _MAKERS.get(mid)
-                spec = fn(self, now) if fn else None
-                if spec is not None:
-                    out.append(spec)
-                # no burst after a pause: schedule from now if we fell behind
-                nxt = due + interval
-                next_due[mid] = nxt if nxt > now else now + interval
-        out.extend(self.statustext_queue)
-        self.statustext_queue = []
-        return out
+# -- telemetry of many vehicles at once: the records the fleet packs (sim.fleet) and that each
+# vehicle's own makers above pack for one row, so both give the same bytes
+_LPN = payload_dtype("local_position_ned")
+_GPI = payload_dtype("global_position_int")
+_ATT = payload_dtype("attitude")
+_PTLN = payload_dtype("position_target_local_ned")
+
+
+@jit
+def _boot_ms(now: float, boot: float) -> int:
+    """time_boot_ms at ``now`` of a vehicle booted at ``boot`` [s], wrapped to 32 bits."""
+    return int(max(0.0, now - boot) * 1000.0) & 0xFFFFFFFF
+
+
+@jit
+def _clip_int(x: float, lo: int, hi: int) -> int:
+    """``int(x)`` (towards zero) held to a field's range (NaN: 0)."""
+    if x != x:
+        return 0
+    return int(min(max(x, float(lo)), float(hi)))
+
+
+@jit
+def _fill_local_position(rec: np.ndarray, now: float, boot: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> None:
+    for r in range(len(rec)):
+        rec[r]["time_boot_ms"] = _boot_ms(now, boot[r])
+        rec[r]["x"], rec[r]["y"], rec[r]["z"] = pos[r, 0], pos[r, 1], pos[r, 2]
+        rec[r]["vx"], rec[r]["vy"], rec[r]["vz"] = vel[r, 0], vel[r, 1], vel[r, 2]
+
+
+@jit
+def _fill_global_position(rec: np.ndarray, now: float, boot: np.ndarray, home: np.ndarray, pos: np.ndarray, vel: np.ndarray,
+                          yaw: np.ndarray) -> None:
+    i32 = 2**31
+    to_deg = 180.0 / math.pi
+    for r in range(len(rec)):
+        lat0, lon0, alt0 = home[r, 0], home[r, 1], home[r, 2]
+        n, e, d = pos[r, 0], pos[r, 1], pos[r, 2]
+        lat = lat0 + (n / EARTH_RADIUS_M) * to_deg
+        lon = lon0 + (e / (EARTH_RADIUS_M * math.cos(lat0 * (math.pi / 180.0)))) * to_deg
+        rec[r]["time_boot_ms"] = _boot_ms(now, boot[r])
+        rec[r]["lat"] = _clip_int(lat * 1e7 + 0.5, -i32, i32 - 1)
+        rec[r]["lon"] = _clip_int(lon * 1e7 + 0.5, -i32, i32 - 1)
+        rec[r]["alt"] = _clip_int((alt0 - d) * 1000.0 + 0.5, -i32, i32 - 1)
+        rec[r]["relative_alt"] = _clip_int(-d * 1000.0 + 0.5, -i32, i32 - 1)
+        rec[r]["vx"] = _clip_int(vel[r, 0] * 100.0, -32768, 32767)
+        rec[r]["vy"] = _clip_int(vel[r, 1] * 100.0, -32768, 32767)
+        rec[r]["vz"] = _clip_int(vel[r, 2] * 100.0, -32768, 32767)
+        deg = (yaw[r] * to_deg) % 360.0
+        rec[r]["hdg"] = _clip_int(deg * 100.0 + 0.5, 0, 36000) % 36000
+
+
+@jit
+def _fill_attitude(rec: np.ndarray, now: float, boot: np.ndarray, acc: np.ndarray, yaw: np.ndarray) -> None:
+    for r in range(len(rec)):
+        an, ae = acc[r, 0], acc[r, 1]
+        c, s = math.cos(yaw[r]), math.sin(yaw[r])
+        rec[r]["time_boot_ms"] = _boot_ms(now, boot[r])
+        rec[r]["roll"] = math.atan2(-s * an + c * ae, 9.80665)
+        rec[r]["pitch"] = -math.atan2(c * an + s * ae, 9.80665)
+        rec[r]["yaw"] = yaw[r]
+
+
+@jit
+def _fill_position_target(rec: np.ndarray, now: float, boot: np.ndarray, sp_pos: np.ndarray, frame: int, mask: int) -> None:
+    for r in range(len(rec)):
+        rec[r]["time_boot_ms"] = _boot_ms(now, boot[r])
+        rec[r]["coordinate_frame"] = frame
+        rec[r]["type_mask"] = mask
+        rec[r]["x"], rec[r]["y"], rec[r]["z"] = sp_pos[r, 0], sp_pos[r, 1], sp_pos[r, 2]
+
+
+def local_position_records(now: float, boot_s: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+    """LOCAL_POSITION_NED payloads (records of :func:`sim.codec.payload_dtype`) for vehicles
+    booted at ``boot_s`` [s] at ``pos``/``vel`` [m, m/s NED], shape (R, 3)."""
+    rec = np.zeros(len(boot_s), dtype=_LPN)
+    _fill_local_position(rec, float(now), boot_s, pos, vel)
+    return rec
+
+
+def global_position_records(now: float, boot_s: np.ndarray, home: np.ndarray, pos: np.ndarray, vel: np.ndarray,
+                            yaw_rad: np.ndarray) -> np.ndarray:
+    """GLOBAL_POSITION_INT payloads: ``home`` rows are each vehicle's origin (lat, lon [deg],
+    alt [m AMSL]); flat earth about it, as the vehicle's own frame conversion."""
+    rec = np.zeros(len(boot_s), dtype=_GPI)
+    _fill_global_position(rec, float(now), boot_s, home, pos, vel, yaw_rad)
+    return rec
+
+
+def attitude_records(now: float, boot_s: np.ndarray, acc: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
+    """ATTITUDE payloads: the roll and pitch that give each vehicle's horizontal thrust
+    acceleration ``acc`` [m/s^2 NED] at heading ``yaw_rad``; no rates."""
+    rec = np.zeros(len(boot_s), dtype=_ATT)
+    _fill_attitude(rec, float(now), boot_s, acc, yaw_rad)
+    return rec
+
+
+def position_target_records(now: float, boot_s: np.ndarray, sp_pos: np.ndarray) -> np.ndarray:
+    """POSITION_TARGET_LOCAL_NED payloads for position set-points ``sp_pos`` [m NED]."""
+    rec = np.zeros(len(boot_s), dtype=_PTLN)
+    _fill_position_target(rec, float(now), boot_s, sp_pos, int(mavlink.MAV_FRAME_LOCAL_NED), int(TM_POSITION_ONLY))
+    return rec
+
+
+def warm_up() -> None:
+    """Compile the record packers now (with the types a fleet gives them)."""
+    one, z = np.zeros(1), np.zeros((1, 3))
+    local_position_records(0.0, one, z, z)
+    global_position_records(0.0, one, z, z, z, one)
+    attitude_records(0.0, one, z, one)
+    position_target_records(0.0, one, z)
 
 
 _NOTHING: list[MessageSpec] = []
 """Shared empty reply (never mutated)."""
-
-_LOCAL_POSITION = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 
 _MAKERS: dict[int, Callable[[Autopilot, float], MessageSpec | None]] = {
     mavlink.MAVLINK_MSG_ID_HEARTBEAT: lambda a, now: a._heartbeat(),
@@ -1039,6 +1174,8 @@ _MAKERS: dict[int, Callable[[Autopilot, float], MessageSpec | None]] = {
 }
 """Message id -> the method that makes it."""
 
+STREAM_IDS: tuple[int, ...] = tuple(_MAKERS)
+"""The streamable message ids, in the order a tick sends them."""
 _STREAMABLE = set(_MAKERS)
 
 _DATA_STREAM_GROUPS = (

@@ -207,6 +207,9 @@ class PX4(Autopilot):
         return [("command_ack", {"command": command, "result": result, "progress": progress,
                                  "target_system": sysid, "target_component": compid})]
 
+    def offboard_deadline(self) -> float:
+        return self.target_time + self.params["COM_OF_LOSS_T"]
+
     def offboard_failsafe(self, now: float) -> None:
         if now - self.target_time <= self.params["COM_OF_LOSS_T"]:
             return
