@@ -116,7 +116,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     fly.add_argument("mission", help="mission file (YAML)")
     fly.add_argument("--dry-run", action="store_true", help="fly simulated vehicles started in this process")
-    fly.add_argument("--speedup", type=float, default=25.0, help="dry run: simulation speed-up (default 25)")
+    fly.add_argument("--speedup", type=float, default=50.0, help="dry run: simulation speed-up (default 50)")
     fly.add_argument("--iterations", type=int, help="override the mission's iteration count")
     fly.add_argument("--min-agents", type=int, help="proceed with at least this many healthy vehicles")
     fly.add_argument("--no-feedforward", action="store_true",

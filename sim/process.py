@@ -3,9 +3,12 @@
 :class:`FleetProcess` starts ``python -m sim.process`` (this module), hands it the fleet's
 configuration on its standard input, and follows its clock (:class:`~sim.clock.FollowerClock`).
 The physics, the autopilots and the simulator's sockets then run on one core and the caller (a
-dry run's ground station) on another. The caller's event loop pulses the shared clock every
+dry run's ground station) on another. The caller's event loop pulses the shared clock each time it is about to wait
+for I/O (it has done all it had to do: :func:`pulse_before_waiting`) and every
 ``follower_lag_s / 4`` simulated seconds; the simulation stands still ``follower_lag_s`` past
-the last pulse, so a caller that falls behind slows the simulation instead of missing it.
+the last pulse, so a caller that falls behind slows the simulation instead of missing it. (A
+timer alone pulses too seldom at a high speed-up: asyncio waits at least a millisecond, 40
+simulated milliseconds at 40x.)
 
 The child's life line is its standard input: ``stop`` (or the end of the file, when the caller
 dies) stops the fleet and closes its sockets. It ignores the terminal's Ctrl-C, which is the
@@ -26,6 +29,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +74,7 @@ class FleetProcess:
         self._proc: subprocess.Popen[bytes] | None = None
         self._board: ClockBoard | None = None
         self._pulse: asyncio.Task[None] | None = None
+        self._unhook: Callable[[], None] | None = None
         self.exited: int | None = None
         """The child's exit code if it died before :meth:`stop`."""
 
@@ -112,6 +117,7 @@ class FleetProcess:
         board.unlink()  # mapped by both: the name is no longer needed
         self.ports = list(reply["ports"])
         self.clock = FollowerClock(board, self.follower_lag_s)
+        self._unhook = pulse_before_waiting(asyncio.get_running_loop(), self.clock.pulse)
         self._pulse = asyncio.create_task(self._pulses(), name="sim-clock-pulse")
 
     def _hello(self, data: bytes) -> dict[str, Any]:
@@ -147,6 +153,9 @@ class FleetProcess:
 
     async def stop(self) -> None:
         """Stop the fleet (its sockets closed) and the child; the clock runs on unbounded."""
+        if self._unhook is not None:
+            self._unhook()
+            self._unhook = None
         if self._pulse is not None:
             self._pulse.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -261,3 +270,33 @@ def main() -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def pulse_before_waiting(loop: asyncio.AbstractEventLoop, pulse: Callable[[], None]) -> Callable[[], None] | None:
+    """Call ``pulse`` each time ``loop`` is about to wait for I/O (before its selector's
+    ``select``): the loop has run everything that was ready, so its side has caught up with the
+    clock. Returns the undo, or None for a loop without a selector (another event loop
+    implementation: the periodic pulse then does alone). Several hooks on one loop run in turn."""
+    selector = getattr(loop, "_selector", None)  # asyncio's selector event loops (CPython's default)
+    select = getattr(selector, "select", None)
+    if selector is None or select is None:
+        return None
+    hooks: list[Callable[[], None]] | None = getattr(selector, "_mbc_pulse_hooks", None)
+    if hooks is None:
+        hooks = []
+        original = select
+
+        def hooked(timeout: float | None = None) -> Any:
+            for hook in list(hooks):
+                hook()
+            return original(timeout)
+
+        selector._mbc_pulse_hooks = hooks
+        selector.select = hooked
+    hooks.append(pulse)
+
+    def undo() -> None:
+        with contextlib.suppress(ValueError):
+            hooks.remove(pulse)
+
+    return undo

@@ -45,6 +45,9 @@ log = logging.getLogger("sim")
 _MTU = 1400
 """Largest UDP payload the simulator sends [bytes]."""
 
+_HELD_POLL_S = 0.0002
+"""How often [wall s] a clock held by its follower looks again."""
+
 
 @dataclass
 class Faults:
@@ -492,8 +495,14 @@ class FleetServer:
         while True:
             now = self.clock.now()
             if now < next_sim:
-                # held by a follower that has not caught up: wait for it without spinning
-                await asyncio.sleep(max(self.clock.wall(next_sim - now), 0.0005 if self.clock.held() else 0.0))
+                if self.clock.held():
+                    # held by a follower that has not caught up: look again soon without
+                    # spinning (asyncio waits at least 1 ms, 50 simulated ms at 50x, for a
+                    # follower that pulses every few hundred microseconds), then serve the sockets
+                    time.sleep(_HELD_POLL_S)
+                    await asyncio.sleep(0)
+                else:
+                    await asyncio.sleep(self.clock.wall(next_sim - now))
                 continue
             self._apply_faults(now)
             batch: dict[int, list[bytes]] = {}

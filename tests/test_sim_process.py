@@ -18,7 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from sim.autopilots import VehicleConfig
 from sim.clock import ClockBoard, FollowerClock, SharedSimClock
 from sim.fleet import FleetConfig
-from sim.process import FleetProcess
+from sim.process import FleetProcess, pulse_before_waiting
 from sim.server import EndpointSpec
 
 
@@ -100,6 +100,30 @@ async def test_a_follower_that_falls_behind_holds_the_simulation_back() -> None:
         assert clock.now() - t3 > 3.0  # and it runs on once the pulses are back
     finally:
         await fp.stop()
+
+
+async def test_the_loop_pulses_each_time_it_is_about_to_wait() -> None:
+    """Pulsed before every wait of the event loop (two hooks in turn), none after the undo."""
+    loop = asyncio.get_running_loop()
+    calls: list[str] = []
+    undo_a = pulse_before_waiting(loop, lambda: calls.append("a"))
+    undo_b = pulse_before_waiting(loop, lambda: calls.append("b"))
+    assert undo_a is not None and undo_b is not None
+    try:
+        for _ in range(5):
+            await asyncio.sleep(0.001)  # each sleep: the loop waits in its selector at least once
+        assert calls.count("a") >= 5 and calls.count("b") == calls.count("a")
+        assert calls[:2] == ["a", "b"]
+    finally:
+        undo_a()
+    n = len(calls)
+    await asyncio.sleep(0.002)
+    assert "a" not in calls[n:] and "b" in calls[n:]
+    undo_b()
+    n = len(calls)
+    await asyncio.sleep(0.002)
+    assert calls[n:] == []
+    assert pulse_before_waiting(object(), lambda: None) is None  # type: ignore[arg-type]  # no selector: the timer alone
 
 
 async def test_the_simulator_stops_when_its_caller_dies() -> None:
