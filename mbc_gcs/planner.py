@@ -67,6 +67,9 @@ class RunTrace:
     """Warnings the engine gave (a configuration that cannot move), with their iteration."""
     relocations: list[dict[str, Any]] = field(default_factory=list)
     """Relocations the engine made (:attr:`Engine.relocations`)."""
+    warm_s: float = 0.0
+    """Wall time of compiling (or loading from numba's cache) the engine's kernels before the
+    loop [s], once per process."""
 
 
 def _climb(mission: Mission, x: FloatArray) -> list[FloatArray]:
@@ -111,6 +114,10 @@ def run_trace(
     warnings: list[str] = []
     mass = np.zeros(0)
     every = max(1, iters // 100)
+    w0 = time.perf_counter()
+    eng.grid.warm()  # compiled (or loaded from numba's cache) before the clock starts
+    eng.safety.warm()
+    warm = time.perf_counter() - w0
     t0 = time.perf_counter()
     for it in range(iters):
         r = eng.step(x)
@@ -146,6 +153,7 @@ def run_trace(
         final_mass=mass,
         warnings=warnings,
         relocations=list(eng.relocations),
+        warm_s=warm,
     )
 
 
