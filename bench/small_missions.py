@@ -9,7 +9,9 @@ separation 3 m). Per member: the path ratio (mean path over the straight-line bo
 starts to the final positions, matched by the optimal assignment), J/J_opt at the end and the
 first iteration after which J stays within 5 % of J_opt.
 
-    python bench/small_missions.py [--agents 3,4,5] [--seeds 1,2,3] [--name small_missions]
+    python bench/small_missions.py [--agents 3,4,5] [--seeds 1,2,3] [--smoothing S] [--name small_missions]
+
+``--smoothing S``: the controller's smoothing factor (target mode) instead of MBC's default (0).
 
 Writes bench/results/<NAME>.json.
 """
@@ -54,13 +56,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--agents", default="3,4,5")
     ap.add_argument("--seeds", default="1,2,3")
+    ap.add_argument("--smoothing", type=float, help="controller.smoothing (target mode) instead of the default")
     ap.add_argument("--name", default="small_missions")
     args = ap.parse_args()
     rows: list[dict[str, Any]] = []
     for n, (w, h), climb, seed in itertools.product([int(a) for a in args.agents.split(",")], SITES, CLIMBS,
                                                    [int(s) for s in args.seeds.split(",")]):
         m = mission(n, w, h, climb, seed)
-        tr = run_trace(m)
+        tr = run_trace(m, smoothing=args.smoothing)
         jo = j_opt(tr_grid(m), n).value
         met = history_metrics(m, tr.history, tr.j, jo)
         row = {"agents": n, "site": f"{w}x{h}", "climb_m": climb, "seed": seed, "path_ratio": round(met["path_ratio"], 4),
@@ -78,7 +81,7 @@ def main() -> None:
                              for n in sorted({r["agents"] for r in rows})},
                "by_climb": {str(c): statistics.median(r["path_ratio"] for r in rows if r["climb_m"] == c) for c in CLIMBS}}
     print(summary)
-    print(write(args.name, {"rows": rows, "summary": summary}))
+    print(write(args.name, {"smoothing": args.smoothing, "rows": rows, "summary": summary}))
 
 
 def tr_grid(m: Any) -> Any:
