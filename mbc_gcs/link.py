@@ -37,6 +37,8 @@ from urllib.parse import urlsplit
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from sim.codec import MAVLINK_V2, decode_frames, frame_size
+from sim.codec import whole_v2_frames as _whole_v2_frames  # framing, shared with the simulator's vehicles
 from sim.udp import UdpSocket  # transport only: the simulator's vehicles use the same endpoint
 
 from .ingest import Bindings
@@ -109,18 +111,8 @@ class MavCodec:
         mav = self._mav
         frames = _whole_v2_frames(data) if len(mav.buf) == mav.buf_index else None
         if frames is not None:
-            msgs: list[Any] = []
-            kept: list[bytes] = []
-            for frame in frames:
-                if frame[2] & ~mavlink.MAVLINK_IFLAG_SIGNED:  # unknown incompat flags: pymavlink's parser refuses them
-                    self.bad_packets += 1
-                    continue
-                try:
-                    msgs.append(mav.decode(bytearray(frame)))
-                except Exception:  # noqa: BLE001 - MAVError (bad CRC or signature) or a malformed payload
-                    self.bad_packets += 1
-                    continue
-                kept.append(frame)
+            msgs, kept, bad = decode_frames(mav, frames)
+            self.bad_packets += bad
             raws: list[bytes] | None = kept
         else:
             raws = None
@@ -220,27 +212,6 @@ def _parse_serial(url: str, rest: str) -> Endpoint:
     return Endpoint("serial", device, baud)
 
 
-MAVLINK_V1: int = mavlink.PROTOCOL_MARKER_V1
-MAVLINK_V2: int = mavlink.PROTOCOL_MARKER_V2
-"""The start-of-frame bytes of MAVLink 1 and 2 (0xFE, 0xFD)."""
-_CRC_LEN = 2
-_V1_OVERHEAD: int = mavlink.HEADER_LEN_V1 + _CRC_LEN
-_V2_OVERHEAD: int = mavlink.HEADER_LEN_V2 + _CRC_LEN
-_SIGNATURE_LEN: int = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
-
-
-def frame_size(data: bytes, i: int) -> int:
-    """Length of the MAVLink frame starting at ``data[i]``, from its header alone (MAVLink 2:
-    header, payload, CRC and the signature when flagged; MAVLink 1: header, payload, CRC); 0 when
-    ``data[i]`` is no frame start or the header is cut."""
-    b = data[i]
-    if b == MAVLINK_V2 and i + 3 <= len(data):
-        return _V2_OVERHEAD + data[i + 1] + (_SIGNATURE_LEN if data[i + 2] & mavlink.MAVLINK_IFLAG_SIGNED else 0)
-    if b == MAVLINK_V1 and i + 2 <= len(data):
-        return _V1_OVERHEAD + data[i + 1]
-    return 0
-
-
 def _target_offsets() -> dict[int, int]:
     """Where target_system sits in each message's payload [byte], from pymavlink's wire format."""
     out = {}
@@ -270,20 +241,6 @@ def frame_header(frame: bytes) -> tuple[int, int, int | None]:
     if at is None:
         return src, mid, None
     return src, mid, frame[start + at] if at < frame[1] else 0
-
-
-def _whole_v2_frames(data: bytes) -> list[bytes] | None:
-    """``data`` cut into MAVLink 2 frames by their headers when it is nothing but whole ones end
-    to end (None otherwise: garbage, a cut frame, MAVLink 1, nothing)."""
-    out = []
-    i, n = 0, len(data)
-    while i < n:
-        size = frame_size(data, i) if data[i] == MAVLINK_V2 else 0
-        if not size or i + size > n:
-            return None
-        out.append(bytes(data[i : i + size]))
-        i += size
-    return out or None
 
 
 def split_frames(data: bytes) -> list[bytes]:

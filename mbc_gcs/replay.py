@@ -20,11 +20,12 @@ from typing import Any
 
 import numpy as np
 
+from sim.codec import MAVLINK_V2, frame_size
+
 from .console import fmt
 from .flight.options import GCS_SYSID
 from .limits import AXES, SpeedLimits, step_caps, with_speed_limits
 from .limits import speed_limits as _speed_limits
-from .link import MAVLINK_V2, frame_size
 from .mission import Mission, MissionError, load_mission
 from .protocol import mavlink
 

@@ -22,9 +22,65 @@ try:  # the C CRC pymavlink itself uses when present
 except ImportError:  # pragma: no cover
     _mcrf4xx = None
 
-__all__ = ("Codec", "CodecSet", "MessageSpec", "mavlink", "payload_dtype")
+__all__ = ("MAVLINK_V1", "MAVLINK_V2", "Codec", "CodecSet", "MessageSpec", "decode_frames", "frame_size", "mavlink", "payload_dtype",
+           "whole_v2_frames")
 
 MessageSpec = tuple[str, dict[str, Any]]
+
+
+MAVLINK_V1: int = mavlink.PROTOCOL_MARKER_V1
+MAVLINK_V2: int = mavlink.PROTOCOL_MARKER_V2
+"""The start-of-frame bytes of MAVLink 1 and 2 (0xFE, 0xFD)."""
+_CRC_LEN = 2
+_V1_OVERHEAD: int = mavlink.HEADER_LEN_V1 + _CRC_LEN
+_V2_OVERHEAD: int = mavlink.HEADER_LEN_V2 + _CRC_LEN
+_SIGNATURE_LEN: int = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
+
+
+def frame_size(data: bytes, i: int) -> int:
+    """Length of the MAVLink frame starting at ``data[i]``, from its header alone (MAVLink 2:
+    header, payload, CRC and the signature when flagged; MAVLink 1: header, payload, CRC); 0 when
+    ``data[i]`` is no frame start or the header is cut."""
+    b = data[i]
+    if b == MAVLINK_V2 and i + 3 <= len(data):
+        return _V2_OVERHEAD + data[i + 1] + (_SIGNATURE_LEN if data[i + 2] & mavlink.MAVLINK_IFLAG_SIGNED else 0)
+    if b == MAVLINK_V1 and i + 2 <= len(data):
+        return _V1_OVERHEAD + data[i + 1]
+    return 0
+
+
+def whole_v2_frames(data: bytes) -> list[bytes] | None:
+    """``data`` cut into MAVLink 2 frames by their headers when it is nothing but whole ones end
+    to end (None otherwise: garbage, a cut frame, MAVLink 1, nothing)."""
+    out = []
+    i, n = 0, len(data)
+    while i < n:
+        size = frame_size(data, i) if data[i] == MAVLINK_V2 else 0
+        if not size or i + size > n:
+            return None
+        out.append(bytes(data[i : i + size]))
+        i += size
+    return out or None
+
+
+def decode_frames(mav: Any, frames: list[bytes]) -> tuple[list[Any], list[bytes], int]:
+    """Whole MAVLink 2 frames through pymavlink's ``decode`` one by one: the checks (CRC,
+    signature) and the messages of its parser, without its byte-by-byte framing. Returns the
+    messages, their frames and how many frames were refused."""
+    msgs: list[Any] = []
+    kept: list[bytes] = []
+    bad = 0
+    for frame in frames:
+        if frame[2] & ~mavlink.MAVLINK_IFLAG_SIGNED:  # unknown incompat flags: pymavlink's parser refuses them
+            bad += 1
+            continue
+        try:
+            msgs.append(mav.decode(bytearray(frame)))
+        except Exception:  # noqa: BLE001 - MAVError (bad CRC or signature) or a malformed payload
+            bad += 1
+            continue
+        kept.append(frame)
+    return msgs, kept, bad
 
 
 _HEADER = struct.Struct("<BBBBBBBHB")
@@ -290,13 +346,19 @@ class Codec:
             datagram: the bytes are one UDP datagram (no frame continues across datagrams).
         """
         out: list[Any] = []
+        frames = None
         if datagram:
             self.reset_parser()
-        try:
-            msgs = self.mav.parse_buffer(data) or ()
-        except Exception:  # noqa: BLE001 - pymavlink raises on some malformed input
-            self.rejected += 1
-            return out
+            frames = whole_v2_frames(data)  # the usual datagram: whole frames end to end
+        if frames is not None:
+            msgs, _, bad = decode_frames(self.mav, frames)
+            self.rejected += bad
+        else:
+            try:
+                msgs = self.mav.parse_buffer(data) or []
+            except Exception:  # noqa: BLE001 - pymavlink raises on some malformed input
+                self.rejected += 1
+                return out
         for m in msgs:
             kind = m.get_type()
             if kind == "BAD_DATA" or kind.startswith("UNKNOWN_"):  # unknown ids: no CRC or signature check

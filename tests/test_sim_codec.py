@@ -46,3 +46,30 @@ def test_sequence_wraps_and_signed_frames_decode() -> None:
     assert frames[255][4] == 255 and frames[256][4] == 0
     got = [m for f in frames for m in rx.decode(f, datagram=True)]
     assert len(got) == 300 and all(m.get_signed() for m in got)
+
+
+@pytest.mark.parametrize("key", [None, bytes(range(32))])
+def test_a_vehicle_decodes_datagrams_of_whole_frames_as_the_byte_by_byte_parser_does(key: bytes | None,
+                                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """The simulated vehicle's codec takes a datagram of whole MAVLink 2 frames frame by frame
+    (pymavlink's decode, its checks) and anything else through pymavlink's framing: the same
+    messages and the same refusals either way, signed or not."""
+    from simhelpers import framing_cases
+
+    import sim.codec as codec_module
+
+    cases = framing_cases(key)
+
+    def run() -> list[Any]:
+        vehicle = Codec(9, 1, key)
+        out = []
+        for data in cases:
+            got = vehicle.decode(data, datagram=True)
+            out.append(([(m.to_dict(), m.get_srcSystem(), m.get_seq()) for m in got], vehicle.rejected))
+        return out
+
+    fast = run()
+    monkeypatch.setattr(codec_module, "whole_v2_frames", lambda data: None)  # never whole frames: always the framing
+    assert run() == fast
+    assert sum(bool(msgs) for msgs, _ in fast) >= 3
+    assert fast[-1][1] > 100
