@@ -295,13 +295,19 @@ def test_the_live_page_follows_a_dry_run_and_its_land_all_stops_it(page: Any, tm
         assert sorted(page.eval_on_selector_all("[data-vehicle-id]", "els => els.map(e => e.dataset.vehicleId)")) == ["1", "2", "3", "4"]
         assert page.eval_on_selector_all("[data-vehicle-id]", "els => els.map(e => e.dataset.state)") == ["offboard"] * 4
         it0, xy0, n0 = page.evaluate("window.mbcState.iteration"), _vehicles_xy(page), page.evaluate("window.mbcCounts.received")
+        j0 = page.evaluate("document.getElementById('jchart').data[0].y.length")
         page.wait_for_timeout(2000)
         n1 = page.evaluate("window.mbcCounts.received")
         assert n1 - n0 >= 10  # at least 5 snapshots a second (the view sends 10)
-        # what is on screen moves on (a loaded machine may draw less often than it receives)
-        page.wait_for_function(f"window.mbcState.iteration > {it0}", timeout=20_000)
+        # what is on screen moves on (a loaded machine may draw less often than it receives):
+        # the iteration and the J series; the vehicles too while the team still spreads (a page
+        # that came up late on a loaded machine may first see a team that has converged and holds)
+        page.wait_for_function(f"window.mbcState.iteration > {it0} && document.getElementById('jchart').data[0].y.length > {j0}",
+                               timeout=20_000)
         it1, xy1 = page.evaluate("window.mbcState.iteration"), _vehicles_xy(page)
-        assert it1 > it0 and xy1 != xy0
+        assert it1 > it0
+        if it0 < 40:
+            assert xy1 != xy0
         text, it = page.evaluate("[document.getElementById('iteration').textContent, window.mbcState.iteration]")
         assert text == f"{it} / 400"
         ratio, want = page.evaluate("[document.getElementById('jratio').textContent, window.mbcState.j_ratio]")  # the one on screen
