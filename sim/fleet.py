@@ -153,7 +153,7 @@ class Fleet:
             warm_up()
         codec.warm_up()
         _core.warm_up()
-        _schedule(self._due, self._period, self._failed, now - 1.0)
+        _schedule(self._due, self._period, self._failed, now - 1.0)  # compiled now; nothing is due yet
 
     def __len__(self) -> int:
         return len(self.autopilots)

@@ -254,24 +254,6 @@ async def _serve(spec: dict[str, Any]) -> int:
     board.close()
     return 0
 
-
-def main() -> int:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the caller's Ctrl-C: it stops us when it is ready
-    try:
-        spec = pickle.load(sys.stdin.buffer)  # noqa: S301 - our own parent's data, on our own pipe
-    except (EOFError, pickle.UnpicklingError, AttributeError, ImportError) as e:
-        print(json.dumps({"error": f"no usable fleet on standard input ({e})"}), flush=True)
-        return 2
-    logging.basicConfig(level=spec.get("log_level", logging.WARNING), format="%(levelname)s %(name)s: %(message)s",
-                        stream=sys.stderr)
-    logging.getLogger("pymavlink").setLevel(logging.WARNING)
-    return asyncio.run(_serve(spec))
-
-
-if __name__ == "__main__":
-    sys.exit(main())
-
-
 def pulse_before_waiting(loop: asyncio.AbstractEventLoop, pulse: Callable[[], None]) -> Callable[[], None] | None:
     """Call ``pulse`` each time ``loop`` is about to wait for I/O (before its selector's
     ``select``): the loop has run everything that was ready, so its side has caught up with the
@@ -300,3 +282,21 @@ def pulse_before_waiting(loop: asyncio.AbstractEventLoop, pulse: Callable[[], No
             hooks.remove(pulse)
 
     return undo
+
+
+
+def main() -> int:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the caller's Ctrl-C: it stops us when it is ready
+    try:
+        spec = pickle.load(sys.stdin.buffer)  # noqa: S301 - our own parent's data, on our own pipe
+    except (EOFError, pickle.UnpicklingError, AttributeError, ImportError) as e:
+        print(json.dumps({"error": f"no usable fleet on standard input ({e})"}), flush=True)
+        return 2
+    logging.basicConfig(level=spec.get("log_level", logging.WARNING), format="%(levelname)s %(name)s: %(message)s",
+                        stream=sys.stderr)
+    logging.getLogger("pymavlink").setLevel(logging.WARNING)
+    return asyncio.run(_serve(spec))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

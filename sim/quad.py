@@ -333,17 +333,16 @@ def warm_up() -> None:
 
 
 class Stepper:
-    """:func:`step` for a run of physics steps under the same set-points, motors and limits
-    (a control tick's): what those give every step is worked out once (here), the steps run
-    compiled (:func:`_physics`)."""
+    """:func:`step` for runs of physics steps (a control tick's five at a time) under one set of
+    limits: what the limits give every step is worked out once (here), the set-points and
+    motor flags are read at the start of each run, and the steps run compiled
+    (:func:`_physics`). The fleet keeps one until the vehicles' limits change."""
 
     def __init__(self, sp: Setpoints, params: QuadParams, dt: float, motors_on: BoolArray,
                  speed_limits: FloatArray | None = None, land: FloatArray | None = None) -> None:
         self.params, self.dt = params, dt
         n = len(motors_on)
         self.sp, self.motors_on = sp, motors_on
-        self._read_setpoints()
-        self._stale = False
         if speed_limits is None:
             own = np.tile([params.max_speed_xy_m_s, params.max_speed_up_m_s, params.max_speed_down_m_s], (n, 1))
         else:
@@ -382,9 +381,7 @@ class Stepper:
         """One physics step per row of ``winds`` (the wind at each [m/s, NED], shape (steps, 3);
         in place; returns ``state``), under the set-points and motor flags as they are now (a
         stepper may run again after they changed: it reads them each time)."""
-        if self._stale:
-            self._read_setpoints()
-        self._stale = True
+        self._read_setpoints()
         for name in ("pos_ned", "vel_ned", "acc_ned", "yaw_rad", "energy_used_wh"):
             arr = getattr(state, name)
             if not (isinstance(arr, np.ndarray) and arr.dtype == np.float64 and arr.flags.c_contiguous and arr.flags.writeable):

@@ -358,9 +358,16 @@ class FleetServer:
         for i in ep.vehicles:
             self._received_by(i, data, peer, now)
 
-    def _received_by(self, i: int, data: bytes, peer: tuple[str, Any], now: float) -> None:
+    def _lost(self, i: int, now: float) -> bool:
+        """A packet to or from vehicle ``i`` is lost now: its link is down, or its packet loss
+        drew this one (one draw per packet, both ways)."""
         f = self.faults.get(i)
-        if not self._link_up(i, now) or (f and f.packet_loss and self._rng.random() < f.packet_loss):
+        if f is None:
+            return False
+        return not self._link_up(i, now) or bool(f.packet_loss and self._rng.random() < f.packet_loss)
+
+    def _received_by(self, i: int, data: bytes, peer: tuple[str, Any], now: float) -> None:
+        if self._lost(i, now):
             return
         self.received[i] += 1
         for msg in self.codecs[i].decode(data, datagram=peer[0] == "udp"):
@@ -390,11 +397,8 @@ class FleetServer:
 
     def _send(self, i: int, spec: MessageSpec, now: float, batch: dict[int, list[bytes]] | None = None) -> None:
         f = self.faults.get(i) if self.faults else None
-        if f is not None:
-            if not self._link_up(i, now):
-                return
-            if f.packet_loss and self._rng.random() < f.packet_loss:
-                return
+        if f is not None and self._lost(i, now):
+            return
         data = self.codecs[i].encode(spec)
         self.sent[i] += 1
         if batch is not None:
@@ -410,12 +414,7 @@ class FleetServer:
         rows = block.rows
         payloads = block.payloads
         if self.faults:
-            keep = []
-            for k, i in enumerate(rows):
-                f = self.faults.get(i)
-                if f is not None and (not self._link_up(i, now) or (f.packet_loss and self._rng.random() < f.packet_loss)):
-                    continue
-                keep.append(k)
+            keep = [k for k, i in enumerate(rows) if not self._lost(i, now)]
             if len(keep) < len(rows):
                 rows = [rows[k] for k in keep]
                 payloads = payloads[keep]
@@ -423,11 +422,7 @@ class FleetServer:
         sent = self.sent
         for i, data in zip(rows, frames):
             sent[i] += 1
-            got = batch.get(i)
-            if got is None:
-                batch[i] = [data]
-            else:
-                got.append(data)
+            batch.setdefault(i, []).append(data)
 
     def _flush(self, batch: dict[int, list[bytes]]) -> None:
         """Send each vehicle's frames of one pass, several per datagram (up to 1400 bytes), as

@@ -3,8 +3,8 @@
 :class:`Autopilot` is the shared core: parameters, commands and their ACKs, set-point acceptance,
 the arming checks, the streams asked for (the fleet schedules them), battery, failsafes on GPS
 and battery, the landed detection and the packing of every telemetry message (the position,
-attitude and set-point messages as records that the fleet packs for many vehicles at once). What differs between PX4 and ArduPilot
-(modes and their encodings, arming and take-off rules, the frames accepted, fence parameters,
+attitude and set-point messages as records that the fleet packs for many vehicles at once).
+What differs between PX4 and ArduPilot (modes and their encodings, arming and take-off rules, the frames accepted, fence parameters,
 the data-link and offboard failsafes, status texts, default streams, parameter names) is left to
 one subclass per personality (:mod:`sim.autopilots.px4`, :mod:`sim.autopilots.ardupilot`), which
 fills in the class attributes and the few hooks below. The core never asks which personality it
@@ -373,9 +373,6 @@ class Autopilot:
     def mode_name(self) -> str:
         """A readable mode name."""
         return self.mode_names.get(self.mode, f"MODE{self.main}.{self.sub}" if self.sub else f"MODE{self.main}")
-
-    def _time_boot_ms(self, now: float) -> int:
-        return int(max(0.0, now - self.boot) * 1000) & 0xFFFFFFFF
 
     def _text(self, severity: int, text: str) -> None:
         self.statustext_queue.append(("statustext", {"severity": severity, "text": text[:50].encode()}))
