@@ -70,8 +70,6 @@ def framing_cases(key: bytes | None) -> list[bytes]:
         bytes(good.command_ack_encode(400, 0).pack(good)),  # trailing zeros cut off the payload
         bytes(other.local_position_ned_encode(1, 2.0, 3.0, 4.0, 0, 0, 0).pack(other)),  # the other signing state
     ]
-    v1 = mavlink.MAVLink(None, srcSystem=5, srcComponent=1)
-    v1.WIRE_PROTOCOL_VERSION = "1.0"
     rng = random.Random(7)
     cases = list(frames)
     for f in frames:
