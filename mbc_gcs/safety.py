@@ -18,18 +18,16 @@ agent is always valid when the current positions are, so the loop ends with vali
 Proposals are improved before that fallback (sliding along obstacles, pushing close pairs apart),
 so agents are rarely held.
 
-Pure numpy/scipy; no I/O, no clock.
+Pure numpy, with numba-compiled loops; no I/O, no clock.
 """
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from .coverage import _compiled
 from .limits import StepCaps
@@ -42,7 +40,7 @@ _BACKOFF_M = 1e-3
 """How far before an obstacle face a blocked step stops [m]."""
 
 _BRUTE_MAX = 48
-"""Up to this many agents, pairs are found by checking all of them (above: a k-d tree)."""
+"""Up to this many agents, pairs are found by checking all of them (above: in buckets)."""
 
 
 @dataclass
@@ -247,42 +245,13 @@ class SafetyFilter:
         return p, int(np.count_nonzero(slid))
 
     def _push(self, p: FloatArray, movable: NDArray[np.bool_]) -> tuple[FloatArray, int]:
-        """Move pairs closer than the separation apart along the line joining them."""
-        pushed = np.zeros(len(p), dtype=bool)
+        """Move pairs closer than the separation apart along the line joining them (up to six
+        rounds, :func:`_push_rounds`)."""
         if self.d_s <= 0 or len(p) < 2:
             return p, 0
-        # The pairs within d_s + 2 m of where the rounds started are looked up once: while no
-        # agent has been pushed more than 1 m from there, every pair now closer than d_s is
-        # among them.
-        margin = 1.0
-        p0 = p
-        cand = _pairs_within(p0, self.d_s + 2.0 * margin)
-        for _ in range(6):
-            if float(np.max(np.abs(p - p0), initial=0.0)) * math.sqrt(3.0) > margin:
-                p0 = p
-                cand = _pairs_within(p0, self.d_s + 2.0 * margin)
-            r = p[cand[:, 0]] - p[cand[:, 1]]
-            dist = np.sqrt(np.sum(r * r, axis=1))
-            close = dist < self.d_s
-            if not close.any():
-                break
-            pairs, r, dist = cand[close], r[close], dist[close]
-            i, j = pairs[:, 0], pairs[:, 1]
-            e = np.where(dist[:, None] > 1e-9, r / np.maximum(dist, 1e-9)[:, None], [1.0, 0, 0])
-            overlap = self.d_s - dist + 2e-3
-            wi = movable[i].astype(float)
-            wj = movable[j].astype(float)
-            tot = wi + wj
-            ok = tot > 0
-            share_i = np.where(ok, wi / np.where(ok, tot, 1), 0)
-            share_j = np.where(ok, wj / np.where(ok, tot, 1), 0)
-            delta = np.zeros_like(p)
-            np.add.at(delta, i, e * (overlap * share_i)[:, None])
-            np.add.at(delta, j, -e * (overlap * share_j)[:, None])
-            p = p + delta
-            pushed[i[share_i > 0]] = True
-            pushed[j[share_j > 0]] = True
-        return p, int(np.count_nonzero(pushed))
+        q = np.ascontiguousarray(p, dtype=float).copy()
+        pushed = _push_rounds(q, np.ascontiguousarray(movable, dtype=np.bool_), self.d_s)
+        return q, int(np.count_nonzero(pushed))
 
     def _move_together(self, x: FloatArray, p: FloatArray, near: _Near | None = None) -> tuple[FloatArray, NDArray[np.intp] | None]:
         """Agents whose steps would bring them too close (at the end or along the way) move
@@ -295,12 +264,7 @@ class SafetyFilter:
         pairs = self._broken_pairs(x, p, near)
         if pairs.size == 0:
             return p, None
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
-
-        n = len(x)
-        graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-        _, label = connected_components(graph, directed=False)
+        label = _group_labels(len(x), np.ascontiguousarray(pairs))
         members = np.unique(pairs)
         step = p - x
         q = p.copy()
@@ -326,8 +290,9 @@ class SafetyFilter:
         if near is not None and reach <= near.reach + 1e-9:
             keep = near.now < min(reach, near.reach)
             return near.pairs[keep], near.now[keep]
-        pairs = _pairs_within(x, reach)
-        now = np.sqrt(np.sum((x[pairs[:, 0]] - x[pairs[:, 1]]) ** 2, axis=1))
+        if len(x) < 2:
+            return np.zeros((0, 2), dtype=np.intp), np.zeros(0)
+        pairs, now = _close_pairs(np.ascontiguousarray(x, dtype=float), float(reach))
         return pairs, now
 
     def _pair_check(
@@ -378,26 +343,23 @@ class SafetyFilter:
         cand, floor, broken = self._pair_check(x, p, near)
         if not broken.any():
             return
-        n = len(x)
-        ci, cj = cand[:, 0], cand[:, 1]
-        # each agent's candidate pairs (CSR), to re-check only those of the agents held
-        ends = np.concatenate([ci, cj])
-        order = np.argsort(ends, kind="stable")
-        of_pair = np.concatenate([np.arange(len(cand))] * 2)[order]
-        start = np.searchsorted(ends[order], np.arange(n + 1))
-        _hold_pairs(np.ascontiguousarray(x), p, held, np.ascontiguousarray(ci), np.ascontiguousarray(cj), floor, broken, start, of_pair)
+        _hold_pairs(np.ascontiguousarray(x), p, held, np.ascontiguousarray(cand), floor, broken)
 
     @staticmethod
     def warm() -> None:
-        """Compile the fallback's loop and the swept distances now (seconds on a fresh numba
-        cache), so the first check of a flight does not stall the event loop beside it (see
-        :meth:`CoverageGrid.warm`)."""
+        """Compile the filter's loops (the fallback, the swept distances, the pair search and
+        the push, the groups) now (seconds on a fresh numba cache), so the first check of a
+        flight does not stall the event loop beside it (see :meth:`CoverageGrid.warm`)."""
         x = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]])
         p = np.array([[2.0, 0.0, 0.0], [3.0, 0.0, 0.0]])  # a pair that closes to 1 m of 2
-        pair = np.array([0], dtype=np.intp)
-        _hold_pairs(x, p, np.zeros(2, dtype=bool), pair, pair + 1, np.full(1, 2.0), np.ones(1, dtype=bool),
-                    np.array([0, 1, 2], dtype=np.intp), np.array([0, 0], dtype=np.intp))
-        swept_min_distance(x, p, np.array([[0, 1]], dtype=np.intp))
+        pair = np.array([[0, 1]], dtype=np.intp)
+        _hold_pairs(x, p, np.zeros(2, dtype=bool), pair, np.full(1, 2.0), np.ones(1, dtype=bool))
+        swept_min_distance(x, p, pair)
+        many = np.random.default_rng(0).uniform(0.0, 50.0, (_BRUTE_MAX + 2, 3))
+        _close_pairs(many, 5.0)  # both ways: every pair, and buckets
+        _close_pairs(x, 5.0)
+        _push_rounds(p.copy(), np.ones(2, dtype=np.bool_), 2.0)
+        _group_labels(2, pair)
 
     # -- the check ---------------------------------------------------------------------------
     def violations(self, x: FloatArray, p: FloatArray) -> NDArray[np.bool_]:
@@ -475,74 +437,309 @@ def _exit_point(x: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
     return out
 
 
-@functools.lru_cache(maxsize=64)
-def _triu(n: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    """The pairs i < j of n agents (cached: the filter asks three times per iteration)."""
-    iu, ju = np.triu_indices(n, 1)
-    iu.flags.writeable = False
-    ju.flags.writeable = False
-    return iu, ju
+@_compiled
+def _close_pairs(p: FloatArray, r: float) -> tuple[NDArray[np.intp], FloatArray]:  # pragma: no cover - compiled
+    """The pairs (i < j) of the points ``p`` (N, 3) closer than ``r``, shape (P, 2), and their
+    distances, shape (P,) (the squared distance summed axis by axis).
 
-
-def _pairs_within(p: FloatArray, r: float) -> NDArray[np.intp]:
-    """Index pairs (i < j) closer than r, shape (P, 2)."""
-    n = len(p)
-    if n < 2:
-        return np.zeros((0, 2), dtype=np.intp)
+    Up to :data:`_BRUTE_MAX` points every pair is checked, in order (by i, then j); above, the
+    points are sorted into cubic buckets at least ``r`` wide (a counting sort), and the points of
+    each bucket are checked against those of its own and of the 26 round it (each pair once), in
+    bucket order. One compiled pass instead of a k-d tree built and queried three times per
+    iteration."""
+    n = p.shape[0]
+    r2 = r * r
     if n <= _BRUTE_MAX:
-        iu, ju = _triu(n)
-        d2 = np.sum((p[iu] - p[ju]) ** 2, axis=1)
-        keep = d2 < r * r
-        return np.stack([iu[keep], ju[keep]], axis=1)
-    pairs: NDArray[np.intp] = cKDTree(p).query_pairs(r, output_type="ndarray").astype(np.intp)
-    return pairs
+        out = np.empty((max(n * (n - 1) // 2, 1), 2), dtype=np.intp)
+        dist = np.empty(out.shape[0])
+        npair = 0
+        for i in range(n):
+            for j in range(i + 1, n):
+                e = p[i, 0] - p[j, 0]
+                s2 = e * e
+                e = p[i, 1] - p[j, 1]
+                s2 += e * e
+                e = p[i, 2] - p[j, 2]
+                s2 += e * e
+                if s2 < r2:
+                    out[npair, 0] = i
+                    out[npair, 1] = j
+                    dist[npair] = math.sqrt(s2)
+                    npair += 1
+        return out[:npair].copy(), dist[:npair].copy()
+    lo = np.empty(3)
+    ext = np.empty(3)
+    for d in range(3):
+        lo[d] = p[:, d].min()
+        ext[d] = p[:, d].max() - lo[d]
+    nb = np.ones(3, dtype=np.int64)
+    h = r if r > 0.0 else 1.0
+    while True:  # at most about 8 buckets per point (wider buckets for a wide spread)
+        tot = 1.0
+        for d in range(3):
+            tot *= float(int(ext[d] / h) + 1)
+        if tot <= 8.0 * n + 64.0:
+            break
+        h *= 2.0
+    for d in range(3):
+        nb[d] = int(ext[d] / h) + 1
+    nb0, nb1, nb2 = nb[0], nb[1], nb[2]
+    bucket = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        c0 = min(int((p[i, 0] - lo[0]) / h), nb0 - 1)
+        c1 = min(int((p[i, 1] - lo[1]) / h), nb1 - 1)
+        c2 = min(int((p[i, 2] - lo[2]) / h), nb2 - 1)
+        bucket[i] = (c0 * nb1 + c1) * nb2 + c2
+    nbuck = nb0 * nb1 * nb2
+    start = np.zeros(nbuck + 1, dtype=np.int64)
+    for i in range(n):
+        start[bucket[i] + 1] += 1
+    for b in range(nbuck):
+        start[b + 1] += start[b]
+    fill = start[:-1].copy()
+    order = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        order[fill[bucket[i]]] = i
+        fill[bucket[i]] += 1
+    ps = np.empty((n, 3))  # the points in bucket order, for sequential reads
+    for t in range(n):
+        for d in range(3):
+            ps[t, d] = p[order[t], d]
+    # the pairs checked bound the pairs found: room for them all when that is not much,
+    # else a counting pass first
+    bound = _scan_pairs(ps, order, start, nb0, nb1, nb2, r2, np.empty((0, 2), dtype=np.intp), np.empty(0), 0)
+    if bound > 4_000_000:
+        bound = _scan_pairs(ps, order, start, nb0, nb1, nb2, r2, np.empty((0, 2), dtype=np.intp), np.empty(0), 1)
+    out = np.empty((bound, 2), dtype=np.intp)
+    dist = np.empty(bound)
+    npair = _scan_pairs(ps, order, start, nb0, nb1, nb2, r2, out, dist, 2)
+    return out[:npair].copy(), dist[:npair].copy()
 
 
 @_compiled
-def _hold_pairs(x: FloatArray, p: FloatArray, held: NDArray[np.bool_], ci: NDArray[np.intp], cj: NDArray[np.intp],
-                floor: FloatArray, broken: NDArray[np.bool_], start: NDArray[np.intp],
-                of_pair: NDArray[np.intp]) -> None:  # pragma: no cover - compiled
+def _scan_pairs(ps: FloatArray, order: NDArray[np.int64], start: NDArray[np.int64], nb0: int, nb1: int, nb2: int,
+                r2: float, out: NDArray[np.intp], dist: FloatArray, mode: int) -> int:  # pragma: no cover - compiled
+    """:func:`_close_pairs`'s scan of the buckets: each bucket with itself and with the 13 of
+    its 26 neighbours that come after it in (i0, i1, i2) order, so each pair once. ``mode`` 0:
+    count the pairs checked; 1: count the pairs closer than sqrt(``r2``); 2: write those into
+    ``out`` and their distances into ``dist``. Returns the count."""
+    npair = 0
+    for c0 in range(nb0):
+        for c1 in range(nb1):
+            for c2 in range(nb2):
+                b = (c0 * nb1 + c1) * nb2 + c2
+                if start[b] == start[b + 1]:
+                    continue
+                for o0 in range(0, 2):
+                    if c0 + o0 >= nb0:
+                        continue
+                    for o1 in range(-1 if o0 else 0, 2):
+                        if c1 + o1 < 0 or c1 + o1 >= nb1:
+                            continue
+                        for o2 in range(-1 if (o0 or o1) else 0, 2):
+                            if c2 + o2 < 0 or c2 + o2 >= nb2:
+                                continue
+                            b2 = ((c0 + o0) * nb1 + (c1 + o1)) * nb2 + (c2 + o2)
+                            if mode == 0:
+                                m = start[b + 1] - start[b]
+                                npair += m * (m - 1) // 2 if b2 == b else m * (start[b2 + 1] - start[b2])
+                                continue
+                            for t in range(start[b], start[b + 1]):
+                                u0 = t + 1 if b2 == b else start[b2]
+                                for u in range(u0, start[b2 + 1]):
+                                    e = ps[t, 0] - ps[u, 0]
+                                    s2 = e * e
+                                    e = ps[t, 1] - ps[u, 1]
+                                    s2 += e * e
+                                    e = ps[t, 2] - ps[u, 2]
+                                    s2 += e * e
+                                    if s2 < r2:
+                                        if mode == 2:
+                                            i, j = order[t], order[u]
+                                            out[npair, 0] = min(i, j)
+                                            out[npair, 1] = max(i, j)
+                                            dist[npair] = math.sqrt(s2)
+                                        npair += 1
+    return npair
+
+
+@_compiled
+def _group_labels(n: int, pairs: NDArray[np.intp]) -> NDArray[np.intp]:  # pragma: no cover - compiled
+    """The connected groups of ``n`` agents linked by ``pairs`` (P, 2): each agent's label, the
+    lowest index in its group (union-find)."""
+    parent = np.arange(n)
+    for q in range(pairs.shape[0]):
+        a = pairs[q, 0]
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        b = pairs[q, 1]
+        while parent[b] != b:
+            parent[b] = parent[parent[b]]
+            b = parent[b]
+        if a < b:
+            parent[b] = a
+        elif b < a:
+            parent[a] = b
+    for k in range(n):  # parents have lower indices: one pass in index order resolves all
+        parent[k] = parent[parent[k]]
+    return parent
+
+
+@_compiled
+def _push_rounds(p: FloatArray, movable: NDArray[np.bool_], d_s: float) -> NDArray[np.bool_]:  # pragma: no cover - compiled
+    """:meth:`SafetyFilter._push`'s rounds, in place on ``p`` (N, 3); returns which agents were
+    pushed. Each round, every pair closer than ``d_s`` moves apart along the line joining them
+    by the overlap (+ 2 mm), shared by the movable ones of the two; the moves of a round are
+    summed as numpy's np.add.at summed them (the first agents' in pair order, then the
+    second agents'), and added at once.
+
+    The pairs within d_s + 2 m of where the rounds started are looked up once: while no agent
+    has been pushed more than 1 m from there, every pair now closer than d_s is among them."""
+    n = p.shape[0]
+    pushed = np.zeros(n, dtype=np.bool_)
+    margin = 1.0
+    p0 = p.copy()
+    cand, _ = _close_pairs(p0, d_s + 2.0 * margin)
+    delta = np.empty((n, 3))
+    root3 = math.sqrt(3.0)
+    for _ in range(6):
+        far = 0.0
+        for i in range(n):
+            for d in range(3):
+                far = max(far, abs(p[i, d] - p0[i, d]))
+        if far * root3 > margin:
+            p0[:] = p
+            cand, _ = _close_pairs(p0, d_s + 2.0 * margin)
+        delta[:] = 0.0
+        anyclose = False
+        close = np.zeros(cand.shape[0], dtype=np.bool_)
+        move_j = np.empty((cand.shape[0], 3))
+        for c in range(cand.shape[0]):
+            i = cand[c, 0]
+            j = cand[c, 1]
+            r0 = p[i, 0] - p[j, 0]
+            r1 = p[i, 1] - p[j, 1]
+            r2 = p[i, 2] - p[j, 2]
+            dist = math.sqrt((r0 * r0 + r1 * r1) + r2 * r2)
+            if not dist < d_s:
+                continue
+            anyclose = True
+            if dist > 1e-9:
+                s = max(dist, 1e-9)
+                e0, e1, e2 = r0 / s, r1 / s, r2 / s
+            else:
+                e0, e1, e2 = 1.0, 0.0, 0.0
+            overlap = d_s - dist + 2e-3
+            wi = 1.0 if movable[i] else 0.0
+            wj = 1.0 if movable[j] else 0.0
+            tot = wi + wj
+            share_i = wi / tot if tot > 0 else 0.0
+            share_j = wj / tot if tot > 0 else 0.0
+            ki = overlap * share_i
+            kj = overlap * share_j
+            delta[i, 0] += e0 * ki
+            delta[i, 1] += e1 * ki
+            delta[i, 2] += e2 * ki
+            move_j[c, 0] = -e0 * kj
+            move_j[c, 1] = -e1 * kj
+            move_j[c, 2] = -e2 * kj
+            close[c] = True
+            if share_i > 0:
+                pushed[i] = True
+            if share_j > 0:
+                pushed[j] = True
+        if not anyclose:
+            break
+        for c in range(cand.shape[0]):  # the j sides after all the i sides, as np.add.at adds them
+            if close[c]:
+                j = cand[c, 1]
+                for d in range(3):
+                    delta[j, d] += move_j[c, d]
+        for i in range(n):
+            for d in range(3):
+                p[i, d] = p[i, d] + delta[i, d]
+    return pushed
+
+
+@_compiled
+def _hold_pairs(x: FloatArray, p: FloatArray, held: NDArray[np.bool_], pairs: NDArray[np.intp], floor: FloatArray,
+                broken: NDArray[np.bool_]) -> None:  # pragma: no cover - compiled
     """:meth:`SafetyFilter._hold`'s loop over broken pairs, in place on ``p``, ``held`` and
-    ``broken``: while a pair (``ci``, ``cj``) breaks the separation, hold the free agents of the
-    broken pairs that have a held agent, or else the agent in the most broken pairs (ties: the
-    higher index); then check again the pairs of the agents just held (``of_pair[start[k]:
-    start[k + 1]]`` are agent k's) by :func:`_swept_pair`, so the same numbers to the bit. One
+    ``broken``: while a pair of ``pairs`` (P, 2) breaks the separation, hold the free agents of
+    the broken pairs that have a held agent, or else the agent in the most broken pairs (ties:
+    the higher index); then check again the pairs of the agents just held by
+    :func:`_swept_pair`, so the same numbers to the bit. One
     compiled loop instead of a round of numpy calls per hold (64 rounds per iteration at 1,024
-    agents)."""
+    agents); each round reads the list of the pairs broken so far, not every pair."""
     n = x.shape[0]
-    npairs = ci.shape[0]
+    npairs = pairs.shape[0]
+    ci = pairs[:, 0]
+    cj = pairs[:, 1]
+    # each agent's pairs (CSR: of_pair[start[k]:start[k + 1]] are agent k's)
+    start = np.zeros(n + 1, dtype=np.int64)
+    for q in range(npairs):
+        start[ci[q] + 1] += 1
+        start[cj[q] + 1] += 1
+    for k in range(n):
+        start[k + 1] += start[k]
+    fill = start[:-1].copy()
+    of_pair = np.empty(2 * npairs, dtype=np.intp)
+    for q in range(npairs):
+        of_pair[fill[ci[q]]] = q
+        fill[ci[q]] += 1
+        of_pair[fill[cj[q]]] = q
+        fill[cj[q]] += 1
     count = np.zeros(n, dtype=np.int64)
     hold = np.empty(n, dtype=np.intp)
     mark = np.zeros(n, dtype=np.bool_)
+    # the pairs broken so far (a list, pairs that mended are dropped as it is read; a pair
+    # listed twice would count twice, so ``listed`` says which are in it)
+    live = np.empty(npairs, dtype=np.intp)
+    listed = np.zeros(npairs, dtype=np.bool_)
+    nlive = 0
+    for q in range(npairs):
+        if broken[q]:
+            live[nlive] = q
+            listed[q] = True
+            nlive += 1
     while True:
         nhold = 0
-        any_broken = False
-        for q in range(npairs):
-            if broken[q]:
-                any_broken = True
-                a, b = ci[q], cj[q]
-                if held[a] and not held[b] and not mark[b]:
-                    mark[b] = True
-                    hold[nhold] = b
-                    nhold += 1
-                elif held[b] and not held[a] and not mark[a]:
-                    mark[a] = True
-                    hold[nhold] = a
-                    nhold += 1
-        if not any_broken:
+        keep = 0
+        for s in range(nlive):
+            q = live[s]
+            if not broken[q]:
+                listed[q] = False
+                continue
+            live[keep] = q
+            keep += 1
+            a, b = ci[q], cj[q]
+            if held[a] and not held[b] and not mark[b]:
+                mark[b] = True
+                hold[nhold] = b
+                nhold += 1
+            elif held[b] and not held[a] and not mark[a]:
+                mark[a] = True
+                hold[nhold] = a
+                nhold += 1
+        nlive = keep
+        if nlive == 0:
             return
         if nhold == 0:
-            count[:] = 0
-            for q in range(npairs):
-                if broken[q]:
-                    count[ci[q]] += 1
-                    count[cj[q]] += 1
+            for s in range(nlive):
+                q = live[s]
+                count[ci[q]] += 1
+                count[cj[q]] += 1
             best = -1
             arg = 0
             for k in range(n):
                 if count[k] >= best:
                     best = count[k]
                     arg = k
+            for s in range(nlive):
+                q = live[s]
+                count[ci[q]] = 0
+                count[cj[q]] = 0
             if held[arg]:  # only pairs of two held agents are left: holding cannot mend them
                 return
             hold[0] = arg
@@ -558,3 +755,7 @@ def _hold_pairs(x: FloatArray, p: FloatArray, held: NDArray[np.bool_], ci: NDArr
             for s in range(start[k], start[k + 1]):
                 q = of_pair[s]
                 broken[q] = _swept_pair(x, p, ci[q], cj[q]) < floor[q]
+                if broken[q] and not listed[q]:
+                    listed[q] = True
+                    live[nlive] = q
+                    nlive += 1

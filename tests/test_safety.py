@@ -176,12 +176,7 @@ def test_the_compiled_fallback_holds_as_the_numpy_loop_did(n: int) -> None:
         cand, floor, broken = f._pair_check(x, p, None)
         p_ref, held_ref, broken_ref = p.copy(), held.copy(), broken.copy()
         _hold_pairs_reference(x, p_ref, held_ref, cand, floor, broken_ref)
-        ends = np.concatenate([cand[:, 0], cand[:, 1]])
-        order = np.argsort(ends, kind="stable")
-        of_pair = np.concatenate([np.arange(len(cand))] * 2)[order]
-        start = np.searchsorted(ends[order], np.arange(n + 1))
-        safety._hold_pairs(x, p, held, np.ascontiguousarray(cand[:, 0]), np.ascontiguousarray(cand[:, 1]),
-                           floor, broken, start, of_pair)
+        safety._hold_pairs(x, p, held, np.ascontiguousarray(cand), floor, broken)
         np.testing.assert_array_equal(held, held_ref)
         np.testing.assert_array_equal(p, p_ref)
         assert not broken.any()
@@ -200,3 +195,110 @@ def test_the_compiled_swept_distance_is_the_numpy_one_to_the_bit() -> None:
     iu, ju = np.triu_indices(300, 1)
     pairs = np.stack([iu, ju], axis=1)
     np.testing.assert_array_equal(swept_min_distance(x, p, pairs), _swept_numpy(x, p, pairs))
+
+
+def _push_reference(p, movable, d_s):  # type: ignore[no-untyped-def]
+    """The push rounds as numpy wrote them before they were compiled (pairs by brute force)."""
+    def within(q, r):  # type: ignore[no-untyped-def]
+        iu, ju = np.triu_indices(len(q), 1)
+        keep = np.sum((q[iu] - q[ju]) ** 2, axis=1) < r * r
+        return np.stack([iu[keep], ju[keep]], axis=1)
+
+    pushed = np.zeros(len(p), dtype=bool)
+    p0 = p
+    cand = within(p0, d_s + 2.0)
+    for _ in range(6):
+        if float(np.max(np.abs(p - p0), initial=0.0)) * np.sqrt(3.0) > 1.0:
+            p0 = p
+            cand = within(p0, d_s + 2.0)
+        r = p[cand[:, 0]] - p[cand[:, 1]]
+        dist = np.sqrt(np.sum(r * r, axis=1))
+        close = dist < d_s
+        if not close.any():
+            break
+        pairs, r, dist = cand[close], r[close], dist[close]
+        i, j = pairs[:, 0], pairs[:, 1]
+        e = np.where(dist[:, None] > 1e-9, r / np.maximum(dist, 1e-9)[:, None], [1.0, 0, 0])
+        overlap = d_s - dist + 2e-3
+        wi, wj = movable[i].astype(float), movable[j].astype(float)
+        tot = wi + wj
+        ok = tot > 0
+        share_i = np.where(ok, wi / np.where(ok, tot, 1), 0)
+        share_j = np.where(ok, wj / np.where(ok, tot, 1), 0)
+        delta = np.zeros_like(p)
+        np.add.at(delta, i, e * (overlap * share_i)[:, None])
+        np.add.at(delta, j, -e * (overlap * share_j)[:, None])
+        p = p + delta
+        pushed[i[share_i > 0]] = True
+        pushed[j[share_j > 0]] = True
+    return p, pushed
+
+
+@pytest.mark.parametrize("n", [2, 9, 40])
+def test_the_compiled_push_is_the_numpy_one_to_the_bit(n: int) -> None:
+    # Crowded teams (some agents on one spot, some not movable): the same positions to the bit
+    # and the same agents pushed as the numpy rounds (whose pairs came in the same order).
+    from mbc_gcs.safety import _push_rounds
+
+    rng = np.random.default_rng(n)
+    for _ in range(20):
+        p = rng.uniform(0.0, 2.0 * np.sqrt(n), (n, 3))
+        p[: max(1, n // 8)] = p[0]
+        movable = rng.random(n) < 0.8
+        ref, pushed_ref = _push_reference(p.copy(), movable, 2.5)
+        q = p.copy()
+        pushed = _push_rounds(q, movable, 2.5)
+        np.testing.assert_array_equal(q, ref)
+        np.testing.assert_array_equal(pushed, pushed_ref)
+
+
+@pytest.mark.parametrize("case", ["spread", "stacked", "layer", "wide", "tiny-reach", "one-bucket"])
+def test_the_pair_search_finds_every_close_pair_once(case: str) -> None:
+    # Above the brute-force size the pairs come from buckets: the same set as checking every
+    # pair (each pair once, i < j, with its distance as numpy computes it), whatever the spread.
+    from mbc_gcs.safety import _BRUTE_MAX, _close_pairs
+
+    rng = np.random.default_rng(len(case))
+    n, r = 600, 6.0
+    x = rng.uniform(0.0, 200.0, (n, 3)) * [1.0, 1.0, 0.15]
+    if case == "stacked":
+        x[: n // 6] = x[0]
+    elif case == "layer":
+        x[:, 2] = 10.0
+    elif case == "wide":
+        x[:50] *= 1e4
+    elif case == "tiny-reach":
+        r = 1e-3
+        x[1] = x[0] + 1e-4
+    elif case == "one-bucket":
+        r = 1e3
+    assert n > _BRUTE_MAX
+    pairs, dist = _close_pairs(np.ascontiguousarray(x), r)
+    iu, ju = np.triu_indices(n, 1)
+    d2 = np.sum((x[iu] - x[ju]) ** 2, axis=1)
+    ref = {(int(i), int(j)) for i, j in zip(iu[d2 < r * r], ju[d2 < r * r])}
+    got = [(int(i), int(j)) for i, j in pairs]
+    assert len(got) == len(set(got)) and set(got) == ref
+    assert all(i < j for i, j in got)
+    np.testing.assert_array_equal(dist, np.sqrt(np.sum((x[pairs[:, 0]] - x[pairs[:, 1]]) ** 2, axis=1)))
+    if case != "one-bucket":
+        assert 0 < len(ref) < n * (n - 1) // 4  # the case has pairs, and far fewer than all
+
+
+def test_groups_of_broken_pairs_are_their_connected_components() -> None:
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from mbc_gcs.safety import _group_labels
+
+    rng = np.random.default_rng(2)
+    for _ in range(100):
+        n = int(rng.integers(2, 120))
+        pairs = np.sort(rng.integers(0, n, (int(rng.integers(0, 2 * n)), 2)), axis=1)
+        pairs = np.ascontiguousarray(pairs[pairs[:, 0] != pairs[:, 1]], dtype=np.intp)
+        graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+        _, ref = connected_components(graph, directed=False)
+        label = _group_labels(n, pairs)
+        for k in range(n):  # the same groups, each labelled by its lowest index
+            group = np.flatnonzero(ref == ref[k])
+            assert np.all(label[group] == group[0])
