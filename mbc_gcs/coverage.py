@@ -125,8 +125,13 @@ def _sweep(f0: Any, f1: Any, f2: Any, weights: Any, wpoints: Any, wq2: Any) -> A
     the nearest and second nearest (float32, as the vectorised sweep computed them: the per-axis
     squared distances ``f0``, ``f1``, ``f2`` (shape (N, n_d), float32; ``f2`` of width 1 and
     zeros on a plane) summed in float32), the gap between them, and the owners' mass, weighted
-    moment and weighted |q|^2 summed cell by cell in cell order (np.bincount's order). One
-    loop over the cells instead of N passes over the grid; the same numbers to the bit."""
+    moment and weighted |q|^2 summed cell by cell in cell order (np.bincount's order); 2 or 3
+    axes. The same numbers to the bit as the vectorised sweep.
+
+    One line of cells (fixed first index) at a time: the agents in the outer loop and the
+    line's cells in the inner one, which the compiler vectorises (no dependence from cell to
+    cell); then the owners' sums in cell order, a run of cells with one owner summed in
+    registers (the same additions in the same order as into memory)."""
     nagents, n0, n1, n2 = f0.shape[0], f0.shape[1], f1.shape[1], f2.shape[1]
     dims = wpoints.shape[1]
     m = n0 * n1 * n2
@@ -137,35 +142,65 @@ def _sweep(f0: Any, f1: Any, f2: Any, weights: Any, wpoints: Any, wq2: Any) -> A
     moment = np.zeros((nagents, dims))
     q2sum = np.zeros(nagents)
     inf32 = np.float32(np.inf)
-    k = 0
+    nl = n1 * n2  # one line of cells: b major, c minor
+    best = np.empty(nl, dtype=np.float32)
+    second = np.empty(nl, dtype=np.float32)
+    own = np.empty(nl, dtype=np.int64)
+    d2 = np.empty(nl, dtype=np.float32)
     for a in range(n0):
-        for b in range(n1):
-            for c in range(n2):
-                if dims == 2:
-                    best = f0[0, a] + f1[0, b]
-                else:
-                    best = (f0[0, a] + f1[0, b]) + f2[0, c]
-                second = inf32
-                own = 0
-                for i in range(1, nagents):
-                    if dims == 2:
-                        d2 = f0[i, a] + f1[i, b]
-                    else:
-                        d2 = (f0[i, a] + f1[i, b]) + f2[i, c]
-                    hi = best if best > d2 else d2
-                    if hi < second:
-                        second = hi
-                    if d2 < best:
-                        own = i
-                        best = d2
-                owner[k] = own
-                best_out[k] = best
-                gap[k] = np.sqrt(np.float64(second)) - np.sqrt(np.float64(best)) if nagents > 1 else np.inf
-                mass[own] += weights[k]
-                for d in range(dims):
-                    moment[own, d] += wpoints[k, d]
-                q2sum[own] += wq2[k]
-                k += 1
+        for i in range(nagents):
+            fa = f0[i, a]
+            if dims == 2:
+                for b in range(n1):
+                    d2[b] = fa + f1[i, b]
+            else:
+                for b in range(n1):
+                    t = fa + f1[i, b]
+                    for c in range(n2):
+                        d2[b * n2 + c] = t + f2[i, c]
+            if i == 0:
+                for u in range(nl):
+                    best[u] = d2[u]
+                    second[u] = inf32
+                    own[u] = 0
+            else:
+                for u in range(nl):
+                    v = d2[u]
+                    bo = best[u]
+                    hi = bo if bo > v else v
+                    so = second[u]
+                    second[u] = hi if hi < so else so
+                    lt = v < bo
+                    own[u] = i if lt else own[u]
+                    best[u] = v if lt else bo
+        k0 = a * nl
+        for u in range(nl):
+            k = k0 + u
+            owner[k] = own[u]
+            best_out[k] = best[u]
+            gap[k] = np.sqrt(np.float64(second[u])) - np.sqrt(np.float64(best[u])) if nagents > 1 else np.inf
+        cur = own[0]
+        sm, s0, s1, sq = mass[cur], moment[cur, 0], moment[cur, 1], q2sum[cur]
+        s2 = moment[cur, 2] if dims == 3 else 0.0
+        for u in range(nl):
+            k = k0 + u
+            o = own[u]
+            if o != cur:
+                mass[cur], moment[cur, 0], moment[cur, 1], q2sum[cur] = sm, s0, s1, sq
+                if dims == 3:
+                    moment[cur, 2] = s2
+                cur = o
+                sm, s0, s1, sq = mass[cur], moment[cur, 0], moment[cur, 1], q2sum[cur]
+                s2 = moment[cur, 2] if dims == 3 else 0.0
+            sm += weights[k]
+            s0 += wpoints[k, 0]
+            s1 += wpoints[k, 1]
+            if dims == 3:
+                s2 += wpoints[k, 2]
+            sq += wq2[k]
+        mass[cur], moment[cur, 0], moment[cur, 1], q2sum[cur] = sm, s0, s1, sq
+        if dims == 3:
+            moment[cur, 2] = s2
     return owner, best_out, gap, mass, moment, q2sum
 
 
@@ -402,6 +437,69 @@ def _candidate_sums(pos: Any, q: Any, w: Any, cand: Any, need: Any) -> Any:  # p
     return out
 
 
+@_compiled
+def _unsafe_cells(gap: Any, best_d2: Any, reach: float) -> Any:  # pragma: no cover - compiled
+    """The cells whose owner may change when every agent moves by at most (``reach`` - 1e-3) / 2:
+    ``gap <= reach + 1e-6 sqrt(best_d2)``, the threshold in float32 as numpy computes it from
+    the float32 ``best_d2`` (the Python float ``reach`` taken to float32), shape (U,), ascending."""
+    m = gap.shape[0]
+    out = np.empty(m, dtype=np.intp)
+    r32 = np.float32(reach)
+    tiny = np.float32(1e-6)
+    u = 0
+    for k in range(m):
+        if gap[k] <= np.float64(r32 + tiny * np.sqrt(best_d2[k])):
+            out[u] = k
+            u += 1
+    return out[:u].copy()
+
+
+@_compiled
+def _brute_sums(pos: Any, q: Any, w: Any) -> Any:  # pragma: no cover - compiled
+    """sum_u w[u] min_i |pos[c, i] - q[u]|^2 for every configuration c, shape (C,): the unsafe
+    cells of a few agents against every agent. ``pos`` (C, N, n), ``q`` (U, n); the squared
+    distances summed axis by axis, the cells in order."""
+    nconf, nagents, n = pos.shape
+    out = np.zeros(nconf)
+    for c in range(nconf):
+        acc = 0.0
+        for u in range(q.shape[0]):
+            best = np.inf
+            for i in range(nagents):
+                e = pos[c, i, 0] - q[u, 0]
+                d2 = e * e
+                for dd in range(1, n):
+                    e = pos[c, i, dd] - q[u, dd]
+                    d2 += e * e
+                if d2 < best:
+                    best = d2
+            acc += best * w[u]
+        out[c] = acc
+    return out
+
+
+@_compiled
+def _spread_centroids(x: Any, mass: Any, moment: Any, q2sum: Any) -> Any:  # pragma: no cover - compiled
+    """Each agent's part of J, sum w |q - x_i|^2 = sum w |q|^2 - 2 x_i . sum w q + m_i |x_i|^2
+    (float64), shape (N,); the centroids (an agent that owns nothing keeps its position),
+    shape (N, n); and the parts' sum, in index order."""
+    nagents, n = x.shape
+    spread = np.empty(nagents)
+    centroid = np.empty((nagents, n))
+    total = 0.0
+    for i in range(nagents):
+        xm = x[i, 0] * moment[i, 0]
+        xx = x[i, 0] * x[i, 0]
+        for d in range(1, n):
+            xm += x[i, d] * moment[i, d]
+            xx += x[i, d] * x[i, d]
+        spread[i] = (q2sum[i] - 2.0 * xm) + mass[i] * xx
+        total += spread[i]
+        for d in range(n):
+            centroid[i, d] = moment[i, d] / mass[i] if mass[i] > 0 else x[i, d]
+    return spread, centroid, total
+
+
 class CoverageGrid:
     """A tensor grid over a box with a density, and the J evaluations on it.
 
@@ -487,6 +585,9 @@ class CoverageGrid:
         # and the many-agent chain's sums over its candidates (shapes as _unsafe_tree gives them)
         _candidate_sums(np.ascontiguousarray(x[None, :, :]), self.points[:1].copy(), self.weights[:1].copy(),
                         np.zeros((1, 1), dtype=np.intp), np.ones(1, dtype=np.int64))
+        # the chain's choice of the cells near a boundary, and their sums for a few agents
+        _unsafe_cells(np.zeros(1), np.zeros(1, dtype=np.float32), 1.0)
+        _brute_sums(np.ascontiguousarray(x[None, :, :]), self.points[:1].copy(), self.weights[:1].copy())
 
     # -- full passes -------------------------------------------------------------------------
     def _sq_dist_fields(self, x: FloatArray) -> list[FloatArray]:
@@ -538,16 +639,8 @@ class CoverageGrid:
             for d in range(self.n):
                 moment[:, d] = np.bincount(owner, weights=self._wpoints[:, d], minlength=nagents)
             q2sum = np.bincount(owner, weights=self._wq2, minlength=nagents).astype(np.float64, copy=False)
-        # sum w |q - x_i|^2 = sum w |q|^2 - 2 x_i . sum w q + m_i |x_i|^2, in float64
-        spread = (
-            q2sum
-            - 2.0 * np.sum(x * moment, axis=1)
-            + mass * np.sum(x * x, axis=1)
-        )
-        centroid = x.copy()
-        nonempty = mass > 0
-        centroid[nonempty] = moment[nonempty] / mass[nonempty, None]
-        j = float(spread.sum()) + self.total_mass * self.cell_second_moment
+        spread, centroid, total = _spread_centroids(np.ascontiguousarray(x), mass, moment, q2sum)
+        j = total + self.total_mass * self.cell_second_moment
         return PassResult(
             j=j,
             mass=mass,
@@ -686,8 +779,7 @@ class CoverageGrid:
         w = self.weights
         # Rigorous: every distance moves by at most d_max, so the owner cannot change while the
         # second nearest is more than 2 d_max farther. The margin covers the float32 sweep's rounding (relative 1e-7 of d^2 <= 1e-3 m here).
-        unsafe = base.gap_d <= 2.0 * d_max + 1e-3 + 1e-6 * np.sqrt(base.best_d2)
-        unsafe_idx = np.flatnonzero(unsafe)
+        unsafe_idx = _unsafe_cells(base.gap_d, base.best_d2, 2.0 * d_max + 1e-3)
         if not self._all_active and unsafe_idx.size:
             unsafe_idx = unsafe_idx[w[unsafe_idx] > 0]
         # Moments of the cells that keep their owner: the whole grid minus the unsafe cells.
@@ -724,15 +816,6 @@ class CoverageGrid:
                 j_unsafe = self._unsafe_tree(x, pos, q, wu, base, d_max, unsafe_idx)
                 j = j_safe + j_unsafe + self.total_mass * self.cell_second_moment
                 return j, base
-            q2 = np.sum(q * q, axis=1)
-            chunk = max(1, int(4_000_000 // max(1, nagents * q.shape[0])))
-            for start in range(0, disp.shape[0], chunk):
-                p = pos[start : start + chunk]
-                # |q - p|^2 = |q|^2 - 2 p.q + |p|^2 (one matrix product)
-                d2 = p @ q.T
-                d2 *= -2.0
-                d2 += np.sum(p * p, axis=2)[:, :, None]
-                d2 += q2[None, None, :]
-                j_unsafe[start : start + chunk] = d2.min(axis=1) @ wu
+            j_unsafe = _brute_sums(np.ascontiguousarray(pos), np.ascontiguousarray(q), wu)
         j = j_safe + j_unsafe + self.total_mass * self.cell_second_moment
         return j, base

@@ -273,14 +273,17 @@ class SignSource:
             h = self.hadamard
             # Random row order: the chain stays a short random walk (low-sequency columns in
             # natural order would drift c K / 2 away); random columns and signs per iteration.
-            h = h[self.rng.permutation(h.shape[0])]
+            rows = self.rng.permutation(h.shape[0])
             # Column 0 of a Sylvester matrix is all ones: its chain carries the curvature term
             # (c / 2) Delta' H Delta straight into the estimate, so it is never used.
             cols = 1 + self.rng.permutation(h.shape[1] - 1)[: self.n * self.nc]
             flips = self.rng.integers(0, 2, size=self.n * self.nc).astype(float) * 2.0 - 1.0
-            codes = h[:, cols] * flips
-            if self.foldover:
-                codes = np.stack([codes, -codes], axis=1).reshape(2 * codes.shape[0], -1)
+            codes = h[rows[:, None], cols] * flips
+            if self.foldover:  # each code followed by its negative
+                both = np.empty((2 * codes.shape[0], codes.shape[1]))
+                both[0::2] = codes
+                np.negative(codes, out=both[1::2])
+                codes = both
             return codes.reshape(self.k, self.n, self.nc)
         return self.rng.integers(0, 2, size=(self.k, self.n, self.nc)).astype(float) * 2.0 - 1.0
 

@@ -139,6 +139,44 @@ def test_the_compiled_sweep_is_the_python_sweep_and_the_brute_force_owner(n: int
             assert not np.any(a.owner == 2)
 
 
+@pytest.mark.parametrize("n", [2, 3])
+def test_the_sweep_is_the_vectorised_numpy_sweep_to_the_bit(n: int) -> None:
+    # The compiled sweep against the numpy one it replaced (agent by agent over the whole grid
+    # in float32, sums by np.bincount): owners, distances, gaps and sums to the bit.
+    from mbc_gcs.coverage import _sweep
+
+    rng = np.random.default_rng(10 + n)
+    grid = CoverageGrid([0, 0], [60, 44], 2.0) if n == 2 else CoverageGrid([0, 0, 0], [30, 22, 16], 2.0)
+    shape = tuple(len(a) for a in grid.axes)
+    for agents in (1, 3, 9, 40):
+        x = rng.uniform(-5, 65, (agents, n))
+        if agents > 2:
+            x[2] = x[1]
+        f = grid._sq_dist_fields(x)
+        d = [f[0][i][:, None, None] + f[1][i][None, :, None] + (f[2][i][None, None, :] if n == 3 else np.float32(0))
+             for i in range(agents)]
+        best = d[0].copy()
+        second = np.full(best.shape, np.inf, dtype=np.float32)
+        own = np.zeros(best.shape, dtype=np.intp)
+        for i in range(1, agents):
+            second = np.minimum(second, np.maximum(best, d[i]))
+            lt = d[i] < best
+            own = np.where(lt, i, own)
+            best = np.where(lt, d[i], best)
+        own, best, second = own.reshape(-1), best.reshape(-1), second.reshape(-1)
+        assert best.shape[0] == int(np.prod(shape))
+        f2 = f[2] if n == 3 else np.zeros((agents, 1), dtype=np.float32)
+        owner, best32, gap, mass, moment, q2sum = _sweep(f[0], f[1], f2, grid.weights, grid._wpoints, grid._wq2)
+        np.testing.assert_array_equal(owner, own)
+        np.testing.assert_array_equal(best32, best)
+        if agents > 1:
+            np.testing.assert_array_equal(gap, np.sqrt(second.astype(float)) - np.sqrt(best.astype(float)))
+        np.testing.assert_array_equal(mass, np.bincount(own, weights=grid.weights, minlength=agents))
+        for k in range(n):
+            np.testing.assert_array_equal(moment[:, k], np.bincount(own, weights=grid._wpoints[:, k], minlength=agents))
+        np.testing.assert_array_equal(q2sum, np.bincount(own, weights=grid._wq2, minlength=agents))
+
+
 @pytest.mark.parametrize(("dims", "agents", "k"), [(2, 1024, 3), (2, 60, 9), (3, 300, 3), (3, 100, 9), (2, 5, 8)])
 def test_the_bucket_search_finds_the_nearest_agents_as_the_k_d_tree_does(dims: int, agents: int, k: int) -> None:
     # Random agents (some outside the grid's box, some stacked in a thin layer): the same

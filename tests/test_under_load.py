@@ -49,8 +49,9 @@ def test_a_warmed_many_agent_engine_compiles_nothing_more_in_flight() -> None:
     engine = Engine(parse_mission(raw, source="<64 packed>"), iterations=4)
     engine.grid.warm()
     engine.safety.warm()
-    kernels = (coverage._knn, coverage._candidate_sums, safety._hold_pairs, safety._swept, safety._close_pairs,
-               safety._scan_pairs, safety._push_rounds, safety._group_labels)
+    kernels = (coverage._knn, coverage._candidate_sums, coverage._unsafe_cells, coverage._spread_centroids, coverage._brute_sums,
+               safety._hold_pairs, safety._swept, safety._close_pairs,
+               safety._push_rounds, safety._group_labels)
     before = [len(k.signatures) for k in kernels]
     assert min(before) >= 1
     xs, ys = np.meshgrid(np.linspace(5, 40, 8), np.linspace(5, 40, 8))
