@@ -278,7 +278,7 @@ class SignSource:
             # (c / 2) Delta' H Delta straight into the estimate, so it is never used.
             cols = 1 + self.rng.permutation(h.shape[1] - 1)[: self.n * self.nc]
             flips = self.rng.integers(0, 2, size=self.n * self.nc).astype(float) * 2.0 - 1.0
-            codes = h[rows[:, None], cols] * flips
+            codes: FloatArray = h[rows[:, None], cols] * flips
             if self.foldover:  # each code followed by its negative
                 both = np.empty((2 * codes.shape[0], codes.shape[1]))
                 both[0::2] = codes
