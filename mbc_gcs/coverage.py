@@ -415,16 +415,16 @@ def _knn_rings(points: Any, p: int, agents: Any, lo: Any, h: float, nb: Any, cc:
 def _candidate_sums(pos: Any, q: Any, w: Any, cand: Any, need: Any) -> Any:  # pragma: no cover - compiled
     """sum_u w[u] min_s |pos[c, cand[u, s]] - q[u]|^2 over the first ``need[u]`` candidates of
     each cell u, for every configuration c: shape (C,). ``pos`` (C, N, n), ``q`` (U, n). The
-    squared distances are summed axis by axis, the cells in order."""
+    squared distances are summed axis by axis, the cells in order. One configuration at a
+    time, so its positions stay in cache."""
     nconf = pos.shape[0]
     n = q.shape[1]
     out = np.zeros(nconf)
-    for u in range(q.shape[0]):
-        wu = w[u]
-        k = need[u]
-        for c in range(nconf):
+    for c in range(nconf):
+        acc = 0.0
+        for u in range(q.shape[0]):
             best = np.inf
-            for s in range(k):
+            for s in range(need[u]):
                 j = cand[u, s]
                 e = pos[c, j, 0] - q[u, 0]
                 d2 = e * e
@@ -433,8 +433,102 @@ def _candidate_sums(pos: Any, q: Any, w: Any, cand: Any, need: Any) -> Any:  # p
                     d2 += e * e
                 if d2 < best:
                     best = d2
-            out[c] += best * wu
+            acc += best * w[u]
+        out[c] = acc
     return out
+
+
+@_compiled
+def _reach_candidates(q: Any, agents: Any, d0: Any, reach: float, kc: int) -> Any:  # pragma: no cover - compiled
+    """For each point of ``q`` (U, n) whose nearest agent is ``d0[u]`` away: the agents whose
+    distance is within ``reach`` of that, ``d - d0[u] <= reach`` (d the square root of the
+    squared distance summed axis by axis, as :func:`_knn` gives it), up to ``kc`` of them,
+    shape (U, kc); and how many there are, shape (U,), counted up to kc + 1 (more than kc:
+    the list is not complete). The agents are sorted into buckets (about two per bucket) and
+    a point looks at the buckets its reach can touch."""
+    m, n = q.shape
+    na = agents.shape[0]
+    lo = np.zeros(3)
+    ext = np.zeros(3)
+    for d in range(n):
+        lo[d] = agents[:, d].min()
+        ext[d] = agents[:, d].max() - lo[d]
+    h = 0.0
+    for _ in range(n):  # about two agents per bucket over the axes longer than a bucket
+        vol = 1.0
+        cnt = 0
+        for d in range(n):
+            if ext[d] > h:
+                vol *= ext[d]
+                cnt += 1
+        if cnt == 0:
+            break
+        h_new = (vol * BUCKET_AGENTS / max(na, 1)) ** (1.0 / cnt)
+        if h_new == h:
+            break
+        h = h_new
+    if not h > 0.0:
+        h = 1.0
+    nb = np.ones(3, dtype=np.int64)
+    for d in range(n):
+        nb[d] = min(int(ext[d] / h) + 1, 4096)
+    nbuck = nb[0] * nb[1] * nb[2]
+    bucket = np.empty(na, dtype=np.int64)
+    for i in range(na):
+        lin = 0
+        for d in range(3):
+            c = 0
+            if d < n:
+                c = min(max(int((agents[i, d] - lo[d]) / h), 0), nb[d] - 1)
+            lin = lin * nb[d] + c
+        bucket[i] = lin
+    start = np.zeros(nbuck + 1, dtype=np.int64)
+    for i in range(na):
+        start[bucket[i] + 1] += 1
+    for b in range(nbuck):
+        start[b + 1] += start[b]
+    fill = start[:-1].copy()
+    order = np.empty(na, dtype=np.int64)
+    for i in range(na):
+        order[fill[bucket[i]]] = i
+        fill[bucket[i]] += 1
+    cand = np.zeros((m, kc), dtype=np.intp)
+    count = np.zeros(m, dtype=np.int64)
+    blo = np.zeros(3, dtype=np.int64)
+    bhi = np.zeros(3, dtype=np.int64)
+    for u in range(m):
+        r = (d0[u] + reach) * (1.0 + 1e-9) + 1e-9  # the box of buckets a little wider than the reach
+        for d in range(3):
+            if d < n:
+                blo[d] = min(max(int(np.floor((q[u, d] - r - lo[d]) / h)), 0), nb[d] - 1)
+                bhi[d] = min(max(int(np.floor((q[u, d] + r - lo[d]) / h)), 0), nb[d] - 1)
+            else:
+                blo[d] = 0
+                bhi[d] = 0
+        k = 0
+        for i0 in range(blo[0], bhi[0] + 1):
+            for i1 in range(blo[1], bhi[1] + 1):
+                for i2 in range(blo[2], bhi[2] + 1):
+                    b = (i0 * nb[1] + i1) * nb[2] + i2
+                    for t in range(start[b], start[b + 1]):
+                        j = order[t]
+                        e = q[u, 0] - agents[j, 0]
+                        s2 = e * e
+                        for d in range(1, n):
+                            e = q[u, d] - agents[j, d]
+                            s2 += e * e
+                        if np.sqrt(s2) - d0[u] <= reach:
+                            if k < kc:
+                                cand[u, k] = j
+                            k += 1
+                    if k > kc:
+                        break
+                if k > kc:
+                    break
+            if k > kc:
+                break
+        count[u] = min(k, kc + 1)
+    return cand, count
 
 
 @_compiled
@@ -587,6 +681,7 @@ class CoverageGrid:
                         np.zeros((1, 1), dtype=np.intp), np.ones(1, dtype=np.int64))
         # the chain's choice of the cells near a boundary, and their sums for a few agents
         _unsafe_cells(np.zeros(1), np.zeros(1, dtype=np.float32), 1.0)
+        _reach_candidates(self.points[:1].copy(), np.ascontiguousarray(x), np.zeros(1), 1.0, CANDIDATES)
         _brute_sums(np.ascontiguousarray(x[None, :, :]), self.points[:1].copy(), self.weights[:1].copy())
 
     # -- full passes -------------------------------------------------------------------------
@@ -658,36 +753,39 @@ class CoverageGrid:
     ) -> FloatArray:
         """Unsafe cells' part of J for many agents: only the agents that can be nearest count.
 
-        A cell's candidates are its k nearest agents at the base; they are complete when the
-        (k+1)-th is farther than the nearest by more than 2 d_max (distances move by at most
-        d_max). Cells where that fails are done against every agent. ``cells``: the indices of
-        the cells ``q``, to take the three nearest from the base pass where it has them.
+        A cell's candidates are the agents at the base within 2 d_max of its nearest (distances
+        move by at most d_max, so no other can be nearest in any configuration), when there are
+        at most k of them; cells with more are done against every agent. ``cells``: the
+        indices of the cells ``q``, to take the three nearest from the base pass where it has
+        them (a cell whose third nearest is out of reach needs no more).
         """
         nagents = x.shape[0]
         kc = min(nagents, CANDIDATES)
         reach = 2.0 * d_max + 1e-3
+        out = np.zeros(pos.shape[0])
         if base.near is not None and cells is not None and kc >= 3:
             # most cells near a boundary have only two candidates, which the base pass's three
-            # nearest show; the others are looked up again
+            # nearest show; the others look for the agents within reach
             d3, i3 = base.near[0][cells], base.near[1][cells]
-            d = np.full((len(q), kc + 1), np.inf)
-            cand = np.zeros((len(q), kc + 1), dtype=np.intp)
-            d[:, :3], cand[:, :3] = d3, i3
-            more = np.flatnonzero(d3[:, 2] - d3[:, 0] <= reach)
+            cand = np.zeros((len(q), kc), dtype=np.intp)
+            cand[:, :3] = i3
+            need = 1 + (d3[:, 1] - d3[:, 0] <= reach) + (d3[:, 2] - d3[:, 0] <= reach)
+            more = np.flatnonzero(need == 3)
             if more.size:
-                dm, cm = _knn(q[more], np.ascontiguousarray(x), min(nagents, kc + 1))
-                d[more, : dm.shape[1]], cand[more, : dm.shape[1]] = dm, cm
+                cm, need[more] = _reach_candidates(q[more], np.ascontiguousarray(x), d3[more, 0], reach, kc)
+                cand[more] = cm
+            complete = need <= kc
         else:
             d, cand = _knn(np.ascontiguousarray(q), np.ascontiguousarray(x), min(nagents, kc + 1))
-        complete = np.ones(len(q), dtype=bool) if d.shape[1] <= kc else d[:, kc] - d[:, 0] > reach
-        cand = cand[:, :kc]
-        out = np.zeros(pos.shape[0])
-        ok = np.flatnonzero(complete)
-        if ok.size:
+            complete = np.ones(len(q), dtype=bool) if d.shape[1] <= kc else d[:, kc] - d[:, 0] > reach
+            cand = cand[:, :kc]
             # A cell needs only its candidates within the nearest's distance + 2 d_max: the
             # others cannot be nearest in any configuration.
-            need = np.maximum(np.sum(d[ok, :kc] - d[ok, :1] <= reach, axis=1), 1)
-            out += _candidate_sums(np.ascontiguousarray(pos), q[ok], wu[ok], np.ascontiguousarray(cand[ok]), need)
+            need = np.maximum(np.sum(d[:, :kc] - d[:, :1] <= reach, axis=1), 1)
+        ok = np.flatnonzero(complete)
+        if ok.size:
+            out += _candidate_sums(np.ascontiguousarray(pos), q[ok], wu[ok], np.ascontiguousarray(cand[ok]),
+                                   np.ascontiguousarray(need[ok]))
         rest = np.flatnonzero(~complete)
         if rest.size:
             qr, wr = q[rest], wu[rest]

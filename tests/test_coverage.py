@@ -62,6 +62,33 @@ def test_many_agent_chain_equals_brute_force(agents: int, n: int, step_m: float)
     np.testing.assert_allclose(np.diff(fast), np.diff(ref), rtol=0, atol=1e-9 * np.abs(ref).max())
 
 
+@pytest.mark.parametrize(("dims", "agents"), [(2, 400), (3, 150), (2, 60)])
+def test_the_reach_search_finds_every_agent_within_reach_of_the_nearest(dims: int, agents: int) -> None:
+    # For every point: the agents whose distance is within `reach` of the nearest one's (all of
+    # them when there are at most kc, else only that there are more), as a check of every agent
+    # gives; points inside and outside the agents' box, some agents stacked.
+    from mbc_gcs.coverage import _reach_candidates
+
+    rng = np.random.default_rng(dims * 7 + agents)
+    hi = np.array([200.0, 150.0, 30.0][:dims])
+    x = rng.uniform(0.0, hi, (agents, dims))
+    x[: agents // 10] = x[0]
+    q = rng.uniform(-30.0, hi + 30.0, (500, dims))
+    d = np.sqrt(np.sum((q[:, None, :] - x[None, :, :]) ** 2, axis=2))
+    d0 = d.min(axis=1)
+    kc = 8
+    seen = set()
+    for reach in (1e-3, 2.0, 9.0, 40.0):
+        cand, count = _reach_candidates(q, x, d0, reach, kc)
+        within = d - d0[:, None] <= reach
+        true = within.sum(axis=1)
+        np.testing.assert_array_equal(count, np.minimum(true, kc + 1))
+        for u in np.flatnonzero(true <= kc):
+            assert set(cand[u, : count[u]].tolist()) == set(np.flatnonzero(within[u]).tolist())
+        seen |= {int(min(t, kc + 1)) for t in true}
+    assert {1, 2, 3, kc + 1} <= seen  # one, a few and too many candidates all occurred
+
+
 @pytest.mark.parametrize("side", [2, 4])
 def test_lattice_matches_closed_form(side: int) -> None:
     """A side x side lattice on a square of side L: J = L^4 / (6 N)."""
