@@ -412,29 +412,52 @@ def _knn_rings(points: Any, p: int, agents: Any, lo: Any, h: float, nb: Any, cc:
 
 
 @_compiled
-def _candidate_sums(pos: Any, q: Any, w: Any, cand: Any, need: Any) -> Any:  # pragma: no cover - compiled
-    """sum_u w[u] min_s |pos[c, cand[u, s]] - q[u]|^2 over the first ``need[u]`` candidates of
-    each cell u, for every configuration c: shape (C,). ``pos`` (C, N, n), ``q`` (U, n). The
-    squared distances are summed axis by axis, the cells in order. One configuration at a
-    time, so its positions stay in cache."""
-    nconf = pos.shape[0]
+def _candidate_sums(post: Any, q: Any, w: Any, cand: Any, need: Any) -> Any:  # pragma: no cover - compiled
+    """sum_u w[u] min_s |post[cand[u, s], c] - q[u]|^2 over the first ``need[u]`` candidates of
+    each cell u, for every configuration c: shape (C,). ``post`` (N, C, n): each agent's
+    positions in the configurations; ``q`` (U, n). The squared distances are summed axis by
+    axis, the cells in order. The configurations in the inner loop (one agent's are side by
+    side in memory), which the compiler vectorises; 2 or 3 axes."""
+    nconf = post.shape[1]
     n = q.shape[1]
     out = np.zeros(nconf)
+    best = np.empty(nconf)
+    for u in range(q.shape[0]):
+        best[:] = np.inf
+        q0 = q[u, 0]
+        q1 = q[u, 1]
+        q2 = q[u, 2] if n == 3 else 0.0
+        for s in range(need[u]):
+            pj = post[cand[u, s]]
+            if n == 2:
+                for c in range(nconf):
+                    e0 = pj[c, 0] - q0
+                    e1 = pj[c, 1] - q1
+                    d2 = e0 * e0 + e1 * e1
+                    best[c] = d2 if d2 < best[c] else best[c]
+            else:
+                for c in range(nconf):
+                    e0 = pj[c, 0] - q0
+                    e1 = pj[c, 1] - q1
+                    e2 = pj[c, 2] - q2
+                    d2 = (e0 * e0 + e1 * e1) + e2 * e2
+                    best[c] = d2 if d2 < best[c] else best[c]
+        wu = w[u]
+        for c in range(nconf):
+            out[c] += best[c] * wu
+    return out
+
+
+@_compiled
+def _positions_by_agent(x: Any, disp: Any) -> Any:  # pragma: no cover - compiled
+    """x + disp with each agent's configurations side by side: shape (N, C, n) from ``x``
+    (N, n) and ``disp`` (C, N, n)."""
+    nconf, nagents, n = disp.shape
+    out = np.empty((nagents, nconf, n))
     for c in range(nconf):
-        acc = 0.0
-        for u in range(q.shape[0]):
-            best = np.inf
-            for s in range(need[u]):
-                j = cand[u, s]
-                e = pos[c, j, 0] - q[u, 0]
-                d2 = e * e
-                for dd in range(1, n):
-                    e = pos[c, j, dd] - q[u, dd]
-                    d2 += e * e
-                if d2 < best:
-                    best = d2
-            acc += best * w[u]
-        out[c] = acc
+        for i in range(nagents):
+            for d in range(n):
+                out[i, c, d] = x[i, d] + disp[c, i, d]
     return out
 
 
@@ -677,11 +700,12 @@ class CoverageGrid:
         self.full_pass(x)
         _knn(self.points[:2], np.ascontiguousarray(x), 2)  # the many-agent passes' search
         # and the many-agent chain's sums over its candidates (shapes as _unsafe_tree gives them)
-        _candidate_sums(np.ascontiguousarray(x[None, :, :]), self.points[:1].copy(), self.weights[:1].copy(),
+        _candidate_sums(np.ascontiguousarray(x[:, None, :]), self.points[:1].copy(), self.weights[:1].copy(),
                         np.zeros((1, 1), dtype=np.intp), np.ones(1, dtype=np.int64))
         # the chain's choice of the cells near a boundary, and their sums for a few agents
         _unsafe_cells(np.zeros(1), np.zeros(1, dtype=np.float32), 1.0)
         _reach_candidates(self.points[:1].copy(), np.ascontiguousarray(x), np.zeros(1), 1.0, CANDIDATES)
+        _positions_by_agent(np.ascontiguousarray(x), np.ascontiguousarray(x[None, :, :]))
         _brute_sums(np.ascontiguousarray(x[None, :, :]), self.points[:1].copy(), self.weights[:1].copy())
 
     # -- full passes -------------------------------------------------------------------------
@@ -748,7 +772,7 @@ class CoverageGrid:
         )
 
     def _unsafe_tree(
-        self, x: FloatArray, pos: FloatArray, q: FloatArray, wu: FloatArray, base: PassResult, d_max: float,
+        self, x: FloatArray, post: FloatArray, q: FloatArray, wu: FloatArray, base: PassResult, d_max: float,
         cells: NDArray[np.intp] | None = None,
     ) -> FloatArray:
         """Unsafe cells' part of J for many agents: only the agents that can be nearest count.
@@ -762,7 +786,7 @@ class CoverageGrid:
         nagents = x.shape[0]
         kc = min(nagents, CANDIDATES)
         reach = 2.0 * d_max + 1e-3
-        out = np.zeros(pos.shape[0])
+        out = np.zeros(post.shape[1])
         if base.near is not None and cells is not None and kc >= 3:
             # most cells near a boundary have only two candidates, which the base pass's three
             # nearest show; the others look for the agents within reach
@@ -784,13 +808,13 @@ class CoverageGrid:
             need = np.maximum(np.sum(d[:, :kc] - d[:, :1] <= reach, axis=1), 1)
         ok = np.flatnonzero(complete)
         if ok.size:
-            out += _candidate_sums(np.ascontiguousarray(pos), q[ok], wu[ok], np.ascontiguousarray(cand[ok]),
+            out += _candidate_sums(post, q[ok], wu[ok], np.ascontiguousarray(cand[ok]),
                                    np.ascontiguousarray(need[ok]))
         rest = np.flatnonzero(~complete)
         if rest.size:
             qr, wr = q[rest], wu[rest]
-            for c in range(pos.shape[0]):
-                dd, _ = _knn(qr, np.ascontiguousarray(pos[c]), 1)
+            for c in range(post.shape[1]):
+                dd, _ = _knn(qr, np.ascontiguousarray(post[:, c]), 1)
                 out[c] += (dd[:, 0] ** 2) @ wr
         return out
 
@@ -872,7 +896,10 @@ class CoverageGrid:
         if base is None:
             base = self.full_pass(x)
         nagents = x.shape[0]
-        disp2 = np.sum(disp**2, axis=2)  # once for both uses (its memory order steers einsum's sums)
+        # |disp|^2 axis by axis, once for both uses (its memory order steers einsum's sums)
+        disp2 = disp[:, :, 0] ** 2 + disp[:, :, 1] ** 2
+        if disp.shape[2] == 3:
+            disp2 += disp[:, :, 2] ** 2
         d_max = float(np.sqrt(np.max(disp2))) if disp.size else 0.0
         w = self.weights
         # Rigorous: every distance moves by at most d_max, so the owner cannot change while the
@@ -909,11 +936,13 @@ class CoverageGrid:
         if unsafe_idx.size:
             q = self.points[unsafe_idx]
             wu = w[unsafe_idx]
-            pos = x[None, :, :] + disp  # (C, N, n)
             if nagents > CANDIDATES_ABOVE:
-                j_unsafe = self._unsafe_tree(x, pos, q, wu, base, d_max, unsafe_idx)
+                # each agent's positions in the configurations side by side, (N, C, n)
+                post = _positions_by_agent(np.ascontiguousarray(x), np.ascontiguousarray(disp))
+                j_unsafe = self._unsafe_tree(x, post, q, wu, base, d_max, unsafe_idx)
                 j = j_safe + j_unsafe + self.total_mass * self.cell_second_moment
                 return j, base
+            pos = x[None, :, :] + disp  # (C, N, n)
             j_unsafe = _brute_sums(np.ascontiguousarray(pos), np.ascontiguousarray(q), wu)
         j = j_safe + j_unsafe + self.total_mass * self.cell_second_moment
         return j, base

@@ -50,7 +50,7 @@ def test_a_warmed_many_agent_engine_compiles_nothing_more_in_flight() -> None:
     engine.grid.warm()
     engine.safety.warm()
     kernels = (coverage._knn, coverage._candidate_sums, coverage._unsafe_cells, coverage._spread_centroids, coverage._brute_sums,
-               coverage._reach_candidates,
+               coverage._reach_candidates, coverage._positions_by_agent,
                safety._hold_pairs, safety._swept, safety._close_pairs,
                safety._push_rounds, safety._group_labels)
     before = [len(k.signatures) for k in kernels]
