@@ -286,10 +286,14 @@ def _knn(points: Any, agents: Any, k: int) -> Any:  # pragma: no cover - compile
         pstart[lin + 1] += 1
     for b in range(nbuck):
         pstart[b + 1] += pstart[b]
+    pbeg = pstart.copy()
     porder = np.empty(m, dtype=np.int64)
     for p in range(m):
         porder[pstart[pbucket[p]]] = p
         pstart[pbucket[p]] += 1
+    if k == 3:
+        _knn3_buckets(points, agents, lo, h, nb, start, order, pbeg, porder, dist, idx)
+        return dist, idx
     ncand = 0
     last = -1
     for tp in range(m):
@@ -316,30 +320,7 @@ def _knn(points: Any, agents: Any, k: int) -> Any:  # pragma: no cover - compile
             for t in range(ncand):
                 for d in range(n):
                     cand_x[t, d] = agents[cand_i[t], d]
-        if k == 3:
-            b0 = b1 = b2 = np.inf
-            j0 = j1 = j2 = na
-            for t in range(ncand):
-                s2 = 0.0
-                for d in range(n):
-                    e = points[p, d] - cand_x[t, d]
-                    s2 += e * e
-                if s2 < b2:
-                    if s2 < b1:
-                        b2, j2 = b1, j1
-                        if s2 < b0:
-                            b1, j1 = b0, j0
-                            b0, j0 = s2, cand_i[t]
-                        else:
-                            b1, j1 = s2, cand_i[t]
-                    else:
-                        b2, j2 = s2, cand_i[t]
-            bd[0], bd[1], bd[2] = b0, b1, b2
-            bi[0], bi[1], bi[2] = j0, j1, j2
-            ncand_scan = 0
-        else:
-            ncand_scan = ncand
-        for t in range(ncand_scan):
+        for t in range(ncand):
             s2 = 0.0
             for d in range(n):
                 e = points[p, d] - cand_x[t, d]
@@ -358,6 +339,116 @@ def _knn(points: Any, agents: Any, k: int) -> Any:  # pragma: no cover - compile
             dist[p, s] = np.sqrt(bd[s])
             idx[p, s] = bi[s]
     return dist, idx
+
+
+@_compiled
+def _knn3_buckets(points: Any, agents: Any, lo: Any, h: float, nb: Any, start: Any, order: Any, pbeg: Any, porder: Any,
+                  dist: Any, idx: Any) -> None:  # pragma: no cover - compiled
+    """:func:`_knn` for k = 3 (the full pass), into ``dist`` and ``idx``: a bucket's points
+    (``porder[pbeg[b]:pbeg[b + 1]]``) at once against the agents of the block round it, the
+    agents in index order in the outer loop and the points in the inner one, which the
+    compiler vectorises: a pass for the three smallest distances, a pass for whose they are
+    (ties in index order); then, point by point, the rings beyond the block where the third
+    nearest may lie outside it. The same distances and indices as one point at a time."""
+    m, n = points.shape
+    na = agents.shape[0]
+    nbuck = nb[0] * nb[1] * nb[2]
+    cand_i = np.empty(na, dtype=np.intp)
+    width = 1
+    for b in range(nbuck):
+        width = max(width, pbeg[b + 1] - pbeg[b])
+    px = np.zeros((3, width))
+    b0 = np.empty(width)
+    b1 = np.empty(width)
+    b2 = np.empty(width)
+    j0 = np.empty(width, dtype=np.intp)
+    j1 = np.empty(width, dtype=np.intp)
+    j2 = np.empty(width, dtype=np.intp)
+    bd = np.empty(3)
+    bi = np.empty(3, dtype=np.intp)
+    cc = np.zeros(3, dtype=np.int64)
+    for b in range(nbuck):
+        npt = pbeg[b + 1] - pbeg[b]
+        if npt == 0:
+            continue
+        cc[2] = b % nb[2]
+        cc[1] = (b // nb[2]) % nb[1]
+        cc[0] = b // (nb[1] * nb[2])
+        ncand = 0
+        for i0 in range(max(cc[0] - 1, 0), min(cc[0] + 1, nb[0] - 1) + 1):
+            for i1 in range(max(cc[1] - 1, 0), min(cc[1] + 1, nb[1] - 1) + 1):
+                for i2 in range(max(cc[2] - 1, 0), min(cc[2] + 1, nb[2] - 1) + 1):
+                    bb = (i0 * nb[1] + i1) * nb[2] + i2
+                    for t in range(start[bb], start[bb + 1]):
+                        cand_i[ncand] = order[t]
+                        ncand += 1
+        cand_i[:ncand].sort()  # in index order: a strict < then keeps ties in index order
+        for u in range(npt):
+            p = porder[pbeg[b] + u]
+            for d in range(n):
+                px[d, u] = points[p, d]
+            b0[u] = np.inf
+            b1[u] = np.inf
+            b2[u] = np.inf
+            j0[u] = na
+            j1[u] = na
+            j2[u] = na
+        # first the three smallest squared distances (a min/max network), then whose they
+        # are: the first candidate (in index order) at the nearest's distance, the next one
+        # at the second's (not the first), the next at the third's (neither)
+        for t in range(ncand):
+            j = cand_i[t]
+            a0 = agents[j, 0]
+            a1 = agents[j, 1] if n > 1 else 0.0
+            a2 = agents[j, 2] if n > 2 else 0.0
+            for u in range(npt):
+                e = px[0, u] - a0
+                s2 = 0.0 + e * e
+                if n > 1:
+                    e = px[1, u] - a1
+                    s2 += e * e
+                if n > 2:
+                    e = px[2, u] - a2
+                    s2 += e * e
+                x0 = b0[u]
+                x1 = b1[u]
+                b2[u] = min(b2[u], max(x1, s2))
+                b1[u] = min(x1, max(x0, s2))
+                b0[u] = min(x0, s2)
+        for t in range(ncand):
+            j = cand_i[t]
+            a0 = agents[j, 0]
+            a1 = agents[j, 1] if n > 1 else 0.0
+            a2 = agents[j, 2] if n > 2 else 0.0
+            for u in range(npt):
+                e = px[0, u] - a0
+                s2 = 0.0 + e * e
+                if n > 1:
+                    e = px[1, u] - a1
+                    s2 += e * e
+                if n > 2:
+                    e = px[2, u] - a2
+                    s2 += e * e
+                n0 = j if (s2 == b0[u] and j0[u] == na) else j0[u]
+                n1 = j if (s2 == b1[u] and j1[u] == na and n0 != j) else j1[u]
+                j2[u] = j if (s2 == b2[u] and j2[u] == na and n0 != j and n1 != j) else j2[u]
+                j0[u] = n0
+                j1[u] = n1
+        for u in range(npt):
+            p = porder[pbeg[b] + u]
+            bd[0], bd[1], bd[2] = b0[u], b1[u], b2[u]
+            bi[0], bi[1], bi[2] = j0[u], j1[u], j2[u]
+            bound = np.inf
+            for d in range(n):
+                if cc[d] - 1 > 0:
+                    bound = min(bound, points[p, d] - (lo[d] + (cc[d] - 1) * h))
+                if cc[d] + 1 < nb[d] - 1:
+                    bound = min(bound, (lo[d] + (cc[d] + 2) * h) - points[p, d])
+            if not (bound == np.inf or bd[2] < bound * bound):
+                _knn_rings(points, p, agents, lo, h, nb, cc, start, order, bd, bi)
+            for s in range(3):
+                dist[p, s] = np.sqrt(bd[s])
+                idx[p, s] = bi[s]
 
 
 @_compiled
