@@ -49,14 +49,19 @@ __all__ = (
 
 FloatArray = NDArray[np.float64]
 
-NUMERICS = 3
+NUMERICS = 4
 """The engine's floating-point numerics: a log's commanded positions re-run bit for bit only
 with the numerics that flew it (``replay --verify``). 1: before 2026-12-20; 2: the bucketed
 candidate sums of the many-agent chain and the idempotent step cap; 3 (2026-12-21): above 48
 agents a cell's nearest agents come from the coverage grid's own bucket search, equidistant
 agents (two at one spot) in index order, where the k-d tree ordered them by its traversal,
 and the many-agent chain sums its cells near a boundary in cell order (a compiled loop; BLAS's
-matrix product summed them before, in an order of its own). Flight logs record it."""
+matrix product summed them before, in an order of its own); 4 (2026-12-21): up to 24 agents
+the chain's cells near a boundary are summed by a compiled loop against every agent (the
+squared distances axis by axis; the expanded |q|^2 - 2 p.q + |p|^2 of a matrix product
+before), a pass sums its agents' parts of J in index order, and above 48 agents the
+safety filter's push-apart rounds take their pairs from its own bucket search (a k-d tree's
+order before). Flight logs record it."""
 
 NO_MOTION_WINDOW = 10
 """Iterations of swallowed steps (far from the centroids) before the no-motion warning."""
