@@ -205,25 +205,13 @@ def _sweep(f0: Any, f1: Any, f2: Any, weights: Any, wpoints: Any, wq2: Any) -> A
 
 
 @_compiled
-def _knn(points: Any, agents: Any, k: int) -> Any:  # pragma: no cover - compiled
-    """The ``k`` nearest agents of every point (shapes (M, n) and (N, n), n = 2 or 3): their
-    distances, ascending, and indices, shape (M, k) each; ties go to the lower index, and past
-    the N-th the distance is inf and the index N (as cKDTree.query pads). A squared distance
-    is summed axis by axis from 0 as cKDTree sums it, so the distances are the same to the bit.
-
-    The agents are sorted into buckets of a uniform grid (about two per bucket); a point looks
-    at the buckets in rings round its own until the ring's distance passes its k-th nearest.
-    """
-    m, n = points.shape
+def _agent_buckets(agents: Any, lo: Any, ext: Any, n: int) -> Any:  # pragma: no cover - compiled
+    """The agents (N, n) sorted into a uniform grid of buckets over the box from ``lo`` with
+    extents ``ext`` (length 3, the first n used): the bucket size h (about
+    :data:`BUCKET_AGENTS` agents per bucket over the axes longer than a bucket), the buckets per
+    axis (3; 1 past n; at most 4,096), and a counting sort, ``order[start[b]:start[b + 1]]``
+    the agents of bucket b in index order (b = (i0 nb1 + i1) nb2 + i2)."""
     na = agents.shape[0]
-    lo = np.empty(3)
-    ext = np.zeros(3)
-    for d in range(n):
-        a = min(points[:, d].min(), agents[:, d].min()) if na else points[:, d].min()
-        b = max(points[:, d].max(), agents[:, d].max()) if na else points[:, d].max()
-        lo[d] = a
-        ext[d] = b - a
-    # the bucket size: about two agents per bucket over the axes longer than a bucket
     h = 0.0
     for _ in range(n):
         vol = 1.0
@@ -263,6 +251,30 @@ def _knn(points: Any, agents: Any, k: int) -> Any:  # pragma: no cover - compile
     for i in range(na):  # in index order within a bucket
         order[fill[bucket[i]]] = i
         fill[bucket[i]] += 1
+    return h, nb, start, order
+
+
+@_compiled
+def _knn(points: Any, agents: Any, k: int) -> Any:  # pragma: no cover - compiled
+    """The ``k`` nearest agents of every point (shapes (M, n) and (N, n), n = 2 or 3): their
+    distances, ascending, and indices, shape (M, k) each; ties go to the lower index, and past
+    the N-th the distance is inf and the index N (as cKDTree.query pads). A squared distance
+    is summed axis by axis from 0 as cKDTree sums it, so the distances are the same to the bit.
+
+    The agents are sorted into buckets of a uniform grid (about two per bucket); a point looks
+    at the buckets in rings round its own until the ring's distance passes its k-th nearest.
+    """
+    m, n = points.shape
+    na = agents.shape[0]
+    lo = np.empty(3)
+    ext = np.zeros(3)
+    for d in range(n):
+        a = min(points[:, d].min(), agents[:, d].min()) if na else points[:, d].min()
+        b = max(points[:, d].max(), agents[:, d].max()) if na else points[:, d].max()
+        lo[d] = a
+        ext[d] = b - a
+    h, nb, start, order = _agent_buckets(agents, lo, ext, n)
+    nbuck = nb[0] * nb[1] * nb[2]
     dist = np.empty((m, k))
     idx = np.empty((m, k), dtype=np.intp)
     bd = np.empty(k)
@@ -561,51 +573,12 @@ def _reach_candidates(q: Any, agents: Any, d0: Any, reach: float, kc: int) -> An
     the list is not complete). The agents are sorted into buckets (about two per bucket) and
     a point looks at the buckets its reach can touch."""
     m, n = q.shape
-    na = agents.shape[0]
     lo = np.zeros(3)
     ext = np.zeros(3)
     for d in range(n):
         lo[d] = agents[:, d].min()
         ext[d] = agents[:, d].max() - lo[d]
-    h = 0.0
-    for _ in range(n):  # about two agents per bucket over the axes longer than a bucket
-        vol = 1.0
-        cnt = 0
-        for d in range(n):
-            if ext[d] > h:
-                vol *= ext[d]
-                cnt += 1
-        if cnt == 0:
-            break
-        h_new = (vol * BUCKET_AGENTS / max(na, 1)) ** (1.0 / cnt)
-        if h_new == h:
-            break
-        h = h_new
-    if not h > 0.0:
-        h = 1.0
-    nb = np.ones(3, dtype=np.int64)
-    for d in range(n):
-        nb[d] = min(int(ext[d] / h) + 1, 4096)
-    nbuck = nb[0] * nb[1] * nb[2]
-    bucket = np.empty(na, dtype=np.int64)
-    for i in range(na):
-        lin = 0
-        for d in range(3):
-            c = 0
-            if d < n:
-                c = min(max(int((agents[i, d] - lo[d]) / h), 0), nb[d] - 1)
-            lin = lin * nb[d] + c
-        bucket[i] = lin
-    start = np.zeros(nbuck + 1, dtype=np.int64)
-    for i in range(na):
-        start[bucket[i] + 1] += 1
-    for b in range(nbuck):
-        start[b + 1] += start[b]
-    fill = start[:-1].copy()
-    order = np.empty(na, dtype=np.int64)
-    for i in range(na):
-        order[fill[bucket[i]]] = i
-        fill[bucket[i]] += 1
+    h, nb, start, order = _agent_buckets(agents, lo, ext, n)
     cand = np.zeros((m, kc), dtype=np.intp)
     count = np.zeros(m, dtype=np.int64)
     blo = np.zeros(3, dtype=np.int64)
