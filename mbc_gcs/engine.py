@@ -266,6 +266,7 @@ class SignSource:
             if order <= c.max_hadamard_k:
                 self.k = 2 * order if self.foldover else order
                 self.hadamard = hadamard(order).astype(float)
+                self._hadamard_t = np.ascontiguousarray(self.hadamard.T)
                 self.kind = c.perturbation
         self.rng = np.random.default_rng(seed)
         self.drawn = 0
@@ -283,12 +284,18 @@ class SignSource:
             # (c / 2) Delta' H Delta straight into the estimate, so it is never used.
             cols = 1 + self.rng.permutation(h.shape[1] - 1)[: self.n * self.nc]
             flips = self.rng.integers(0, 2, size=self.n * self.nc).astype(float) * 2.0 - 1.0
-            codes: FloatArray = h[rows[:, None], cols] * flips
+            # built transposed, one row per agent coordinate, so that the codes come out in column
+            # order: each coordinate's signs side by side in memory, as the chain's sums along K
+            # run fastest, and as numpy's column indexing laid them out before (the layout steers
+            # einsum's order of summation: part of the numerics)
+            picked = self._hadamard_t.take(cols, axis=0).take(rows, axis=1)
+            picked *= flips[:, None]
             if self.foldover:  # each code followed by its negative
-                both = np.empty((2 * codes.shape[0], codes.shape[1]))
-                both[0::2] = codes
-                np.negative(codes, out=both[1::2])
-                codes = both
+                both = np.empty((picked.shape[0], self.k))
+                both[:, 0::2] = picked
+                np.negative(picked, out=both[:, 1::2])
+                picked = both
+            codes: FloatArray = picked.T
             return codes.reshape(self.k, self.n, self.nc)
         return self.rng.integers(0, 2, size=(self.k, self.n, self.nc)).astype(float) * 2.0 - 1.0
 

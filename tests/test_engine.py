@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import make_mission, thesis_raw
+from conftest import MISSIONS, make_mission, thesis_raw
 
 from mbc_gcs.engine import Engine, gain_a, gain_c, lambda_weights
 from mbc_gcs.metrics import lloyd_polish
@@ -180,3 +180,30 @@ def test_free_volumetric_policy_spreads_in_z() -> None:
     z = r.history[-1][:, 2]
     assert z.max() - z.min() > 50  # a 2 x 2 x 2 arrangement, not a plane
     assert r.j[-1] < 0.2 * r.j[0]
+
+
+@pytest.mark.parametrize("perturbation", ["foldover", "hadamard"])
+def test_the_signs_are_drawn_as_before_to_the_bit_and_laid_out_alike(perturbation: str) -> None:
+    # The Hadamard signs as numpy's row and column indexing gave them: the same values from the
+    # same draws, and the same memory layout (each coordinate's signs side by side), which
+    # steers the order in which einsum sums the chain.
+    from scipy.linalg import hadamard
+
+    from mbc_gcs.engine import SignSource
+    from mbc_gcs.mission import derive, load_mission
+
+    m = derive(load_mission(MISSIONS / "9agents.yaml"), {"controller.perturbation": perturbation})
+    for n, nc in ((9, 2), (9, 3), (40, 2)):
+        src = SignSource(m, "mbc", n, nc, 7)
+        rng = np.random.default_rng(7)
+        h0 = hadamard(src.hadamard.shape[0]).astype(float)
+        for _ in range(3):
+            h = h0[rng.permutation(h0.shape[0])]
+            cols = 1 + rng.permutation(h.shape[1] - 1)[: n * nc]
+            codes = h[:, cols] * (rng.integers(0, 2, size=n * nc).astype(float) * 2.0 - 1.0)
+            if perturbation == "foldover":
+                codes = np.stack([codes, -codes], axis=1).reshape(2 * codes.shape[0], -1)
+            want = codes.reshape(src.k, n, nc)
+            got = src.draw()
+            np.testing.assert_array_equal(got, want)
+            assert got.strides == want.strides
