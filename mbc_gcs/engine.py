@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import hadamard
 
-from .coverage import Box, CoverageGrid, PassResult
+from .coverage import Box, CoverageGrid, PassResult, _compiled
 from .limits import SpeedLimits, StepCaps, step_caps, with_speed_limits
 from .mission import Mission
 from .safety import SafetyFilter, SafetyReport
@@ -378,6 +378,14 @@ class Engine:
         """Whether steps can meet a blocked box (the geodesic metric with obstacles)."""
 
     # -- pieces ------------------------------------------------------------------------------
+    def warm(self) -> None:
+        """Compile the engine's loops now (the grid's, the safety filter's and the chain's
+        displacements), so that the first step of a flight does not stall the event loop beside
+        it (see :meth:`CoverageGrid.warm`)."""
+        self.grid.warm()
+        self.safety.warm()
+        chain_displacements(np.ones((2, 2, self.nc))[:, [0, 1]], 1.0)  # any layout (one compiled version)
+
     def a0(self, n_active: int) -> float:
         """The numerator a0 of a(t); 'auto' makes the first step step_gain x a Lloyd step."""
         g = self.mission.controller.gains
@@ -413,8 +421,7 @@ class Engine:
         Returns:
             Normalised J at xhat^(0..K), shape (K+1,); sigma, shape (K,); the full pass at x.
         """
-        steps = c * delta
-        disp = np.concatenate([np.zeros((1,) + xc.shape), np.cumsum(steps, axis=0)])
+        disp = chain_displacements(delta, c)
         jv, base = self.grid.chain_values(xc, disp)
         jv = jv / self.grid.total_mass
         return jv, np.diff(jv), base
@@ -685,6 +692,34 @@ class Engine:
     def _combine(self, xa: FloatArray, v: FloatArray, zt: FloatArray) -> FloatArray:
         """The 3D step from the coverage step and the altitude policy, under the step cap."""
         return combine_step(self.mission, xa, v, zt, self.caps)
+
+
+def chain_displacements(delta: FloatArray, c: float) -> FloatArray:
+    """The virtual chain's displacements from x: 0, then the running sums of the steps c delta^(k),
+    shape (K+1, N, n), the sums in order (numpy's cumsum's), laid out in memory with the axes in
+    the order the signs have them (as np.concatenate of the zero row and the cumsum laid them
+    out; the layout steers einsum's order of summation over the chain). One compiled loop
+    instead of cumsum, which took 9 ms at K = 2,048 and 256 agents."""
+    k, n_agents, nc = delta.shape
+    order = sorted(range(3), key=lambda ax: -delta.strides[ax])  # outermost axis first
+    shape = (k + 1, n_agents, nc)
+    out = np.empty([shape[ax] for ax in order]).transpose(np.argsort(order))
+    _accumulate(delta, float(c), out)
+    return out
+
+
+@_compiled
+def _accumulate(delta: FloatArray, c: float, out: FloatArray) -> None:  # pragma: no cover - compiled
+    """out[0] = 0 and out[k + 1] = out[k] + c delta[k], for every agent and coordinate (delta
+    (K, N, n) and out (K+1, N, n) in any layout)."""
+    k, n_agents, nc = delta.shape
+    for i in range(n_agents):
+        for d in range(nc):
+            acc = 0.0
+            out[0, i, d] = 0.0
+            for t in range(k):
+                acc += c * delta[t, i, d]
+                out[t + 1, i, d] = acc
 
 
 def mbc_law(lam: FloatArray, sigma: FloatArray, delta: FloatArray, a: float, c: float) -> FloatArray:

@@ -115,8 +115,7 @@ def run_trace(
     mass = np.zeros(0)
     every = max(1, iters // 100)
     w0 = time.perf_counter()
-    eng.grid.warm()  # compiled (or loaded from numba's cache) before the clock starts
-    eng.safety.warm()
+    eng.warm()  # compiled (or loaded from numba's cache) before the clock starts
     warm = time.perf_counter() - w0
     t0 = time.perf_counter()
     for it in range(iters):

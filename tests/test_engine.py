@@ -207,3 +207,23 @@ def test_the_signs_are_drawn_as_before_to_the_bit_and_laid_out_alike(perturbatio
             got = src.draw()
             np.testing.assert_array_equal(got, want)
             assert got.strides == want.strides
+
+
+@pytest.mark.parametrize(("k", "n", "nc", "layout"), [(64, 9, 2, "F"), (64, 9, 3, "F"), (2048, 40, 2, "F"), (20, 300, 2, "C"),
+                                                     (20, 300, 2, "picked"), (64, 9, 2, "F-picked"), (1, 5, 2, "C")])
+def test_the_chain_displacements_are_numpys_running_sums_to_the_bit_and_laid_out_alike(k: int, n: int, nc: int,
+                                                                                      layout: str) -> None:
+    # The compiled running sums against the numpy they replaced (the steps c delta summed by
+    # cumsum after a zero row): the same values, and the same memory layout, which steers the
+    # order of einsum's sums over the chain (Hadamard codes column by column, random signs row by row).
+    from mbc_gcs.engine import chain_displacements
+
+    signs = np.random.default_rng(k + n).choice([-1.0, 1.0], (k, n * nc))
+    delta = (np.asfortranarray(signs) if layout.startswith("F") else np.ascontiguousarray(signs)).reshape(k, n, nc)
+    if layout.endswith("picked"):  # the active agents' signs, as the engine takes them
+        delta = delta[:, np.arange(n)]
+    c = 0.0731
+    want = np.concatenate([np.zeros((1, n, nc)), np.cumsum(c * delta, axis=0)])
+    got = chain_displacements(delta, c)
+    np.testing.assert_array_equal(got, want)
+    assert got.strides == want.strides

@@ -47,9 +47,10 @@ def test_a_warmed_many_agent_engine_compiles_nothing_more_in_flight() -> None:
     raw["agents"] = {"count": 64, "layout": {"kind": "grid", "x": [5, 40], "y": [5, 40], "z": 0}}
     raw["safety"]["min_separation_m"] = 4.9
     engine = Engine(parse_mission(raw, source="<64 packed>"), iterations=4)
-    engine.grid.warm()
-    engine.safety.warm()
-    kernels = (coverage._knn, coverage._candidate_sums, coverage._unsafe_cells, coverage._spread_centroids, coverage._brute_sums,
+    engine.warm()
+    from mbc_gcs import engine as engine_module
+
+    kernels = (engine_module._accumulate, coverage._knn, coverage._candidate_sums, coverage._unsafe_cells, coverage._spread_centroids, coverage._brute_sums,
                coverage._reach_candidates, coverage._positions_by_agent,
                safety._hold_pairs, safety._swept, safety._close_pairs,
                safety._push_rounds, safety._group_labels)

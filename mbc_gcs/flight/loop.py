@@ -167,8 +167,7 @@ class MbcLoop:
 
     def _build(self) -> Engine:
         engine = Engine(self.m, iterations=self.total)
-        engine.grid.warm()
-        engine.safety.warm()
+        engine.warm()
         return engine
 
     async def _compute(self, n: int) -> tuple[Engine, float]:
