@@ -231,27 +231,41 @@ def _agent_buckets(agents: Any, lo: Any, ext: Any, n: int) -> Any:  # pragma: no
     nb = np.ones(3, dtype=np.int64)
     for d in range(n):
         nb[d] = min(int(ext[d] / h) + 1, 4096)
-    nbuck = nb[0] * nb[1] * nb[2]
-    bucket = np.empty(na, dtype=np.int64)
-    for i in range(na):
+    start, order = _counting_sort(_bucket_ids(agents, lo, h, nb, n), nb[0] * nb[1] * nb[2])
+    return h, nb, start, order
+
+
+@_compiled
+def _bucket_ids(x: Any, lo: Any, h: float, nb: Any, n: int) -> Any:  # pragma: no cover - compiled
+    """Each point's bucket in a grid of cubes of side ``h`` from ``lo`` with ``nb`` buckets per
+    axis (the first n axes of ``x``; outside points in the edge buckets): (i0 nb1 + i1) nb2 + i2."""
+    ids = np.empty(x.shape[0], dtype=np.int64)
+    for i in range(x.shape[0]):
         lin = 0
         for d in range(3):
             c = 0
             if d < n:
-                c = min(max(int((agents[i, d] - lo[d]) / h), 0), nb[d] - 1)
+                c = min(max(int((x[i, d] - lo[d]) / h), 0), nb[d] - 1)
             lin = lin * nb[d] + c
-        bucket[i] = lin
-    start = np.zeros(nbuck + 1, dtype=np.int64)
-    for i in range(na):
-        start[bucket[i] + 1] += 1
-    for b in range(nbuck):
+        ids[i] = lin
+    return ids
+
+
+@_compiled
+def _counting_sort(keys: Any, nbins: int) -> Any:  # pragma: no cover - compiled
+    """The indices sorted by ``keys`` (each in 0..nbins-1), in index order within a key:
+    ``order[start[b]:start[b + 1]]`` are those with key b."""
+    start = np.zeros(nbins + 1, dtype=np.int64)
+    for i in range(keys.shape[0]):
+        start[keys[i] + 1] += 1
+    for b in range(nbins):
         start[b + 1] += start[b]
     fill = start[:-1].copy()
-    order = np.empty(na, dtype=np.int64)
-    for i in range(na):  # in index order within a bucket
-        order[fill[bucket[i]]] = i
-        fill[bucket[i]] += 1
-    return h, nb, start, order
+    order = np.empty(keys.shape[0], dtype=np.int64)
+    for i in range(keys.shape[0]):
+        order[fill[keys[i]]] = i
+        fill[keys[i]] += 1
+    return start, order
 
 
 @_compiled
@@ -285,24 +299,8 @@ def _knn(points: Any, agents: Any, k: int) -> Any:  # pragma: no cover - compile
     cand_i = np.empty(na, dtype=np.intp)
     cand_x = np.empty((na, 3))
     # the points taken bucket by bucket (a counting sort), so each block is gathered once
-    pbucket = np.empty(m, dtype=np.int64)
-    pstart = np.zeros(nbuck + 1, dtype=np.int64)
-    for p in range(m):
-        lin = 0
-        for d in range(3):
-            c = 0
-            if d < n:
-                c = min(max(int((points[p, d] - lo[d]) / h), 0), nb[d] - 1)
-            lin = lin * nb[d] + c
-        pbucket[p] = lin
-        pstart[lin + 1] += 1
-    for b in range(nbuck):
-        pstart[b + 1] += pstart[b]
-    pbeg = pstart.copy()
-    porder = np.empty(m, dtype=np.int64)
-    for p in range(m):
-        porder[pstart[pbucket[p]]] = p
-        pstart[pbucket[p]] += 1
+    pbucket = _bucket_ids(points, lo, h, nb, n)
+    pbeg, porder = _counting_sort(pbucket, nbuck)
     if k == 3:
         _knn3_buckets(points, agents, lo, h, nb, start, order, pbeg, porder, dist, idx)
         return dist, idx

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from .coverage import _compiled
+from .coverage import _bucket_ids, _compiled, _counting_sort
 from .limits import StepCaps
 
 __all__ = ("SafetyFilter", "SafetyReport", "segment_box_hits", "swept_min_distance")
@@ -484,23 +484,7 @@ def _close_pairs(p: FloatArray, r: float) -> tuple[NDArray[np.intp], FloatArray]
     for d in range(3):
         nb[d] = int(ext[d] / h) + 1
     nb0, nb1, nb2 = nb[0], nb[1], nb[2]
-    bucket = np.empty(n, dtype=np.int64)
-    for i in range(n):
-        c0 = min(int((p[i, 0] - lo[0]) / h), nb0 - 1)
-        c1 = min(int((p[i, 1] - lo[1]) / h), nb1 - 1)
-        c2 = min(int((p[i, 2] - lo[2]) / h), nb2 - 1)
-        bucket[i] = (c0 * nb1 + c1) * nb2 + c2
-    nbuck = nb0 * nb1 * nb2
-    start = np.zeros(nbuck + 1, dtype=np.int64)
-    for i in range(n):
-        start[bucket[i] + 1] += 1
-    for b in range(nbuck):
-        start[b + 1] += start[b]
-    fill = start[:-1].copy()
-    order = np.empty(n, dtype=np.int64)
-    for i in range(n):
-        order[fill[bucket[i]]] = i
-        fill[bucket[i]] += 1
+    start, order = _counting_sort(_bucket_ids(p, lo, h, nb, 3), nb0 * nb1 * nb2)
     ps = np.empty((n, 3))  # the points in bucket order, for sequential reads
     for t in range(n):
         for d in range(3):
