@@ -284,7 +284,6 @@ def pulse_before_waiting(loop: asyncio.AbstractEventLoop, pulse: Callable[[], No
     return undo
 
 
-
 def main() -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the caller's Ctrl-C: it stops us when it is ready
     try:

@@ -337,14 +337,6 @@ class FleetServer:
         await self.stop()
 
     # -- traffic -----------------------------------------------------------------------------
-    def _link_up(self, i: int, now: float) -> bool:
-        f = self.faults.get(i)
-        if f is None:
-            return True
-        if f.link_drop_at is not None and now >= f.link_drop_at:
-            return False
-        return True
-
     def _received_datagram(self, ep: _Endpoint, data: bytes, addr: Any) -> None:
         self._received(ep, data, ("udp", addr))
 
@@ -364,7 +356,9 @@ class FleetServer:
         f = self.faults.get(i)
         if f is None:
             return False
-        return not self._link_up(i, now) or bool(f.packet_loss and self._rng.random() < f.packet_loss)
+        if f.link_drop_at is not None and now >= f.link_drop_at:
+            return True
+        return bool(f.packet_loss and self._rng.random() < f.packet_loss)
 
     def _received_by(self, i: int, data: bytes, peer: tuple[str, Any], now: float) -> None:
         if self._lost(i, now):

@@ -4,10 +4,10 @@
 the arming checks, the streams asked for (the fleet schedules them), battery, failsafes on GPS
 and battery, the landed detection and the packing of every telemetry message (the position,
 attitude and set-point messages as records that the fleet packs for many vehicles at once).
-What differs between PX4 and ArduPilot (modes and their encodings, arming and take-off rules, the frames accepted, fence parameters,
-the data-link and offboard failsafes, status texts, default streams, parameter names) is left to
-one subclass per personality (:mod:`sim.autopilots.px4`, :mod:`sim.autopilots.ardupilot`), which
-fills in the class attributes and the few hooks below. The core never asks which personality it
+What differs between PX4 and ArduPilot (modes and their encodings, arming and take-off rules, the
+frames accepted, fence parameters, the data-link and offboard failsafes, status texts, default
+streams, parameter names) is left to one subclass per personality (:mod:`sim.autopilots.px4`,
+:mod:`sim.autopilots.ardupilot`), which fills in the class attributes and the few hooks below. The core never asks which personality it
 is: a mode is a ``(main, sub)`` pair and the subclass says which pair means hold, land, RTL,
 offboard or take-off.
 
