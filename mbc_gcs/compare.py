@@ -274,9 +274,9 @@ def run_mission_compare(
 def _tuning_text(t: dict[str, Any], variant: str = "mbc") -> str:
     parts = []
     keys: tuple[tuple[str, str], ...] = (("deadband_m", "dead-band"), ("smoothing", "s"), ("gains.step_gain", "step_gain"),
-                                         ("gains.c0", "c0"), ("anneal", "anneal"))
+                                         ("gains.c0", "c0"), ("anneal", "anneal"), ("lookahead", "lookahead"))
     if variant == "lloyd":  # Lloyd has no probe, no smoothing and no annealing
-        keys = (("deadband_m", "dead-band"), ("gains.step_gain", "step_gain"))
+        keys = (("deadband_m", "dead-band"), ("gains.step_gain", "step_gain"), ("lookahead", "lookahead"))
     for key, short in keys:
         v = t[key]["value"]
         text = "off" if v is None else ("on" if isinstance(v, dict) else f"{v:g}")

@@ -19,7 +19,8 @@ an altitude policy, then the safety filter (:mod:`mbc_gcs.safety`). J here is ma
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import copy
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -299,6 +300,13 @@ class SignSource:
             return codes.reshape(self.k, self.n, self.nc)
         return self.rng.integers(0, 2, size=(self.k, self.n, self.nc)).astype(float) * 2.0 - 1.0
 
+    def fork(self) -> SignSource:
+        """A copy that draws the same signs from here on without advancing this one (the
+        Hadamard matrices shared: draws only read them)."""
+        twin = copy.copy(self)
+        twin.rng = copy.deepcopy(self.rng)
+        return twin
+
 
 class Engine:
     """Runs one coverage controller over a mission.
@@ -312,6 +320,9 @@ class Engine:
         grid: a prebuilt grid (shared between runs of the same mission).
         iterations: the iterations the run will have (default ``controller.iterations``); a
             relocation is only started with time left to fly it and settle again.
+        mode: the mode flown (default ``controller.mode``): ``controller.lookahead`` applies in
+            central mode only.
+        lookahead: False flies each iteration's step (``controller.lookahead`` off).
     """
 
     def __init__(
@@ -324,6 +335,8 @@ class Engine:
         anneal: bool = True,
         grid: CoverageGrid | None = None,
         iterations: int | None = None,
+        mode: str | None = None,
+        lookahead: bool = True,
     ) -> None:
         self.mission = mission
         self.horizon = int(iterations if iterations is not None else mission.controller.iterations)
@@ -376,6 +389,13 @@ class Engine:
         geo = getattr(self.grid, "geo", None)
         self._bends = geo is not None and bool(geo.boxes)
         """Whether steps can meet a blocked box (the geodesic metric with obstacles)."""
+        own = variant is None or variant == c.variant  # a reference run (Lloyd's) flies its own steps
+        central = (mode or c.mode) == "central"
+        self.lookahead = c.lookahead if lookahead and own and central else None
+        """The lookahead flown (``controller.lookahead``), or None: each iteration's step."""
+        self._way: FloatArray | None = None
+        self._way_t = 0
+        self._way_active: NDArray[np.bool_] | None = None
 
     # -- pieces ------------------------------------------------------------------------------
     def warm(self) -> None:
@@ -448,6 +468,13 @@ class Engine:
         Returns:
             The commanded positions and what the iteration computed.
         """
+        r = self._step(positions, active)
+        if self.lookahead is None:
+            return r
+        return self._fly_way(np.asarray(positions, dtype=float), r)
+
+    def _step(self, positions: FloatArray, active: NDArray[np.bool_] | None) -> StepResult:
+        """One iteration of the controller itself (:meth:`step` without the lookahead)."""
         x = np.asarray(positions, dtype=float)
         if x.shape != (self.n, 3):
             raise ValueError(f"positions must have shape ({self.n}, 3), got {x.shape}")
@@ -566,6 +593,72 @@ class Engine:
             events=events,
             local_targets=local,
         )
+
+    # -- lookahead -----------------------------------------------------------------------------
+    def fork(self) -> Engine:
+        """A copy of the controller in its present state that can run ahead without changing
+        this one: its own signs' and relocations' generators, gain scale, histories and
+        smoothing state; the mission, grid, caps and safety filter shared (never changed by a
+        step). The copy flies each iteration's step (no lookahead of its own)."""
+        sim = copy.copy(self)
+        sim.lookahead = None
+        sim._way = None
+        sim.sign_source = self.sign_source.fork()
+        sim._reloc_rng = copy.deepcopy(self._reloc_rng)
+        sim.velocity = self.velocity.copy()
+        sim._goal = self._goal.copy()
+        sim._j_hist = list(self._j_hist)
+        sim.transit = dict(self.transit)
+        sim.relocations = []
+        return sim
+
+    def predict(self, start: FloatArray, active: NDArray[np.bool_] | None = None, iterations: int = 60) -> FloatArray:
+        """The way the controller would fly from ``start`` (shape (N, 3)) with perfect tracking,
+        run ahead on a :meth:`fork`: positions (N, L + 1, 3), ``start`` first. It ends early when
+        an iteration moves no agent (the dead-band swallowed every step)."""
+        sim = self.fork()
+        y = np.asarray(start, dtype=float)
+        ways = [y]
+        for _ in range(iterations):
+            nxt = sim._step(y, active).targets
+            if np.array_equal(nxt, y):
+                break
+            ways.append(nxt)
+            y = nxt
+        return np.stack(ways, axis=1)
+
+    def _fly_way(self, x: FloatArray, r: StepResult) -> StepResult:
+        """The lookahead (``controller.lookahead``): this iteration's targets replaced by a
+        straight step towards the farthest point of each agent's predicted way that the straight
+        line from where it is reaches clear of every no-go box (its own step, the way's first
+        point, when none does), shrunk into the step caps with its direction kept, then the
+        safety filter. The way is predicted from this iteration's targets every ``every``
+        iterations, and again when the active set changes."""
+        la = self.lookahead
+        assert la is not None
+        act = np.zeros(self.n, dtype=bool)
+        act[r.active] = True
+        if (self._way is None or r.t - self._way_t >= la.every or self._way_active is None
+                or not np.array_equal(act, self._way_active)):
+            self._way = self.predict(r.targets, act, la.iterations)
+            self._way_t = r.t
+            self._way_active = act
+        way = self._way
+        idx = r.active
+        ends = way[idx]  # (n, L + 1, 3)
+        starts = np.repeat(x[idx], ends.shape[1], axis=0)
+        clear = self.safety.clear_segments(starts, ends.reshape(-1, 3)).reshape(ends.shape[:2])
+        last = ends.shape[1] - 1 - np.argmax(clear[:, ::-1], axis=1)
+        pick = np.where(clear.any(axis=1), last, 0)
+        goal = ends[np.arange(len(idx)), pick]
+        proposal = x.copy()
+        proposal[idx] = np.clip(x[idx] + self.caps.shrink(goal - x[idx]), self.dom_lo, self.dom_hi)
+        targets, rep = self.safety.apply(x, proposal)
+        self.velocity[idx] = (targets[idx] - x[idx])[:, : self.nc]
+        events = [e for e in r.events if not e.startswith("safety held")]
+        if rep.held:
+            events.append(f"safety held {len(rep.held)} agent(s)")
+        return replace(r, targets=targets, safety=rep, events=events)
 
     # -- relocation ----------------------------------------------------------------------------
     def _transit_steps(self, idx: NDArray[np.intp], xc: FloatArray, v: FloatArray, events: list[str]) -> NDArray[np.bool_]:

@@ -199,6 +199,19 @@ class StepCaps:
         out[bad] = rows
         return out
 
+    def shrink(self, d: FloatArray) -> FloatArray:
+        """Each step (a row of ``d``, shape (N, 3)) scaled down just into the caps, its direction
+        kept (a straight line flown at the speed its slowest axis allows); rows inside unchanged."""
+        r = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+        z = d[:, 2]
+        n = np.sqrt(r * r + z * z)
+        scale = np.ones(len(d))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for length, cap in ((n, self.norm_m), (r, self.horizontal_m), (z, self.up_m), (-z, self.down_m)):
+                scale = np.where(length > cap, np.minimum(scale, cap / length), scale)
+        out: FloatArray = d * scale[:, None]
+        return out
+
     def regulate(self, dz: FloatArray) -> FloatArray:
         """An altitude regulator's step ``dz`` [m] clipped to the vertical caps."""
         up, down = self.vertical_m

@@ -42,6 +42,7 @@ __all__ = (
     "DensitySpec",
     "GainsSpec",
     "IdCap",
+    "LookaheadSpec",
     "Mission",
     "MissionError",
     "ObstacleSpec",
@@ -245,14 +246,29 @@ class AnnealSpec(_Model):
     factor: Annotated[float, Field(gt=0, le=1)] = 0.8
 
 
+class LookaheadSpec(_Model):
+    """Fly the controller's predicted way straight (central mode): every `every` iterations the
+    ground station runs the controller `iterations` iterations ahead from the measured positions
+    (a copy of it, on the same J, signs and safety filter; the run itself is not changed), and each
+    agent flies in a straight line towards the farthest point of its predicted way that the line
+    reaches clear of every obstacle and ceiling, at the speed its caps allow."""
+
+    iterations: int = Field(60, ge=1, le=10_000, description="Iterations predicted ahead.")
+    every: int = Field(5, ge=1, le=10_000, description="Iterations between two predictions.")
+
+
 GEODESIC_SIZE_LIMIT = 60_000_000
 """Most distances (node to cell, node to node) the geodesic metric may keep (8 bytes each: about 0.5 GiB)."""
 
 VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
-    "mbc": {"deadband_m": 0.1, "smoothing": 0.0, "anneal": {}, "gains": {"step_gain": 1.0, "c0": 0.05, "A": 200.0}},
-    "pbc": {"deadband_m": 0.1, "smoothing": 0.9, "anneal": None, "gains": {"step_gain": 1.0, "c0": 0.05, "A": 200.0}},
-    "bc": {"deadband_m": 0.1, "smoothing": 0.8, "anneal": None, "gains": {"step_gain": 1.0, "c0": 0.05, "A": 200.0}},
-    "lloyd": {"deadband_m": 0.1, "smoothing": 0.0, "anneal": {}, "gains": {"step_gain": 1.0, "c0": 0.05, "A": 200.0}},
+    "mbc": {"deadband_m": 0.1, "smoothing": 0.0, "anneal": {}, "lookahead": {},
+            "gains": {"step_gain": 1.0, "c0": 0.05, "A": 200.0}},
+    "pbc": {"deadband_m": 0.1, "smoothing": 0.9, "anneal": None, "lookahead": None,
+            "gains": {"step_gain": 1.0, "c0": 0.05, "A": 200.0}},
+    "bc": {"deadband_m": 0.1, "smoothing": 0.8, "anneal": None, "lookahead": None,
+           "gains": {"step_gain": 1.0, "c0": 0.05, "A": 200.0}},
+    "lloyd": {"deadband_m": 0.1, "smoothing": 0.0, "anneal": {}, "lookahead": None,
+              "gains": {"step_gain": 1.0, "c0": 0.05, "A": 200.0}},
 }
 """What each variant uses for the controller fields a mission leaves out (the tuning of
 docs/algorithm.md, 'Per-variant defaults'). A field the file sets is used as set, for any variant."""
@@ -270,8 +286,8 @@ class SpeedLimitsSpec(_Model):
 
 
 class ControllerSpec(_Model):
-    """The coverage controller. deadband_m, smoothing, anneal and gains.step_gain, c0 and A default
-    per variant (VARIANT_DEFAULTS; docs/algorithm.md): a field the file sets is used as set."""
+    """The coverage controller. deadband_m, smoothing, anneal, lookahead and gains.step_gain, c0 and A
+    default per variant (VARIANT_DEFAULTS; docs/algorithm.md): a field the file sets is used as set."""
 
     _defaulted: tuple[str, ...] = PrivateAttr(default=())
 
@@ -346,6 +362,11 @@ class ControllerSpec(_Model):
     grid_m: Positive = Field(2.0, description="Cell size of the grid J is evaluated on [m].")
     anneal: AnnealSpec | None = Field(
         default_factory=AnnealSpec, description="Gain annealing when J stalls (null: off). Default per variant.")
+    lookahead: LookaheadSpec | None = Field(
+        None,
+        description="Fly the controller's predicted way straight (LookaheadSpec; null: fly each iteration's step). "
+        "Central mode only: in broadcast mode every agent flies its own step. Default per variant (MBC on).",
+    )
     metric: Literal["auto", "euclidean", "geodesic"] = Field(
         "auto",
         description="How J measures distance: euclidean (straight lines, through walls) or geodesic (along "
@@ -670,6 +691,9 @@ def broadcast_problems(m: Mission, mode: str | None = None) -> list[str]:
 def _semantic_problems(m: Mission) -> list[str]:
     """Checks that need the whole mission: geometry, ids, starts, caps."""
     p: list[str] = []
+    if m.controller.variant == "bc" and m.controller.lookahead is not None:
+        p.append("controller.lookahead: BC probes with the vehicles themselves, so they fly each iteration's step; "
+                 "remove lookahead (null) or use mbc, pbc or lloyd")
     if m.controller.metric == "geodesic" and m.geodesic_size() > GEODESIC_SIZE_LIMIT:
         size = m.geodesic_size()
         p.append(f"controller.metric: geodesic would keep {size / 1e6:.0f} million distances, node to cell and node to node "

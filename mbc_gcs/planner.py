@@ -304,7 +304,7 @@ def summary(result: PlanResult) -> dict[str, Any]:
     return head
 
 
-TUNED = ("deadband_m", "smoothing", "anneal", "gains.step_gain", "gains.c0", "gains.A")
+TUNED = ("deadband_m", "smoothing", "anneal", "lookahead", "gains.step_gain", "gains.c0", "gains.A")
 """The controller fields whose defaults depend on the variant (mission.VARIANT_DEFAULTS)."""
 
 

@@ -244,7 +244,11 @@ def verify(log: FlightLog) -> tuple[bool, str]:
         return False, "cannot verify: no iteration records"
     seed = log.start.get("seed") if log.start else None
     planned = (log.start or {}).get("iterations")
-    engine = Engine(log.mission, seed=seed, iterations=int(planned) if isinstance(planned, int) and planned > 0 else None)
+    mode = (log.start or {}).get("mode")
+    # a log whose start record does not say "lookahead" was flown before it existed: each step flown
+    engine = Engine(log.mission, seed=seed, iterations=int(planned) if isinstance(planned, int) and planned > 0 else None,
+                    mode=mode if mode in ("central", "broadcast") else None,
+                    lookahead=log.start is None or "lookahead" in log.start)
     ids = log.ids
     same = 0
     for rec in log.records:

@@ -370,6 +370,15 @@ class SafetyFilter:
         bad[broken[:, 1]] = True
         return bad
 
+    def clear_segments(self, x: FloatArray, p: FloatArray) -> NDArray[np.bool_]:
+        """Which straight segments x -> p (rows, shape (M, 3)) touch no no-go box (an obstacle
+        grown by the margin, an area's ceiling) and do not start inside one, shape (M,)."""
+        ok = np.ones(len(x), dtype=bool)
+        for lo, hi in self.no_go:
+            hit, _, _, inside = segment_box_hits(x, p, lo, hi)
+            ok &= ~(hit | inside)
+        return ok
+
     def solo_violations(self, x: FloatArray, p: FloatArray) -> NDArray[np.bool_]:
         """Agents whose own command breaks the step cap, the geofence or an obstacle, shape (N,)."""
         bad = np.zeros(len(x), dtype=bool)

@@ -54,7 +54,7 @@ CASES = [
 def test_every_agent_commands_what_the_ground_station_did(name: str, changes: dict, iterations: int) -> None:
     m = derive(load_mission(MISSIONS / name), changes) if changes else load_mission(MISSIONS / name)
     ids = [a.id for a in m.agent_list()]
-    eng = Engine(m)
+    eng = Engine(m, mode="broadcast")
     agents = [AgentCore(m, aid) for aid in ids]
     x = np.array([a.start for a in m.agent_list()], dtype=float)
     x[:, 2] = np.maximum(x[:, 2], 1.0)
@@ -79,7 +79,7 @@ def test_every_agent_commands_what_the_ground_station_did(name: str, changes: di
 def test_an_agent_that_missed_broadcasts_draws_its_way_back_and_an_inactive_one_holds() -> None:
     m = load_mission(MISSIONS / "9agents.yaml")  # MBC: no smoothing, so a missed step leaves no state behind
     ids = [a.id for a in m.agent_list()]
-    eng = Engine(m)
+    eng = Engine(m, mode="broadcast")
     late = AgentCore(m, ids[4])
     x = np.array([a.start for a in m.agent_list()], dtype=float)
     x[:, 2] = 1.0
@@ -118,7 +118,7 @@ def test_the_ground_station_recomputes_each_report_and_an_altered_one_stands_out
     # carries; agents fly from positions a little off the ground station's (fresher telemetry)
     m = derive(load_mission(MISSIONS / name), changes) if changes else load_mission(MISSIONS / name)
     ids = [a.id for a in m.agent_list()]
-    eng = Engine(m)
+    eng = Engine(m, mode="broadcast")
     agents = [AgentCore(m, aid) for aid in ids]
     check = StepVerifier(m, m.controller.seed)
     rng = np.random.default_rng(5)

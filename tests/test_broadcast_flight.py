@@ -134,7 +134,7 @@ async def test_the_agent_alone_flies_its_vehicle_from_broadcasts_and_holds_witho
         assert agent.counts["setpoints"] > 10 and not agent.holding and tel.mode == "OFFBOARD"
         await stream
         # the MBC law from an engine step, checked against the agent's report
-        eng = Engine(m)
+        eng = Engine(m, mode="broadcast")
         x = np.array([a.start for a in m.agent_list()], dtype=float)
         check = StepVerifier(m, m.controller.seed)
         active = np.array([True, False, False, False])

@@ -17,7 +17,7 @@ def starts(engine: Engine) -> np.ndarray:
 
 def test_mbc_with_k1_equals_pbc() -> None:
     m = make_mission(thesis_raw(9, K=1, perturbation="rademacher", smoothing=0.0, anneal=None))
-    mbc = Engine(m, seed=7, variant="mbc")
+    mbc = Engine(m, seed=7, variant="mbc", lookahead=False)  # the laws alone
     pbc = Engine(m, seed=7, variant="pbc")
     assert mbc.k == 1
     x = starts(mbc)

@@ -3,8 +3,11 @@ against scipy's Dijkstra on a fine grid, and the anchor form the coverage chain 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
+import yaml
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -260,6 +263,13 @@ def test_mbc_covers_a_volume_over_a_wall_it_cannot_go_round() -> None:
     assert mt["j_ratio"] <= 1.05  # straight-line MBC: 3.4 in its own metric, agents against the wall
 
 
+def no_lookahead(path: Path) -> str:
+    """A mission file's text with ``controller.lookahead: null`` (each iteration's step flown)."""
+    raw = yaml.safe_load(path.read_text())
+    raw.setdefault("controller", {})["lookahead"] = None
+    return yaml.safe_dump(raw)
+
+
 def test_mbc_goes_through_the_gap_in_the_wall(tmp_path) -> None:  # type: ignore[no-untyped-def]
     import json
     import subprocess
@@ -267,8 +277,11 @@ def test_mbc_goes_through_the_gap_in_the_wall(tmp_path) -> None:  # type: ignore
 
     from conftest import MISSIONS
 
-    # as a user plans it: the relocation is printed, summary.json lists it
-    proc = subprocess.run([sys.executable, "-m", "mbc_gcs", "plan", str(MISSIONS / "wall-gap.yaml"), "--no-plots",
+    # as a user plans it: the relocation is printed, summary.json lists it (each iteration's step
+    # flown: with the lookahead the agents find the gap without one, tests/test_lookahead.py)
+    path = tmp_path / "wall-gap.yaml"
+    path.write_text(no_lookahead(MISSIONS / "wall-gap.yaml"))
+    proc = subprocess.run([sys.executable, "-m", "mbc_gcs", "plan", str(path), "--no-plots",
                            "--no-reference", "--out", str(tmp_path / "plan")], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     summ = json.loads((tmp_path / "plan" / "summary.json").read_text())

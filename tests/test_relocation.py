@@ -108,8 +108,13 @@ def test_a_dry_run_flies_the_relocation_logs_it_and_replay_re_runs_it(tmp_path) 
     from conftest import ROOT
 
     # real MAVLink to simulated vehicles; 120 iterations: the first move (about iteration 58) and its arrival
+    # (each iteration's step flown: with the lookahead the agents find the gap without a move)
+    from test_geodesic import no_lookahead
+
+    path = tmp_path / "wall-gap.yaml"
+    path.write_text(no_lookahead(MISSIONS / "wall-gap.yaml"))
     logs = tmp_path / "logs"
-    proc = subprocess.run([sys.executable, "-m", "mbc_gcs", "fly", "--dry-run", str(MISSIONS / "wall-gap.yaml"), "--no-tui",
+    proc = subprocess.run([sys.executable, "-m", "mbc_gcs", "fly", "--dry-run", str(path), "--no-tui",
                            "--iterations", "120", "--logs", str(logs)], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     (run,) = list(logs.iterdir())

@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from conftest import MISSIONS, ROOT
@@ -318,3 +319,31 @@ def test_a_garbage_speed_limits_record_is_reported_and_the_mission_s_are_used(fl
     log = load_log(dst)
     assert any("speed_limits are not three positive numbers" in p for p in log.problems), log.problems
     assert speed_limits(log.mission)[1]["up_m_s"] == "px4 default"  # the mission file's own, untouched
+
+
+def test_a_log_from_before_the_lookahead_verifies_with_each_step_flown(flown: Path, tmp_path: Path) -> None:
+    """A log whose start record does not name the lookahead was flown before it existed: verify
+    re-runs it with each iteration's step (the commands such a flight gave for these measured
+    positions), and the same commands under a start record that names it do not verify."""
+    from mbc_gcs.engine import Engine
+
+    old = _copy(flown, tmp_path)
+    log = load_log(old)
+    assert log.start is not None and log.start["lookahead"] == {"iterations": 60, "every": 5}
+    recs = [json.loads(line) for line in (old / "iterations.jsonl").read_text().splitlines()]
+    assert log.mission is not None
+    eng = Engine(log.mission, seed=log.start["seed"], iterations=log.start["iterations"], lookahead=False)
+    for r in recs:
+        if r.get("kind") == "start":
+            del r["lookahead"]
+        elif "iteration" in r and "measured_enu" in r:
+            active = np.array([aid in set(r["active"]) for aid in log.ids])
+            r["commanded_enu"] = eng.step(np.array(r["measured_enu"]), active).targets.tolist()
+    (old / "iterations.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    ok, msg = verify(load_log(old))
+    assert ok, msg
+    start = next(r for r in recs if r.get("kind") == "start")
+    start["lookahead"] = {"iterations": 60, "every": 5}
+    (old / "iterations.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    ok, msg = verify(load_log(old))
+    assert not ok

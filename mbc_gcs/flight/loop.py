@@ -166,7 +166,7 @@ class MbcLoop:
         return engine, jo
 
     def _build(self) -> Engine:
-        engine = Engine(self.m, iterations=self.total)
+        engine = Engine(self.m, iterations=self.total, mode=self.mode)
         engine.warm()
         return engine
 
@@ -207,6 +207,7 @@ class MbcLoop:
         self.flog.record({"kind": "start", "t": round(self.clock.now(), 3), "seed": engine.seed, "ids": ids,
                           "active": flying, "speedup": self.clock.speedup, "dry_run": self.opts.dry_run,
                           "iterations": iters, "period_s": period, "mode": self.mode, "numerics": NUMERICS,
+                          "lookahead": engine.lookahead.model_dump() if engine.lookahead is not None else None,
                           "speed_limits": self.limits.as_dict()})
         self.started.set()
         if self.bcast is not None:
