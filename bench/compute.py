@@ -6,8 +6,13 @@
    the mission's grid against a fine reference (2 m grid, boundary cells split 3 x 3 x 3).
 3. Scaling with N = 4 ... 1024 (2 m grid, starts spread over the ground, 500 iterations).
 4. Scaling with grid size (N = 9: 2D 4 / 2 / 1 / 0.5 m; 3D 8 / 5 / 4 m), with J accuracy.
+5. The thesis setup with MBC's lookahead (controller.lookahead, on by default: a copy of the
+   controller run ahead every 5 iterations), the cost of the straight paths.
 
-    python bench/compute.py [--quick]
+Cases 1-4 time the controller itself (``controller.lookahead: null``), as the thesis's figure
+does; ``--lookahead`` times them with the lookahead instead.
+
+    python bench/compute.py [--quick] [--lookahead]
 
 Writes bench/results/compute.json.
 """
@@ -28,10 +33,18 @@ from _common import write  # noqa: E402
 
 from mbc_gcs.coverage import CoverageGrid  # noqa: E402
 from mbc_gcs.engine import build_grid  # noqa: E402
-from mbc_gcs.mission import load_mission, parse_mission  # noqa: E402
+from mbc_gcs.mission import Mission, derive, load_mission, parse_mission  # noqa: E402
 from mbc_gcs.planner import run_trace  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
+LOOKAHEAD = False
+"""Whether cases 1-4 keep the missions' lookahead (``--lookahead``)."""
+
+
+def timed(m: Mission, lookahead: bool | None = None) -> Mission:
+    """The mission as timed: the controller alone unless the lookahead is asked for."""
+    keep = LOOKAHEAD if lookahead is None else lookahead
+    return m if keep else derive(m, {"controller.lookahead": None})
 
 
 def reference_j(mission, x: np.ndarray) -> float:  # type: ignore[no-untyped-def]
@@ -41,13 +54,13 @@ def reference_j(mission, x: np.ndarray) -> float:  # type: ignore[no-untyped-def
     return grid.refined_value(xc, sub=3) / grid.total_mass
 
 
-def thesis(repeats: int) -> dict:
-    m = load_mission(ROOT / "missions" / "9agents.yaml")
+def thesis(repeats: int, lookahead: bool | None = None) -> dict:
+    m = timed(load_mission(ROOT / "missions" / "9agents.yaml"), lookahead)
     walls = []
     for seed in range(repeats):
         walls.append(run_trace(m, seed=seed).wall_s)
     return {
-        "case": "thesis 9 agents 3D, 500 iterations",
+        "case": "thesis 9 agents 3D, 500 iterations" + (", lookahead" if m.controller.lookahead else ""),
         "wall_s_median": statistics.median(walls),
         "wall_s_min": min(walls),
         "wall_s_all": walls,
@@ -57,7 +70,7 @@ def thesis(repeats: int) -> dict:
 
 
 def volume() -> dict:
-    m = load_mission(ROOT / "missions" / "volume.yaml")
+    m = timed(load_mission(ROOT / "missions" / "volume.yaml"))
     tr = run_trace(m, seed=1)
     grid = build_grid(m)
     errs = []
@@ -84,7 +97,7 @@ def scaling_n(ns: list[int], iterations: int) -> list[dict]:
         raw["agents"] = {"count": n, "layout": {"kind": "grid", "x": [5, 195], "y": [5, 195], "z": 0}}
         raw["controller"]["iterations"] = iterations
         raw["safety"]["min_separation_m"] = min(5.0, 0.5 * 190 / max(1, np.ceil(np.sqrt(n)) - 1))
-        m = parse_mission(raw, source=f"<scaling {n}>")
+        m = timed(parse_mission(raw, source=f"<scaling {n}>"))
         t0 = time.perf_counter()
         tr = run_trace(m, seed=0)
         rows.append({
@@ -109,7 +122,7 @@ def scaling_grid(iterations: int) -> list[dict]:
             raw = yaml.safe_load(base.read_text())
             raw["controller"]["grid_m"] = cell
             raw["controller"]["iterations"] = iterations
-            m = parse_mission(raw, source=str(base))
+            m = timed(parse_mission(raw, source=str(base)))
             tr = run_trace(m, seed=0)
             grid = build_grid(m)
             x = tr.history[-1]
@@ -130,10 +143,15 @@ def scaling_grid(iterations: int) -> list[dict]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="fewer repeats and a smaller N range")
+    ap.add_argument("--lookahead", action="store_true", help="time cases 1-4 with the missions' lookahead")
     args = ap.parse_args()
-    out = {}
+    global LOOKAHEAD
+    LOOKAHEAD = args.lookahead
+    out: dict = {"lookahead": LOOKAHEAD}
     out["thesis"] = thesis(3 if args.quick else 7)
     print(out["thesis"], flush=True)
+    out["thesis_lookahead"] = thesis(3 if args.quick else 7, lookahead=True)
+    print(out["thesis_lookahead"], flush=True)
     out["volume"] = volume()
     print({k: v for k, v in out["volume"].items() if k != "accuracy"}, flush=True)
     ns = [4, 9, 16, 64, 256] if args.quick else [4, 9, 16, 36, 64, 144, 256, 576, 1024]

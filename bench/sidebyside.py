@@ -111,16 +111,21 @@ def dry_run(tree: Path, logs: Path, speedups: list[float]) -> dict[str, Any]:
 
 ENGINE = """
 import json, sys, numpy as np, yaml
-from mbc_gcs.mission import load_mission, parse_mission
+from mbc_gcs.mission import MissionError, parse_mission
 from mbc_gcs.planner import run_trace
-m = load_mission("missions/9agents.yaml")
+def plain(raw, source):  # the controller alone: without the lookahead where the tree has one
+    try:
+        return parse_mission({**raw, "controller": {**raw["controller"], "lookahead": None}}, source=source)
+    except MissionError:
+        return parse_mission(raw, source=source)
+m = plain(yaml.safe_load(open("missions/9agents.yaml").read()), "missions/9agents.yaml")
 walls = [run_trace(m, seed=0) for _ in range(5)]
 out = {"engine_9x500_s": min(t.wall_s for t in walls), "engine_9x500_j_end": float(walls[0].j[-1])}
 raw = yaml.safe_load(open("missions/9agents.yaml").read())
 raw["agents"] = {"count": 1024, "layout": {"kind": "grid", "x": [5, 195], "y": [5, 195], "z": 0}}
 raw["controller"]["iterations"] = 500
 raw["safety"]["min_separation_m"] = min(5.0, 0.5 * 190 / 31)
-tr = run_trace(parse_mission(raw, source="<1024>"), seed=0)
+tr = run_trace(plain(raw, "<1024>"), seed=0)
 out.update({"engine_1024x500_s": tr.wall_s, "engine_1024x500_j_end": float(tr.j[-1]), "engine_1024x500_holds": tr.held})
 print(json.dumps(out))
 """

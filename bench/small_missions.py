@@ -9,9 +9,12 @@ separation 3 m). Per member: the path ratio (mean path over the straight-line bo
 starts to the final positions, matched by the optimal assignment), J/J_opt at the end and the
 first iteration after which J stays within 5 % of J_opt.
 
-    python bench/small_missions.py [--agents 3,4,5] [--seeds 1,2,3] [--smoothing S] [--name small_missions]
+    python bench/small_missions.py [--agents 3,4,5] [--seeds 1,2,3] [--smoothing S] [--no-lookahead]
+                                   [--name small_missions]
 
 ``--smoothing S``: the controller's smoothing factor (target mode) instead of MBC's default (0).
+``--no-lookahead``: every iteration's step flown (``controller.lookahead: null``) instead of MBC's
+default lookahead.
 
 Writes bench/results/<NAME>.json.
 """
@@ -38,14 +41,15 @@ SITES = ((60, 40), (80, 60), (40, 40))
 CLIMBS = (10, 20, 30)
 
 
-def mission(n: int, w: float, h: float, climb: float, seed: int) -> Any:
+def mission(n: int, w: float, h: float, climb: float, seed: int, lookahead: bool = True) -> Any:
+    extra: dict[str, Any] = {} if lookahead else {"lookahead": None}
     return parse_mission({
         "fileversion": 1,
         "name": f"small-{n}-{w:g}x{h:g}-{climb:g}m",
         "domain": {"min": [0, 0, 0], "max": [w, h, climb + 10]},
         "density": {"default": 1.0},
         "agents": [{"id": i + 1, "start": [float(x), 0.0, 0.0]} for i, x in enumerate(np.linspace(0.3 * w, 0.7 * w, n))],
-        "controller": {"variant": "mbc", "dimension": 3, "iterations": 300, "seed": seed, "grid_m": 1.0},
+        "controller": {"variant": "mbc", "dimension": 3, "iterations": 300, "seed": seed, "grid_m": 1.0, **extra},
         "altitude": {"policy": "target", "target_m": climb},
         "safety": {"min_separation_m": 3.0, "geofence": {"min": [-5, -5, 0], "max": [w + 5, h + 5, climb + 10]},
                    "geofence_margin_m": 2},
@@ -57,18 +61,19 @@ def main() -> None:
     ap.add_argument("--agents", default="3,4,5")
     ap.add_argument("--seeds", default="1,2,3")
     ap.add_argument("--smoothing", type=float, help="controller.smoothing (target mode) instead of the default")
+    ap.add_argument("--no-lookahead", action="store_true", help="controller.lookahead: null")
     ap.add_argument("--name", default="small_missions")
     args = ap.parse_args()
     rows: list[dict[str, Any]] = []
     for n, (w, h), climb, seed in itertools.product([int(a) for a in args.agents.split(",")], SITES, CLIMBS,
                                                    [int(s) for s in args.seeds.split(",")]):
-        m = mission(n, w, h, climb, seed)
+        m = mission(n, w, h, climb, seed, lookahead=not args.no_lookahead)
         tr = run_trace(m, smoothing=args.smoothing)
         jo = j_opt(tr_grid(m), n).value
         met = history_metrics(m, tr.history, tr.j, jo)
         row = {"agents": n, "site": f"{w}x{h}", "climb_m": climb, "seed": seed, "path_ratio": round(met["path_ratio"], 4),
                "j_ratio": round(met["j_ratio"], 5), "converged_5pct": met["converged_iteration_5pct"],
-               "min_separation_m": round(met["min_separation_m"], 2)}
+               "min_separation_m": round(met["min_separation_m"], 2), "wall_s": round(tr.wall_s, 3)}
         rows.append(row)
         print(row, flush=True)
     ratios = [r["path_ratio"] for r in rows]
@@ -81,7 +86,8 @@ def main() -> None:
                              for n in sorted({r["agents"] for r in rows})},
                "by_climb": {str(c): statistics.median(r["path_ratio"] for r in rows if r["climb_m"] == c) for c in CLIMBS}}
     print(summary)
-    print(write(args.name, {"smoothing": args.smoothing, "rows": rows, "summary": summary}))
+    summary["wall_s_total"] = round(sum(r["wall_s"] for r in rows), 2)
+    print(write(args.name, {"smoothing": args.smoothing, "lookahead": not args.no_lookahead, "rows": rows, "summary": summary}))
 
 
 def tr_grid(m: Any) -> Any:
