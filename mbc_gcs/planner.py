@@ -308,9 +308,10 @@ TUNED = ("deadband_m", "smoothing", "anneal", "lookahead", "gains.step_gain", "g
 """The controller fields whose defaults depend on the variant (mission.VARIANT_DEFAULTS)."""
 
 
-def tuning(mission: Mission) -> dict[str, Any]:
+def tuning(mission: Mission, mode: str | None = None) -> dict[str, Any]:
     """The per-variant controller settings a run used, and where each came from:
-    ``{"deadband_m": {"value": 0.1, "from": "variant default"}, ...}`` (or ``"from": "mission"``)."""
+    ``{"deadband_m": {"value": 0.1, "from": "variant default"}, ...}`` (or ``"from": "mission"``);
+    ``mode``: the mode flown (default ``controller.mode``; broadcast mode flies no lookahead)."""
     c = mission.controller
     out: dict[str, Any] = {}
     for key in TUNED:
@@ -319,6 +320,8 @@ def tuning(mission: Mission) -> dict[str, Any]:
             obj = getattr(obj, part)
         value = obj.model_dump() if hasattr(obj, "model_dump") else obj
         out[key] = {"value": value, "from": "variant default" if key in c.defaulted else "mission"}
+    if (mode or c.mode) == "broadcast" and out["lookahead"]["value"] is not None:  # each agent flies its own step
+        out["lookahead"] = {"value": None, "from": "broadcast mode"}
     return out
 
 
@@ -328,7 +331,7 @@ PLAN_TABLE = (
     ("converged within 1 % at iteration", "converged_iteration_1pct", 4),
     ("Lloyd (same caps) within 5 % at", "lloyd_converged_iteration_5pct", 4),
     ("mean path per agent [m]", "mean_path_m", 5), ("straight-line bound [m]", "path_lower_bound_m", 5),
-    ("path / bound", "path_ratio", 4), ("wall time [s]", "wall_s", 3), ("per iteration [ms]", "per_iteration_ms", 3),
+    ("path / bound", "path_ratio", 5), ("wall time [s]", "wall_s", 3), ("per iteration [ms]", "per_iteration_ms", 3),
     ("min separation [m]", "min_separation_m", 4), ("separation violations", "separation_violations", 4),
     ("obstacle violations", "obstacle_violations", 4), ("geofence violations", "geofence_violations", 4),
 )
@@ -346,6 +349,11 @@ def metrics_table(summary: dict[str, Any]) -> Any:
     rows = [(label, fmt(summary[key], digits)) for label, key, digits in PLAN_TABLE]
     if summary.get("climb_iterations"):
         rows.insert(3, ("climb before coverage [iterations]", fmt(summary["climb_iterations"])))
+    la = summary.get("tuning", {}).get("lookahead")
+    if la is not None:
+        v = la["value"]
+        text = "off (each step flown)" if v is None else f"{v['iterations']} it. ahead, every {v['every']}"
+        rows.insert(next(k for k, (label, _) in enumerate(rows) if label == "path / bound") + 1, ("lookahead", text))
     from rich.markup import escape
 
     for k, v in rows:

@@ -10,7 +10,7 @@ from mbc_gcs.engine import Engine
 from mbc_gcs.limits import StepCaps
 from mbc_gcs.metrics import j_opt
 from mbc_gcs.mission import MissionError, derive, load_mission
-from mbc_gcs.planner import history_metrics, run_trace
+from mbc_gcs.planner import history_metrics, run_trace, tuning
 from mbc_gcs.safety import SafetyFilter
 
 
@@ -166,3 +166,7 @@ def test_where_the_lookahead_applies() -> None:
         make_mission(thesis_raw(9, variant="bc", lookahead={}))
     with pytest.raises(MissionError, match="every"):
         make_mission(thesis_raw(9, lookahead={"every": 0}))
+    # what summary.json says was used
+    assert tuning(m)["lookahead"] == {"value": {"iterations": 60, "every": 5}, "from": "variant default"}
+    assert tuning(m, "broadcast")["lookahead"] == {"value": None, "from": "broadcast mode"}
+    assert tuning(make_mission(thesis_raw(9, mode="broadcast")))["lookahead"]["value"] is None

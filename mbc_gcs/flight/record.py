@@ -111,7 +111,7 @@ def summary(mission: Mission, res: dict[str, Any] | None, *, dry_run: bool, flee
                     {"source": v.origin_source, "lat_deg": round(v.origin.lat_deg, 7), "lon_deg": round(v.origin.lon_deg, 7),
                      "alt_m": round(v.origin.alt_m, 2)} for aid in fleet.ids},
         "events": events.items, "source": "telemetry",
-        "tuning": tuning(mission),
+        "tuning": tuning(mission, (res or {}).get("mode")),
         "warnings": [f"iteration {e['iteration']}: {e['text']}" for e in events.items if e["event"] == "no_motion"],
         "relocation": mission.relocation,
         # the same records as a plan's summary.json (the events say when each move arrived)
