@@ -14,8 +14,9 @@ Per iteration t (thesis eqs. 3.9-3.13, Darmaraju et al. 2022):
 
 Beyond the law, as the thesis code did (appendix B): velocity smoothing, clamping to the domain and
 an altitude policy, then the safety filter (:mod:`mbc_gcs.safety`). New: the lookahead
-(``controller.lookahead``) flies the way a fork of the controller predicts, in straight lines. J here is mass-normalised
-(the mean squared coverage distance, m^2), so gains carry over across grids and densities.
+(``controller.lookahead``) flies the way a fork of the controller predicts, in straight lines.
+J here is mass-normalised (the mean squared coverage distance, m^2), so gains carry over across
+grids and densities.
 """
 
 from __future__ import annotations
