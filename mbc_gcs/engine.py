@@ -31,7 +31,7 @@ from scipy.linalg import hadamard
 
 from .coverage import Box, CoverageGrid, PassResult, _compiled
 from .limits import SpeedLimits, StepCaps, step_caps, with_speed_limits
-from .mission import Mission
+from .mission import Mission, flown_lookahead
 from .safety import SafetyFilter, SafetyReport
 
 __all__ = (
@@ -392,8 +392,7 @@ class Engine:
         self._bends = geo is not None and bool(geo.boxes)
         """Whether steps can meet a blocked box (the geodesic metric with obstacles)."""
         own = variant is None or variant == c.variant  # a reference run (Lloyd's) flies its own steps
-        central = (mode or c.mode) == "central"
-        self.lookahead = c.lookahead if lookahead and own and central else None
+        self.lookahead = flown_lookahead(mission, mode) if lookahead and own else None
         """The lookahead flown (``controller.lookahead``), or None: each iteration's step."""
         self._way: FloatArray | None = None
         self._way_t = 0

@@ -51,6 +51,7 @@ __all__ = (
     "GEODESIC_SIZE_LIMIT",
     "VARIANT_DEFAULTS",
     "derive",
+    "flown_lookahead",
     "load_mission",
     "read_yaml",
     "mission_schema",
@@ -669,6 +670,13 @@ def _format_errors(err: ValidationError) -> list[str]:
 
 
 _UNION_TAGS = {"count", "list"}
+
+
+def flown_lookahead(m: Mission, mode: str | None = None) -> LookaheadSpec | None:
+    """The lookahead a flight in ``mode`` (default the mission's ``controller.mode``) flies:
+    ``controller.lookahead`` in central mode; None in broadcast mode, where every agent flies
+    its own step."""
+    return m.controller.lookahead if (mode or m.controller.mode) == "central" else None
 
 
 def broadcast_problems(m: Mission, mode: str | None = None) -> list[str]:

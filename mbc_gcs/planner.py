@@ -29,7 +29,7 @@ from .metrics import (
     separation_stats,
     violations,
 )
-from .mission import Mission
+from .mission import Mission, flown_lookahead
 
 __all__ = ("PlanResult", "RunTrace", "final_j", "history_metrics", "metrics_table", "run_plan", "run_trace", "summary",
            "tuning")
@@ -320,7 +320,7 @@ def tuning(mission: Mission, mode: str | None = None) -> dict[str, Any]:
             obj = getattr(obj, part)
         value = obj.model_dump() if hasattr(obj, "model_dump") else obj
         out[key] = {"value": value, "from": "variant default" if key in c.defaulted else "mission"}
-    if (mode or c.mode) == "broadcast" and out["lookahead"]["value"] is not None:  # each agent flies its own step
+    if flown_lookahead(mission, mode) is None and out["lookahead"]["value"] is not None:  # broadcast mode
         out["lookahead"] = {"value": None, "from": "broadcast mode"}
     return out
 
