@@ -54,6 +54,17 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]
     return raw
 
 
+def spread_team(raw: dict[str, Any], n: int) -> dict[str, Any]:
+    """The mission data ``raw`` (missions/9agents.yaml's) with ``n`` agents on a grid spread over
+    the 200 m field's ground, separation shrunk to half their spacing where that is under 5 m
+    (bench/compute.py's scaling rows)."""
+    import math
+
+    raw["agents"] = {"count": n, "layout": {"kind": "grid", "x": [5, 195], "y": [5, 195], "z": 0}}
+    raw["safety"]["min_separation_m"] = min(5.0, 0.5 * 190 / max(1, math.ceil(math.sqrt(n)) - 1))
+    return raw
+
+
 def write(name: str, data: dict[str, Any]) -> Path:
     RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / f"{name}.json"

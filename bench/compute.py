@@ -29,7 +29,7 @@ import numpy as np
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import write  # noqa: E402
+from _common import spread_team, write  # noqa: E402
 
 from mbc_gcs.coverage import CoverageGrid  # noqa: E402
 from mbc_gcs.engine import build_grid  # noqa: E402
@@ -94,9 +94,8 @@ def scaling_n(ns: list[int], iterations: int) -> list[dict]:
     rows = []
     for n in ns:
         raw = yaml.safe_load((ROOT / "missions" / "9agents.yaml").read_text())
-        raw["agents"] = {"count": n, "layout": {"kind": "grid", "x": [5, 195], "y": [5, 195], "z": 0}}
+        spread_team(raw, n)
         raw["controller"]["iterations"] = iterations
-        raw["safety"]["min_separation_m"] = min(5.0, 0.5 * 190 / max(1, np.ceil(np.sqrt(n)) - 1))
         m = timed(parse_mission(raw, source=f"<scaling {n}>"))
         t0 = time.perf_counter()
         tr = run_trace(m, seed=0)

@@ -19,11 +19,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import write  # noqa: E402
+from _common import spread_team, write  # noqa: E402
 
 from mbc_gcs.engine import Engine  # noqa: E402
 from mbc_gcs.metrics import j_opt  # noqa: E402
@@ -36,8 +35,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def thesis_mission(n: int | None = None) -> Mission:
     raw = yaml.safe_load((ROOT / "missions" / "9agents.yaml").read_text())
     if n is not None:
-        raw["agents"] = {"count": n, "layout": {"kind": "grid", "x": [5, 195], "y": [5, 195], "z": 0}}
-        raw["safety"]["min_separation_m"] = min(5.0, 0.5 * 190 / max(1, np.ceil(np.sqrt(n)) - 1))
+        spread_team(raw, n)
         raw["name"] = f"thesis-{n}"
     return parse_mission(raw, source="missions/9agents.yaml")
 
