@@ -119,6 +119,31 @@ def _compiled(fn: Any) -> Any:
     return numba.njit(cache=True, nogil=True)(fn)
 
 
+def _inlined(fn: Any) -> Any:
+    """``fn`` compiled by numba to be inlined into the compiled functions that call it (so a
+    vectorised loop stays vectorised), or as it is where numba is missing."""
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return fn
+    return numba.njit(inline="always", cache=True)(fn)
+
+
+@_inlined
+def _column_to_agent2(px: Any, u: int, a0: float, a1: float, a2: float, n: int) -> Any:  # pragma: no cover - compiled
+    """The squared distance from the point in column ``u`` of ``px`` (shape (n, M)) to the agent
+    at (a0, a1, a2) over its first n axes, summed axis by axis in order."""
+    e = px[0, u] - a0
+    s2 = 0.0 + e * e
+    if n > 1:
+        e = px[1, u] - a1
+        s2 += e * e
+    if n > 2:
+        e = px[2, u] - a2
+        s2 += e * e
+    return s2
+
+
 @_compiled
 def _sweep(f0: Any, f1: Any, f2: Any, weights: Any, wpoints: Any, wq2: Any) -> Any:  # pragma: no cover - compiled
     """The full pass's sweep over agents for every cell: nearest agent, the squared distances to
@@ -412,14 +437,7 @@ def _knn3_buckets(points: Any, agents: Any, lo: Any, h: float, nb: Any, start: A
             a1 = agents[j, 1] if n > 1 else 0.0
             a2 = agents[j, 2] if n > 2 else 0.0
             for u in range(npt):
-                e = px[0, u] - a0
-                s2 = 0.0 + e * e
-                if n > 1:
-                    e = px[1, u] - a1
-                    s2 += e * e
-                if n > 2:
-                    e = px[2, u] - a2
-                    s2 += e * e
+                s2 = _column_to_agent2(px, u, a0, a1, a2, n)
                 x0 = b0[u]
                 x1 = b1[u]
                 b2[u] = min(b2[u], max(x1, s2))
@@ -431,14 +449,7 @@ def _knn3_buckets(points: Any, agents: Any, lo: Any, h: float, nb: Any, start: A
             a1 = agents[j, 1] if n > 1 else 0.0
             a2 = agents[j, 2] if n > 2 else 0.0
             for u in range(npt):
-                e = px[0, u] - a0
-                s2 = 0.0 + e * e
-                if n > 1:
-                    e = px[1, u] - a1
-                    s2 += e * e
-                if n > 2:
-                    e = px[2, u] - a2
-                    s2 += e * e
+                s2 = _column_to_agent2(px, u, a0, a1, a2, n)
                 n0 = j if (s2 == b0[u] and j0[u] == na) else j0[u]
                 n1 = j if (s2 == b1[u] and j1[u] == na and n0 != j) else j1[u]
                 j2[u] = j if (s2 == b2[u] and j2[u] == na and n0 != j and n1 != j) else j2[u]

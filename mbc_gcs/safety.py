@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from .coverage import _bucket_ids, _compiled, _counting_sort
+from .coverage import _bucket_ids, _compiled, _counting_sort, _inlined
 from .limits import StepCaps
 
 __all__ = ("SafetyFilter", "SafetyReport", "segment_box_hits", "swept_min_distance")
@@ -464,12 +464,7 @@ def _close_pairs(p: FloatArray, r: float) -> tuple[NDArray[np.intp], FloatArray]
         npair = 0
         for i in range(n):
             for j in range(i + 1, n):
-                e = p[i, 0] - p[j, 0]
-                s2 = e * e
-                e = p[i, 1] - p[j, 1]
-                s2 += e * e
-                e = p[i, 2] - p[j, 2]
-                s2 += e * e
+                s2 = _rows_apart2(p, i, j)
                 if s2 < r2:
                     out[npair, 0] = i
                     out[npair, 1] = j
@@ -509,6 +504,18 @@ def _close_pairs(p: FloatArray, r: float) -> tuple[NDArray[np.intp], FloatArray]
     return out[:npair].copy(), dist[:npair].copy()
 
 
+@_inlined
+def _rows_apart2(p: FloatArray, i: int, j: int) -> float:  # pragma: no cover - compiled
+    """The squared distance between rows i and j of ``p`` (shape (M, 3)), axis by axis in order."""
+    e = p[i, 0] - p[j, 0]
+    s2 = e * e
+    e = p[i, 1] - p[j, 1]
+    s2 += e * e
+    e = p[i, 2] - p[j, 2]
+    s2 += e * e
+    return float(s2)
+
+
 @_compiled
 def _scan_pairs(ps: FloatArray, order: NDArray[np.int64], start: NDArray[np.int64], nb0: int, nb1: int, nb2: int,
                 r2: float, out: NDArray[np.intp], dist: FloatArray, mode: int) -> int:  # pragma: no cover - compiled
@@ -540,12 +547,7 @@ def _scan_pairs(ps: FloatArray, order: NDArray[np.int64], start: NDArray[np.int6
                             for t in range(start[b], start[b + 1]):
                                 u0 = t + 1 if b2 == b else start[b2]
                                 for u in range(u0, start[b2 + 1]):
-                                    e = ps[t, 0] - ps[u, 0]
-                                    s2 = e * e
-                                    e = ps[t, 1] - ps[u, 1]
-                                    s2 += e * e
-                                    e = ps[t, 2] - ps[u, 2]
-                                    s2 += e * e
+                                    s2 = _rows_apart2(ps, t, u)
                                     if s2 < r2:
                                         if mode == 2:
                                             i, j = order[t], order[u]
