@@ -613,10 +613,11 @@ class Engine:
         sim.relocations = []
         return sim
 
-    def predict(self, start: FloatArray, active: NDArray[np.bool_] | None = None, iterations: int = 60) -> FloatArray:
-        """The way the controller would fly from ``start`` (shape (N, 3)) with perfect tracking,
-        run ahead on a :meth:`fork`: positions (N, L + 1, 3), ``start`` first. It ends early when
-        an iteration moves no agent (the dead-band swallowed every step)."""
+    def predict(self, start: FloatArray, iterations: int, active: NDArray[np.bool_] | None = None) -> FloatArray:
+        """The way the controller would fly from ``start`` (shape (N, 3)) with perfect tracking
+        for up to ``iterations`` iterations (L), run ahead on a :meth:`fork`: positions
+        (N, L + 1, 3), ``start`` first. It ends early when an iteration moves no agent (the
+        dead-band swallowed every step)."""
         sim = self.fork()
         y = np.asarray(start, dtype=float)
         ways = [y]
@@ -641,7 +642,7 @@ class Engine:
         act[r.active] = True
         if (self._way is None or r.t - self._way_t >= la.every or self._way_active is None
                 or not np.array_equal(act, self._way_active)):
-            self._way = self.predict(r.targets, act, la.iterations)
+            self._way = self.predict(r.targets, la.iterations, act)
             self._way_t = r.t
             self._way_active = act
         way = self._way
